@@ -1,0 +1,3 @@
+"""distinajax: DistinaNet (RetinaNet with a per-object distance head) in JAX/Flax."""
+
+__version__ = "0.1.0"

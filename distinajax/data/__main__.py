@@ -1,0 +1,136 @@
+"""Data commands.
+
+    python -m distinajax.data check ROOT [--classes a,b,...] [--class-map src:tgt,...]
+                                         [--distance z|euclidean] [--no-verify]
+    python -m distinajax.data check ANNOTATIONS.csv --csv-classes CLASSES.csv [--no-verify]
+    python -m distinajax.data split ROOT [--out DIR] [--seed 16] [--fractions 0.7,0.1,0.2]
+
+`check` reads everything in collect mode, prints the summary and exits 1 when anything was
+rejected, 0 when clean. `split` writes train.txt / val.txt / test.txt (default: into ROOT).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from distinajax.config import DISTANCE_TARGETS, KITTI_CLASSES
+from distinajax.data.csv_format import read_csv_dataset
+from distinajax.data.kitti import list_frame_ids, read_kitti
+from distinajax.data.records import DataFormatError
+from distinajax.data.splits import make_split, write_split
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _class_map(text: str) -> tuple[tuple[str, str], ...]:
+    pairs = []
+    for item in _names(text):
+        source, sep, target = item.partition(":")
+        if not sep or not source or not target:
+            raise argparse.ArgumentTypeError(f"class map entry {item!r} must be source:target")
+        pairs.append((source, target))
+    return tuple(pairs)
+
+
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(t) for t in _names(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"fractions {text!r}: {e}") from e
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m distinajax.data",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    check = commands.add_parser("check", help="read a dataset strictly and print a summary")
+    check.add_argument("root", help="KITTI root (image_2/, label_2/, calib/) or a CSV file")
+    check.add_argument(
+        "--classes",
+        type=_names,
+        default=KITTI_CLASSES,
+        help="comma-separated class names (default: the 8 KITTI classes)",
+    )
+    check.add_argument(
+        "--class-map",
+        type=_class_map,
+        default=(),
+        help="comma-separated source:target, target a class, ignore or drop",
+    )
+    check.add_argument("--distance", choices=DISTANCE_TARGETS, default="z")
+    check.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="read image headers only; do not decode every image",
+    )
+    check.add_argument("--csv-classes", help="class list file (CSV format only)")
+
+    split = commands.add_parser("split", help="write train/val/test split files")
+    split.add_argument("root", help="KITTI root; ids are the label_2/*.txt names")
+    split.add_argument("--out", help="folder for the split files (default: ROOT)")
+    split.add_argument("--seed", type=int, default=16)
+    split.add_argument(
+        "--fractions",
+        type=_fractions,
+        default=(0.7, 0.1, 0.2),
+        help="train,val,test fractions (default 0.7,0.1,0.2)",
+    )
+    return parser
+
+
+def _check(args: argparse.Namespace) -> int:
+    verify = not args.no_verify
+    if args.root.endswith(".csv"):
+        if not args.csv_classes:
+            print("error: a CSV dataset needs --csv-classes CLASSES.csv", file=sys.stderr)
+            return 2
+        if args.classes != KITTI_CLASSES or args.class_map or args.distance != "z":
+            # The class list file defines the classes and the CSV holds the distance itself.
+            print("error: --classes/--class-map/--distance apply to KITTI only", file=sys.stderr)
+            return 2
+        _, summary = read_csv_dataset(
+            args.root, args.csv_classes, on_error="collect", verify_images=verify
+        )
+    else:
+        _, summary = read_kitti(
+            args.root,
+            classes=args.classes,
+            class_map=args.class_map,
+            distance_target=args.distance,
+            on_error="collect",
+            verify_images=verify,
+        )
+    print(summary.format(max_problems=200))
+    return 0 if summary.ok else 1
+
+
+def _split(args: argparse.Namespace) -> int:
+    split = make_split(list_frame_ids(args.root), seed=args.seed, fractions=args.fractions)
+    out = args.out or args.root
+    for path in write_split(out, split):
+        print(f"{path}: {len(split[path.stem])} frames")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _check(args) if args.command == "check" else _split(args)
+    except DataFormatError as e:  # fatal: e.g. no label_2 folder, unreadable class list
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except (ValueError, OSError) as e:  # a bad option value (class map, fractions, ...)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

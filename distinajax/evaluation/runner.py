@@ -1,0 +1,214 @@
+"""`evaluate.py`'s engine: restore a run, predict a split, score it with the paper's protocol
+and the NMS-free path, time inference, and write JSON, a table and plots."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from distinajax import config as config_lib
+from distinajax.anchors import AnchorGenerator
+from distinajax.config import Config
+from distinajax.data import pipeline
+from distinajax.data.datasets import load_splits
+from distinajax.evaluation import plots
+from distinajax.evaluation.metrics import DetectionEvaluator, Detections, GroundTruth, format_table
+from distinajax.evaluation.nms_free import add_stats, reduce_stats
+from distinajax.evaluation.postprocess import make_decode_fn, to_detections
+from distinajax.losses import make_detection_loss
+from distinajax.matching import Matcher
+from distinajax.training.checkpoint import Checkpointer
+from distinajax.training.optim import make_optimizer
+from distinajax.training.state import TrainState, create_train_state
+from distinajax.training.step import make_eval_step
+
+# Mean 3D height per KITTI class (metres), measured on all 40,570 KITTI training objects:
+# the pinhole baseline's prior, d = f * H_class / h_box.
+KITTI_MEAN_HEIGHTS = {
+    "Car": 1.526, "Van": 2.207, "Truck": 3.252, "Pedestrian": 1.761,
+    "Person_sitting": 1.275, "Cyclist": 1.737, "Tram": 3.529, "Misc": 1.907,
+}
+KITTI_FOCAL = 721.5377
+
+
+def restore_run(workdir: str | Path, checkpoint: str | int = "best",
+                config: Config | None = None) -> tuple[Config, Any, TrainState, int]:
+    """-> (config, model, state, step) of a train.py run directory."""
+    workdir = Path(workdir)
+    cfg_path = workdir / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
+    config = config or config_lib.load(cfg_path)
+    ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
+                        mode=config.train.early_stop_mode)
+    try:
+        step = ckpt.resolve(checkpoint)
+        tx, _ = make_optimizer(config.optim, 1)
+        holder: dict[str, Any] = {}
+
+        def build(rng):
+            model, state = create_train_state(config, tx, rng)
+            holder["model"] = model
+            return state
+
+        abstract = jax.eval_shape(build, jax.random.key(0))  # shapes only: no init compute
+        state, _, _ = ckpt.restore(step, abstract)
+    finally:
+        ckpt.close()
+    return config, holder["model"], state, step
+
+
+def pinhole_distances(det: Detections, class_names: Sequence[str], focal: float) -> np.ndarray:
+    """d = f * H_class / h_box for each detection (class mean heights from KITTI)."""
+    heights = np.asarray([KITTI_MEAN_HEIGHTS.get(c, 1.6) for c in class_names], np.float32)
+    h_box = np.maximum(det.boxes[:, 3] - det.boxes[:, 1], 1.0)
+    return (focal * heights[det.labels] / h_box).astype(np.float32)
+
+
+def evaluate_frames(
+    config: Config,
+    model,
+    state: TrainState,
+    frames,
+    *,
+    timing: bool = True,
+    pinhole: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """The paper protocol, the NMS-free metrics and inference timing over `frames`."""
+    from distinajax.training.loop import make_mesh, shard_batch
+
+    ec, dc = config.eval, config.data
+    if ec.max_frames:
+        frames = frames[: ec.max_frames]
+    mesh = make_mesh()
+    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(dc.canvas)
+    matcher = Matcher.from_config(config.anchors)
+    eval_step = make_eval_step(model, make_detection_loss(config.loss), anchors.boxes, matcher)
+    decode = make_decode_fn(anchors.boxes, anchors.levels, dc.canvas,
+                            pre_nms_topk=ec.pre_nms_topk)
+    predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
+    variables = state.variables()
+    names = list(dc.classes)
+    kw = dict(num_classes=len(names), class_names=names, iou_threshold=ec.match_iou,
+              distance_bin=ec.distance_bin, levels=tuple(config.model.levels))
+    evaluator = DetectionEvaluator(**kw)
+    baseline = DetectionEvaluator(**kw) if pinhole else None
+    stats = None
+    times: list[float] = []
+    n_timed = 0
+    ds = pipeline.build_eval_dataset(frames, dc, batch_size=ec.batch_size)
+    for bi, batch in enumerate(pipeline.make_iterator(ds, workers=0)):
+        dev = shard_batch(batch, mesh)
+        jax.block_until_ready(dev["image"])  # data loading stays outside the timing
+        t0 = time.perf_counter()
+        decoded = jax.device_get(decode(predict(variables, dev["image"])))
+        dets = to_detections(decoded, batch["scale"], batch["image_size"],
+                             score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
+                             max_detections=ec.max_detections)
+        dt = time.perf_counter() - t0
+        valid = np.asarray(batch["valid"], bool)
+        if bi > 0 and valid.all():  # the first batch compiles; padded batches would skew
+            times.append(dt)
+            n_timed += int(valid.sum())
+        _, st = eval_step(state, dev)
+        stats = add_stats(stats, st)
+        for det, idx, ok in zip(dets, batch["index"], valid, strict=True):
+            if not ok:
+                continue
+            frame = frames[int(idx)]
+            gt = GroundTruth.from_annotation(frame)
+            evaluator.add(det, gt)
+            if baseline is not None:
+                p2 = frame.calib_p2
+                focal = float(p2[0, 0]) if p2 is not None else KITTI_FOCAL
+                baseline.add(Detections(det.boxes, det.scores, det.labels,
+                                        pinhole_distances(det, names, focal), det.levels), gt)
+    results = evaluator.compute(include_curves=True)
+    results["nms_free"] = reduce_stats(jax.device_get(stats)) if stats is not None else None
+    if baseline is not None:
+        b = baseline.compute(include_curves=False)
+        results["pinhole_baseline"] = {"distance": b["distance"],
+                                       "note": "f * H_class / h_box on the same detections"}
+    if timing and times:
+        results["timing"] = {
+            "mean_seconds_per_image": float(np.sum(times) / max(n_timed, 1)),
+            "batch_size": ec.batch_size,
+            "device": str(jax.devices()[0].device_kind),
+            "platform": jax.devices()[0].platform,
+            "timed_batches": len(times),
+            "what": "jitted forward + device decode + host NMS, after warm-up",
+        }
+    else:
+        results["timing"] = None
+    return results
+
+
+def evaluate_run(
+    workdir: str | Path,
+    *,
+    checkpoint: str | int = "best",
+    split: str = "test",
+    data_root: str | None = None,
+    overrides: Sequence[str] = (),
+    out_dir: str | Path | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Evaluates a run on a split; writes results.json and plots into out_dir."""
+    workdir = Path(workdir)
+    config = config_lib.load(workdir / "config.json")
+    if data_root:
+        config = config_lib.replace(config, data={"root": data_root})
+    config = config_lib.apply_overrides(config, overrides)
+    config, model, state, step = restore_run(workdir, checkpoint, config)
+    splits, _ = load_splits(config.data, seed=config.train.seed, splits=(split,),
+                            split_out=workdir, on_error="collect", log=log)
+    frames = splits[split]
+    results = evaluate_frames(config, model, state, frames, log=log)
+    results["run"] = {"workdir": str(workdir), "checkpoint": str(checkpoint), "step": step,
+                      "split": split, "frames": len(frames), "config": config.name}
+    out = Path(out_dir) if out_dir else workdir / f"eval_{split}"
+    out.mkdir(parents=True, exist_ok=True)
+    curves = results.pop("pr_curves", None)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    results["pr_curves"] = curves
+    plots.plot_pr_curves(results, out / "pr_curves.png")
+    plots.plot_mae_by_distance(results, out / "mae_by_distance.png")
+    plots.plot_mae_by_level(results, out / "mae_by_level.png")
+    t = results.get("timing") or {}
+    log(f"\n{config.name} @ step {step}, split {split} ({len(frames)} frames)")
+    log(format_table(results, mit_seconds=t.get("mean_seconds_per_image")))
+    log(_side_by_side(results))
+    log(f"wrote {out / 'results.json'} and plots in {out}")
+    return results
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def _side_by_side(results: dict[str, Any]) -> str:
+    """The model's pooled distance metrics next to the NMS-free path and the pinhole prior."""
+    rows = [("model (paper protocol, matched TPs)", results["distance"]["pooled"])]
+    if results.get("pinhole_baseline"):
+        rows.append(("pinhole f*H/h (same TPs)", results["pinhole_baseline"]["distance"]["pooled"]))
+    nf = results.get("nms_free")
+    if nf:
+        rows.append(("NMS-free (best assigned anchor per GT)", nf))
+    lines = ["", f"{'distance metrics':40s} {'MAE':>7s} {'RMSE':>7s} {'MRE':>7s} {'RMSLE':>7s} "
+             f"{'d<1.25':>7s} {'count':>7s}"]
+    for name, m in rows:
+        lines.append(f"{name:40s} {_fmt(m.get('MAE')):>7s} {_fmt(m.get('RMSE')):>7s} "
+                     f"{_fmt(m.get('MRE')):>7s} {_fmt(m.get('RMSLE')):>7s} "
+                     f"{_fmt(m.get('delta1')):>7s} {_fmt(m.get('count'), '.0f'):>7s}")
+    t = results.get("timing")
+    if t:
+        lines.append(f"inference {t['mean_seconds_per_image'] * 1000:.1f} ms/image "
+                     f"(batch {t['batch_size']}, {t['platform']} {t['device']}; {t['what']})")
+    return "\n".join(lines)

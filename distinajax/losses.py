@@ -1,0 +1,154 @@
+"""Loss functions, kept apart from the modules: a loss is swapped by passing a function.
+
+Distance losses are elementwise `(pred, target) -> loss`, with the same shape as `pred`.
+`DISTANCE_LOSSES` maps config names to them; `resolve_distance_loss` also takes any callable
+or an import path `"package.module:function"`.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+DistanceLoss = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+def l1_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
+    return jnp.abs(pred - target)
+
+
+def l2_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """Squared error, as torch's nn.MSELoss (optax.l2_loss is half of this)."""
+    return optax.squared_error(pred, target)
+
+
+def smooth_l1_loss(pred: jax.Array, target: jax.Array, beta: float = 1.0) -> jax.Array:
+    """0.5 e^2 / beta for |e| < beta, else |e| - 0.5 beta (torch's SmoothL1Loss)."""
+    return optax.huber_loss(pred, target, delta=beta) / beta
+
+
+def huber_loss(pred: jax.Array, target: jax.Array, delta: float = 0.5) -> jax.Array:
+    """0.5 e^2 for |e| <= delta, else delta (|e| - 0.5 delta) (torch's HuberLoss)."""
+    return optax.huber_loss(pred, target, delta=delta)
+
+
+def log_cosh_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """log(cosh(e)), computed as logaddexp(e, -e) - log 2: finite for any e."""
+    return optax.log_cosh(pred, target)
+
+
+DISTANCE_LOSSES: dict[str, DistanceLoss] = {
+    "l1": l1_loss,
+    "l2": l2_loss,
+    "smoothl1": smooth_l1_loss,
+    "huber": huber_loss,
+    "logcosh": log_cosh_loss,
+}
+
+
+def resolve_distance_loss(
+    loss: str | DistanceLoss, *, huber_delta: float = 0.5, smoothl1_beta: float = 1.0
+) -> DistanceLoss:
+    """A name from DISTANCE_LOSSES, an import path "pkg.mod:fn", or a callable."""
+    if callable(loss):
+        return loss
+    if loss == "huber":
+        return functools.partial(huber_loss, delta=huber_delta)
+    if loss == "smoothl1":
+        return functools.partial(smooth_l1_loss, beta=smoothl1_beta)
+    if loss in DISTANCE_LOSSES:
+        return DISTANCE_LOSSES[loss]
+    if ":" in loss:
+        module_name, attr = loss.split(":", 1)
+        try:
+            fn = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"distance loss {loss!r} cannot be imported: {e}") from e
+        if not callable(fn):
+            raise ValueError(f"distance loss {loss!r} is not callable")
+        return fn
+    raise ValueError(
+        f"unknown distance loss {loss!r}; valid: {sorted(DISTANCE_LOSSES)} or 'module:function'"
+    )
+
+
+def focal_loss(
+    logits: jax.Array, targets: jax.Array, alpha: float = 0.25, gamma: float = 2.0
+) -> jax.Array:
+    """Elementwise sigmoid focal loss from logits; targets in {0, 1}, same shape."""
+    return optax.sigmoid_focal_loss(logits, targets, alpha=alpha, gamma=gamma)
+
+
+def detection_loss(
+    outputs: dict[str, jax.Array],
+    targets: dict[str, jax.Array],
+    *,
+    distance_loss: DistanceLoss = huber_loss,
+    distance_weight: float = 1.0,
+    focal_alpha: float = 0.25,
+    focal_gamma: float = 2.0,
+    box_beta: float = 1.0 / 9.0,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The DistinaNet loss L_cls + L_box + gamma * L_dist over a batch.
+
+    outputs: cls_logits [B, A, K], box_deltas [B, A, 4], distance [B, A].
+    targets: labels [B, A] (class id, -1 background, -2 ignore), box [B, A, 4], distance [B, A].
+    Per image: focal loss summed over non-ignored anchors and classes / max(1, positives);
+    smooth-L1 (beta 1/9) on encoded deltas averaged over positives x 4 (0 without positives);
+    the distance loss averaged over positives. Batch: cls and box averaged over images, the
+    distance over images that have positives. An image without objects gives box and
+    distance terms of exactly 0.
+    """
+    logits = outputs["cls_logits"].astype(jnp.float32)
+    labels = targets["labels"]
+    num_classes = logits.shape[-1]
+    pos = labels >= 0  # [B, A]
+    valid = labels != -2
+    num_pos = jnp.sum(pos, axis=1).astype(jnp.float32)  # [B]
+    denom = jnp.maximum(num_pos, 1.0)
+
+    onehot = jax.nn.one_hot(jnp.where(pos, labels, 0), num_classes) * pos[..., None]
+    fl = focal_loss(logits, onehot, focal_alpha, focal_gamma)
+    cls_per_image = jnp.sum(fl * valid[..., None], axis=(1, 2)) / denom
+
+    posf = pos.astype(jnp.float32)
+    box_err = smooth_l1_loss(outputs["box_deltas"].astype(jnp.float32), targets["box"], box_beta)
+    box_per_image = jnp.sum(box_err * posf[..., None], axis=(1, 2)) / (4.0 * denom)
+
+    # Non-positive anchors get a harmless (1, 1) pair so that a user's loss (e.g. a log)
+    # cannot produce NaN there: a NaN times a zero weight would still poison the gradient.
+    pred_d = jnp.where(pos, outputs["distance"].astype(jnp.float32), 1.0)
+    tgt_d = jnp.where(pos, targets["distance"], 1.0)
+    dist_err = distance_loss(pred_d, tgt_d)
+    dist_per_image = jnp.sum(dist_err * posf, axis=1) / denom
+    has_pos = (num_pos > 0).astype(jnp.float32)
+
+    cls = jnp.mean(cls_per_image)
+    box = jnp.mean(box_per_image)
+    dist = jnp.sum(dist_per_image * has_pos) / jnp.maximum(jnp.sum(has_pos), 1.0)
+    total = cls + box + distance_weight * dist
+    terms = {"loss": total, "cls": cls, "box": box, "distance": dist,
+             "num_pos": jnp.mean(num_pos)}
+    return total, terms
+
+
+def make_detection_loss(loss_cfg, distance_loss: str | DistanceLoss | None = None):
+    """Binds a LossConfig (and optionally a distance-loss override) into `detection_loss`."""
+    fn = resolve_distance_loss(
+        distance_loss if distance_loss is not None else loss_cfg.distance_loss,
+        huber_delta=loss_cfg.huber_delta,
+        smoothl1_beta=loss_cfg.smoothl1_beta,
+    )
+    return functools.partial(
+        detection_loss,
+        distance_loss=fn,
+        distance_weight=loss_cfg.distance_weight,
+        focal_alpha=loss_cfg.focal_alpha,
+        focal_gamma=loss_cfg.focal_gamma,
+        box_beta=loss_cfg.box_beta,
+    )

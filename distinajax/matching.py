@@ -1,0 +1,113 @@
+"""Anchor-to-ground-truth matching, pure and vmapped over the batch.
+
+Convention as torchvision's `Matcher`: a match index >= 0 names a ground-truth box,
+`BACKGROUND` (-1) is a negative, `IGNORE` (-2) contributes to no loss.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from distinajax.boxes import BoxCoder, pairwise_iou
+
+BACKGROUND = -1
+IGNORE = -2
+
+
+class Matcher:
+    """IoU >= fg_iou: positive; < bg_iou: background; between: ignored.
+
+    DontCare: an anchor that is not positive and whose best overlap is a DontCare region
+    (IoU >= bg_iou and above its best ground-truth IoU) is ignored, never a negative.
+    `allow_low_quality`: each ground truth also claims the anchors of its highest IoU
+    (torchvision's rule; off by default, as in the reference).
+    """
+
+    def __init__(self, fg_iou: float = 0.5, bg_iou: float = 0.4,
+                 allow_low_quality: bool = False):
+        if not 0 < bg_iou <= fg_iou <= 1:
+            raise ValueError(f"need 0 < bg_iou <= fg_iou <= 1, got {bg_iou}, {fg_iou}")
+        self.fg_iou, self.bg_iou, self.allow_low_quality = fg_iou, bg_iou, allow_low_quality
+
+    @classmethod
+    def from_config(cls, anchor_cfg) -> Matcher:
+        return cls(anchor_cfg.fg_iou, anchor_cfg.bg_iou, anchor_cfg.allow_low_quality)
+
+    def __call__(
+        self,
+        anchors: jax.Array,
+        gt_boxes: jax.Array,
+        gt_valid: jax.Array,
+        ignore_boxes: jax.Array | None = None,
+        ignore_valid: jax.Array | None = None,
+    ) -> jax.Array:
+        """One image. anchors [A, 4], gt_boxes [M, 4], gt_valid [M] bool,
+        ignore_boxes [D, 4], ignore_valid [D] -> matches [A] int32."""
+        iou = pairwise_iou(anchors, gt_boxes)  # [A, M]
+        iou = jnp.where(gt_valid[None, :], iou, -1.0)
+        best = jnp.max(iou, axis=1) if iou.shape[1] else jnp.full(iou.shape[:1], -1.0)
+        idx = jnp.argmax(iou, axis=1).astype(jnp.int32) if iou.shape[1] else jnp.zeros(
+            iou.shape[:1], jnp.int32)
+        matches = jnp.where(
+            best >= self.fg_iou, idx,
+            jnp.where(best < self.bg_iou, BACKGROUND, IGNORE),
+        ).astype(jnp.int32)
+        if self.allow_low_quality and iou.shape[1]:
+            per_gt_best = jnp.max(iou, axis=0)  # [M]
+            is_best = (iou == per_gt_best[None, :]) & (per_gt_best[None, :] > 0) & gt_valid[None]
+            matches = jnp.where(jnp.any(is_best, axis=1), idx, matches)
+        if ignore_boxes is not None and ignore_boxes.shape[0]:
+            dc = pairwise_iou(anchors, ignore_boxes)
+            if ignore_valid is not None:
+                dc = jnp.where(ignore_valid[None, :], dc, 0.0)
+            dc_best = jnp.max(dc, axis=1)
+            dontcare = (matches < 0) & (dc_best >= self.bg_iou) & (dc_best > best)
+            matches = jnp.where(dontcare, IGNORE, matches)
+        return matches
+
+    def batched(
+        self,
+        anchors: jax.Array,
+        gt_boxes: jax.Array,
+        gt_valid: jax.Array,
+        ignore_boxes: jax.Array | None = None,
+        ignore_valid: jax.Array | None = None,
+    ) -> jax.Array:
+        """anchors [A, 4] shared; gt_boxes [B, M, 4] ... -> matches [B, A]."""
+        if ignore_boxes is None:
+            return jax.vmap(lambda g, v: self(anchors, g, v))(gt_boxes, gt_valid)
+        return jax.vmap(lambda g, v, ib, iv: self(anchors, g, v, ib, iv))(
+            gt_boxes, gt_valid, ignore_boxes, ignore_valid
+        )
+
+
+def assign_targets(
+    anchors: jax.Array,
+    batch: dict[str, jax.Array],
+    matcher: Matcher,
+    coder: BoxCoder | None = None,
+) -> dict[str, jax.Array]:
+    """Per-anchor training targets for a batch.
+
+    batch: boxes [B, M, 4], labels [B, M], distances [B, M], box_valid [B, M],
+    optional ignore_boxes [B, D, 4], ignore_valid [B, D].
+    Returns matches [B, A] (>= 0, -1, -2), labels [B, A] (class id, -1 background,
+    -2 ignore), box [B, A, 4] encoded deltas, distance [B, A] metres. The box and distance
+    targets of non-positive anchors are placeholders (their loss weight is 0).
+    """
+    coder = coder or BoxCoder()
+    matches = matcher.batched(
+        anchors, batch["boxes"], batch["box_valid"],
+        batch.get("ignore_boxes"), batch.get("ignore_valid"),
+    )
+    safe = jnp.maximum(matches, 0)
+    take = jax.vmap(lambda x, i: x[i])
+    labels = jnp.where(matches >= 0, take(batch["labels"], safe), matches).astype(jnp.int32)
+    gt = take(batch["boxes"], safe)  # [B, A, 4]
+    return {
+        "matches": matches,
+        "labels": labels,
+        "box": coder.encode(gt, anchors[None]),
+        "distance": take(batch["distances"], safe).astype(jnp.float32),
+    }

@@ -1,0 +1,232 @@
+"""Detection heads. Each is applied to every pyramid level with the same weights.
+
+Every head maps one level's features [B, H, W, C] to per-anchor outputs [B, H*W*A, D],
+ordered row-major over positions, then the A anchors: the PyTorch reference's order.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from distinajax.models.layers import conv, kaiming_fan_out, norm
+
+zeros = nn.initializers.zeros
+
+
+def _flatten(x: jax.Array, per_anchor: int) -> jax.Array:
+    """[B, H, W, A * D] -> [B, H * W * A, D] (float32 for losses)."""
+    b, h, w, _ = x.shape
+    return x.reshape(b, -1, per_anchor).astype(jnp.float32)
+
+
+class ConvTrunk(nn.Module):
+    """`depth` x (3x3 conv + ReLU), named conv1..convN as the reference."""
+
+    depth: int = 4
+    channels: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i in range(self.depth):
+            x = nn.relu(conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype)(x))
+        return x
+
+
+class ClassificationHead(nn.Module):
+    """[B, H, W, C] -> logits [B, H*W*A, K]; output bias -log((1 - p) / p), kernel zero."""
+
+    num_anchors: int
+    num_classes: int
+    channels: int = 256
+    depth: int = 4
+    prior_prob: float = 0.01
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = ConvTrunk(self.depth, self.channels, self.dtype, name="trunk")(x)
+        bias = -math.log((1.0 - self.prior_prob) / self.prior_prob)
+        x = conv(
+            self.num_anchors * self.num_classes, 3, name="output", dtype=self.dtype,
+            kernel_init=zeros, bias_init=nn.initializers.constant(bias),
+        )(x)
+        return _flatten(x, self.num_classes)
+
+
+class RegressionHead(nn.Module):
+    """[B, H, W, C] -> [B, H*W*A, D]; D = 4 box deltas, or 5 = deltas + distance (BBoxExt)."""
+
+    num_anchors: int
+    outputs: int = 4
+    channels: int = 256
+    depth: int = 4
+    distance_bias_init: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = ConvTrunk(self.depth, self.channels, self.dtype, name="trunk")(x)
+        bias = jnp.zeros((self.outputs,), jnp.float32)
+        if self.outputs == 5:  # the fifth channel of every anchor is the distance
+            bias = bias.at[4].set(self.distance_bias_init)
+        bias_init = lambda key, shape, dtype=jnp.float32: jnp.tile(  # noqa: E731
+            bias, shape[0] // self.outputs
+        ).astype(dtype)
+        x = conv(
+            self.num_anchors * self.outputs, 3, name="output", dtype=self.dtype,
+            kernel_init=zeros, bias_init=bias_init,
+        )(x)
+        return _flatten(x, self.outputs)
+
+
+class _DistanceOutput(nn.Module):
+    """The shared last layer of all distance heads: 3x3 conv to A values, metres."""
+
+    num_anchors: int
+    bias_init: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = conv(
+            self.num_anchors, 3, name="output", dtype=self.dtype,
+            kernel_init=nn.initializers.normal(0.01),
+            bias_init=nn.initializers.constant(self.bias_init),
+        )(x)
+        return _flatten(x, 1)[..., 0]
+
+
+class BaseConvDistanceHead(nn.Module):
+    """`base`: 4 x (conv + ReLU), then the output conv. `deep`: the same with 7."""
+
+    num_anchors: int
+    channels: int = 256
+    depth: int = 4
+    bias_init: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        x = ConvTrunk(self.depth, self.channels, self.dtype, name="trunk")(x)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
+
+
+class BottleneckDistanceHead(nn.Module):
+    """1x1 conv C->128 + ReLU, 3 x (3x3 conv + norm + ReLU) 128->256->256->256, output conv.
+
+    The paper uses BatchNorm here; with a `group` backbone it follows as GroupNorm.
+    """
+
+    num_anchors: int
+    channels: int = 256
+    norm_kind: str = "batch"
+    bias_init: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        x = nn.relu(conv(128, 1, name="reduce", dtype=self.dtype)(x))
+        for i in range(3):
+            x = conv(self.channels, 3, bias=False, name=f"conv{i + 1}", dtype=self.dtype)(x)
+            x = norm(self.norm_kind, train, name=f"bn{i + 1}", channels=self.channels,
+                     dtype=self.dtype)(x)
+            x = nn.relu(x)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
+
+
+class CBAM(nn.Module):
+    """Channel attention (shared MLP C->16->C over avg and max pools) then spatial (7x7)."""
+
+    reduced: int = 16
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        fc1 = nn.Dense(self.reduced, dtype=self.dtype, name="mlp_fc1")
+        fc2 = nn.Dense(c, dtype=self.dtype, name="mlp_fc2")
+        mlp = lambda v: fc2(nn.relu(fc1(v)))  # noqa: E731
+        avg = jnp.mean(x, axis=(1, 2), keepdims=True)
+        mx = jnp.max(x, axis=(1, 2), keepdims=True)
+        x = x * nn.sigmoid(mlp(avg) + mlp(mx))
+        desc = jnp.concatenate(
+            [jnp.mean(x, axis=-1, keepdims=True), jnp.max(x, axis=-1, keepdims=True)], axis=-1
+        )
+        att = conv(1, 7, name="spatial", dtype=self.dtype, kernel_init=kaiming_fan_out)(desc)
+        return x * nn.sigmoid(att)
+
+
+class CBAMDistanceHead(nn.Module):
+    """4 x (3x3 conv + ReLU + CBAM), then the output conv."""
+
+    num_anchors: int
+    channels: int = 256
+    depth: int = 4
+    bias_init: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        for i in range(self.depth):
+            x = nn.relu(conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype)(x))
+            x = CBAM(dtype=self.dtype, name=f"cbam{i + 1}")(x)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
+
+
+class DynamicBranchingDistanceHead(nn.Module):
+    """A local branch (2 x conv + ReLU) and a global one (pool -> C->128->C), mixed by a
+    per-image softmax gate over the two (dense C->2 on the pooled input), then output conv."""
+
+    num_anchors: int
+    channels: int = 256
+    bias_init: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        c = self.channels
+        local = nn.relu(conv(c, 3, name="local1", dtype=self.dtype)(x))
+        local = nn.relu(conv(c, 3, name="local2", dtype=self.dtype)(local))
+        pooled = jnp.mean(x, axis=(1, 2))  # [B, C_in]
+        glob = nn.relu(nn.Dense(128, dtype=self.dtype, name="global_fc1")(pooled))
+        glob = nn.Dense(c, dtype=self.dtype, name="global_fc2")(glob)  # [B, C]
+        gate = nn.softmax(nn.Dense(2, dtype=self.dtype, name="gate")(pooled), axis=-1)
+        mixed = (
+            gate[:, None, None, 0:1] * local + gate[:, None, None, 1:2] * glob[:, None, None, :]
+        )
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(mixed)
+
+
+def make_distance_head(
+    kind: str,
+    num_anchors: int,
+    *,
+    channels: int = 256,
+    norm_kind: str = "batch",
+    bias_init: float = 0.0,
+    dtype: Any = jnp.float32,
+    name: str = "distance_head",
+) -> nn.Module:
+    """Builds one of the five distance heads by its config name."""
+    if kind == "base":
+        return BaseConvDistanceHead(num_anchors, channels, 4, bias_init, dtype, name=name)
+    if kind == "deep":
+        return BaseConvDistanceHead(num_anchors, channels, 7, bias_init, dtype, name=name)
+    if kind == "bottleneck":
+        head_norm = "group" if norm_kind == "group" else "batch"
+        return BottleneckDistanceHead(num_anchors, channels, head_norm, bias_init, dtype,
+                                      name=name)
+    if kind == "cbam":
+        return CBAMDistanceHead(num_anchors, channels, 4, bias_init, dtype, name=name)
+    if kind == "dynamicbranching":
+        return DynamicBranchingDistanceHead(num_anchors, channels, bias_init, dtype, name=name)
+    raise ValueError(
+        f"unknown distance head {kind!r}; valid: "
+        "['base', 'deep', 'bottleneck', 'cbam', 'dynamicbranching']"
+    )

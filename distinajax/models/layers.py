@@ -1,0 +1,122 @@
+"""Building blocks shared by the backbone, FPN and heads.
+
+Convolutions use explicit symmetric padding (k // 2 on every side), as PyTorch does. XLA's
+`SAME` pads stride-2 convolutions on even inputs only at the bottom/right, which shifts every
+feature by half a pixel and silently breaks imported torchvision weights.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+
+# torchvision initialises conv kernels with kaiming_normal_(mode="fan_out", relu).
+kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def conv(
+    features: int,
+    kernel: int,
+    stride: int = 1,
+    *,
+    bias: bool = True,
+    name: str | None = None,
+    dtype: Dtype = jnp.float32,
+    kernel_init: Any = kaiming_fan_out,
+    bias_init: Any = nn.initializers.zeros,
+    padding: int | None = None,
+) -> nn.Conv:
+    """A k x k convolution with PyTorch's symmetric padding; parameters stay float32."""
+    pad = kernel // 2 if padding is None else padding
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        use_bias=bias,
+        kernel_init=kernel_init,
+        bias_init=bias_init,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        name=name,
+    )
+
+
+class FrozenBatchNorm(nn.Module):
+    """BatchNorm that always normalises with its running averages (torchvision's frozen BN).
+
+    Batch statistics never enter: not in training, not in the running averages, which stay
+    exactly as loaded. `scale`/`bias` are parameters; with `trainable=False` their gradient
+    is stopped, so an optimiser leaves them as they are.
+    """
+
+    epsilon: float = 1e-5
+    trainable: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+        var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+        if not self.trainable:
+            scale, bias = jax.lax.stop_gradient(scale), jax.lax.stop_gradient(bias)
+        # Fold into one multiply-add: cheaper than normalising then scaling.
+        mul = scale * jax.lax.rsqrt(var.value + self.epsilon)
+        add = bias - mean.value * mul
+        return (x * mul.astype(self.dtype) + add.astype(self.dtype)).astype(self.dtype)
+
+
+def norm(
+    kind: str,
+    train: bool,
+    *,
+    name: str,
+    trainable_affine: bool = True,
+    groups: int = 32,
+    channels: int | None = None,
+    zero_init: bool = False,
+    dtype: Dtype = jnp.float32,
+) -> nn.Module:
+    """The configured normalisation layer: `frozen`, `batch` or `group`.
+
+    All kinds keep torchvision's layout under one name (`scale`, `bias`, and `mean`/`var` in
+    `batch_stats` for the BatchNorm kinds), so imported weights land without renaming.
+    `zero_init` starts the last norm of a residual branch at zero (GroupNorm / batch BN from
+    scratch), so each block starts as the identity.
+    """
+    scale_init = nn.initializers.zeros if zero_init else nn.initializers.ones
+    if kind == "frozen":
+        return FrozenBatchNorm(trainable=trainable_affine, dtype=dtype, name=name)
+    if kind == "batch":
+        return nn.BatchNorm(
+            use_running_average=not train,
+            momentum=0.9,  # PyTorch's momentum 0.1
+            epsilon=1e-5,
+            scale_init=scale_init,
+            dtype=dtype,
+            param_dtype=jnp.float32,
+            name=name,
+        )
+    if kind == "group":
+        g = groups
+        if channels is not None:
+            g = min(groups, channels)
+            while channels % g:
+                g -= 1
+        return nn.GroupNorm(
+            num_groups=g,
+            epsilon=1e-5,
+            scale_init=scale_init,
+            dtype=dtype,
+            param_dtype=jnp.float32,
+            name=name,
+        )
+    raise ValueError(f"unknown norm {kind!r}; valid: ['frozen', 'batch', 'group']")

@@ -1,0 +1,1 @@
+"""Training: optimiser, train state, jitted steps, checkpoints, logs and the loop."""

@@ -1,0 +1,397 @@
+"""The training loop: `train_and_evaluate(config, workdir)`.
+
+One jitted step over a fixed canvas; data parallel over every visible device with a
+`jax.make_mesh` mesh (batch split over "data", parameters replicated) and plain `jax.jit`;
+validation with the NMS-free distance metrics (and the paper protocol when enabled),
+early stopping, orbax checkpoints (latest + best) that resume exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from distinajax import config as config_lib
+from distinajax.anchors import AnchorGenerator
+from distinajax.config import Config, ConfigError
+from distinajax.data import pipeline
+from distinajax.data.datasets import load_splits
+from distinajax.evaluation.nms_free import add_stats, reduce_stats
+from distinajax.losses import make_detection_loss
+from distinajax.matching import Matcher
+from distinajax.training.checkpoint import Checkpointer
+from distinajax.training.logs import MetricsLogger, plot_training_curves
+from distinajax.training.optim import make_optimizer
+from distinajax.training.state import TrainState, create_train_state
+from distinajax.training.step import LOSS_TERMS, make_eval_step, make_train_step
+
+DEVICE_KEYS = ("image", "boxes", "labels", "distances", "box_valid", "ignore_boxes",
+               "ignore_valid", "valid")
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term or the gradient norm went NaN/inf; names the step and the term."""
+
+
+class EarlyStopping:
+    """Patience counted in validations without improvement of `metric`."""
+
+    def __init__(self, patience: int, mode: str = "min"):
+        self.patience, self.mode = patience, mode
+        self.best: float | None = None
+        self.best_step: int | None = None
+        self.bad = 0
+
+    def update(self, value: float | None, step: int) -> bool:
+        """Records a validation; returns True when training should stop."""
+        improved = value is not None and (
+            self.best is None
+            or (value < self.best if self.mode == "min" else value > self.best)
+        )
+        if improved:
+            self.best, self.best_step, self.bad = float(value), step, 0
+        else:
+            self.bad += 1
+        return self.patience > 0 and self.bad >= self.patience
+
+    def state(self) -> dict:
+        return {"best": self.best, "best_step": self.best_step, "bad": self.bad}
+
+    def load(self, s: dict) -> None:
+        self.best, self.best_step, self.bad = s["best"], s["best_step"], s["bad"]
+
+
+def maybe_initialize_distributed() -> None:
+    """Multi-host: join the cluster when a coordinator is configured in the environment."""
+    cluster = bool(os.environ.get("JAX_COORDINATOR_ADDRESS")) or (
+        int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    )
+    if cluster and not getattr(maybe_initialize_distributed, "_done", False):
+        jax.distributed.initialize()
+        maybe_initialize_distributed._done = True  # type: ignore[attr-defined]
+
+
+def make_mesh() -> jax.sharding.Mesh:
+    # Auto axes: XLA propagates the batch sharding through the model (explicit sharding
+    # types would demand an out_sharding on every reshape).
+    return jax.make_mesh(
+        (jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,)
+    )
+
+
+def shard_batch(batch: dict[str, np.ndarray], mesh) -> dict[str, jax.Array]:
+    """Host batch (this process's rows) -> global arrays split over the "data" axis."""
+    sharding = NamedSharding(mesh, P("data"))
+    return {
+        k: jax.make_array_from_process_local_data(sharding, np.asarray(batch[k]))
+        for k in DEVICE_KEYS if k in batch
+    }
+
+
+def _check_batch(batch_size: int, what: str) -> None:
+    n = jax.device_count()
+    if batch_size % n:
+        raise ConfigError(
+            f"{what}={batch_size} does not divide over {n} devices; use a multiple of {n}"
+        )
+
+
+def _fetch(metrics_list: list[dict]) -> list[dict[str, float]]:
+    host = jax.device_get(metrics_list)
+    return [{k: float(v) for k, v in m.items()} for m in host]
+
+
+def _nonfinite_message(step: int, m: dict[str, float]) -> str:
+    bad = [k for k in ("loss", *LOSS_TERMS, "grad_norm") if not np.isfinite(m.get(k, 0.0))]
+    return (f"non-finite values at step {step}: {', '.join(bad) or 'unknown'} "
+            f"({', '.join(f'{k}={m[k]}' for k in ('cls', 'box', 'distance', 'grad_norm'))}); "
+            "the last good checkpoint is kept. Lower the learning rate, or set "
+            "train.skip_nonfinite=true to skip such steps.")
+
+
+def validate(
+    eval_step: Callable,
+    state: TrainState,
+    frames,
+    config: Config,
+    mesh,
+) -> dict[str, Any]:
+    """Validation losses and NMS-free distance metrics over a whole split."""
+    bs = config.eval.batch_size
+    _check_batch(bs, "eval.batch_size")
+    ds = pipeline.build_eval_dataset(frames, config.data, batch_size=bs)
+    sums: dict | None = None
+    stats: dict | None = None
+    for batch in pipeline.make_iterator(ds, workers=0):
+        s, st = eval_step(state, shard_batch(batch, mesh))
+        sums = add_stats(sums, s)
+        stats = add_stats(stats, st)
+    assert sums is not None and stats is not None
+    sums = {k: float(v) for k, v in jax.device_get(sums).items()}
+    n = max(sums["images"], 1.0)
+    out: dict[str, Any] = {
+        "val/cls": sums["cls"] / n,
+        "val/box": sums["box"] / n,
+        "val/distance": sums["distance"] / max(sums["images_with_objects"], 1.0),
+    }
+    w = config.loss.distance_weight
+    out["val/loss"] = out["val/cls"] + out["val/box"] + w * out["val/distance"]
+    red = reduce_stats(jax.device_get(stats))
+    for k, v in red.items():
+        out[f"val/{k.lower()}" if k in ("MAE", "RMSE", "MRE", "RMSLE") else f"val/{k}"] = v
+    return out
+
+
+def train_and_evaluate(
+    config: Config,
+    workdir: str | Path,
+    *,
+    resume: bool = False,
+    distance_loss: str | Callable | None = None,
+    log: Callable[[str], None] = print,
+    stop_after_steps: int | None = None,
+) -> dict[str, Any]:
+    """Trains `config` in `workdir`; returns the final summary (also in summary.json).
+
+    distance_loss: overrides config.loss.distance_loss with any callable
+    `(pred, target) -> elementwise loss`. stop_after_steps: end the process-local loop
+    early (tests use it to simulate an interruption without killing the process).
+    """
+    maybe_initialize_distributed()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg_path = workdir / "config.json"
+    if resume and cfg_path.exists():
+        saved = config_lib.load(cfg_path)
+        if saved != config:
+            log(f"resuming with the run's own config from {cfg_path}")
+        config = saved
+    config_lib.save(config, cfg_path)
+    tc = config.train
+    if config.model.backbone_weights:
+        raise NotImplementedError(
+            "model.backbone_weights: importing converted ImageNet weights is not implemented "
+            "yet (the converter `distinajax.convert` is a separate, open piece of work)"
+        )
+
+    mesh = make_mesh()
+    _check_batch(tc.batch_size, "train.batch_size")
+    # Collect mode: a bad object is counted, reported and kept as an ignore region when its
+    # box is readable; a strict read (`python -m distinajax.data check`) lists every problem.
+    splits, info = load_splits(config.data, seed=tc.seed, split_out=workdir,
+                               splits=("train", "val"), on_error="collect", log=log)
+    for name, summary in info["summaries"].items():
+        if not summary.ok:
+            log(f"data problems in split {name}:\n{summary.format()}")
+    train_frames, val_frames = splits["train"], splits["val"]
+    overflow = pipeline.overflow_stats(train_frames, config.data)
+    if overflow.boxes_dropped:
+        log(f"note: {overflow.boxes_dropped} training objects exceed data.max_boxes="
+            f"{config.data.max_boxes} in {overflow.frames_over} frames and are left out")
+    steps_per_epoch = tc.steps_per_epoch or max(len(train_frames) // tc.batch_size, 1)
+    total_steps = tc.max_steps or tc.epochs * steps_per_epoch
+
+    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
+        config.data.canvas)
+    matcher = Matcher.from_config(config.anchors)
+    loss_fn = make_detection_loss(config.loss, distance_loss)
+    tx, schedule = make_optimizer(config.optim, total_steps)
+    rng = jax.random.key(tc.seed)
+    t0 = time.time()
+    model, state = create_train_state(config, tx, rng)
+    replicated = NamedSharding(mesh, P())
+    state = jax.device_put(state, replicated)
+    jax.block_until_ready(state)
+    init_time = time.time() - t0
+
+    train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes, matcher,
+                                 skip_nonfinite=tc.skip_nonfinite)
+    eval_step = make_eval_step(model, loss_fn, anchors.boxes, matcher)
+
+    ckpt = Checkpointer(workdir / "checkpoints", metric=tc.early_stop_metric,
+                        mode=tc.early_stop_mode, keep_latest=max(tc.max_to_keep, 1) + 1)
+    stopper = EarlyStopping(tc.patience, tc.early_stop_mode)
+    dataset = pipeline.build_train_dataset(
+        train_frames, config.data, seed=tc.seed, batch_size=tc.batch_size // jax.process_count(),
+        shard_index=jax.process_index(), shard_count=jax.process_count(),
+    )
+    iterator = pipeline.make_iterator(dataset, workers=config.data.workers,
+                                      buffer=config.data.worker_buffer)
+    start_step = 0
+    skipped = 0
+    if resume:
+        restored = ckpt.restore_latest_good(state)
+        if restored is None:
+            log(f"--resume: no usable checkpoint in {ckpt.directory}; starting from scratch")
+        else:
+            start_step, state, data_state, meta = restored
+            state = jax.device_put(state, replicated)
+            iterator.set_state(_decode_state(data_state))
+            stopper.load(meta["early_stopping"])
+            skipped = meta.get("skipped_steps", 0)
+            log(f"resumed from step {start_step} ({ckpt.directory})")
+
+    logger = MetricsLogger(workdir)
+    log(f"training {config.name}: ResNet-{config.model.depth} {config.model.variant} "
+        f"({config.model.distance_head} head), {len(train_frames)} train / {len(val_frames)} val "
+        f"frames, {total_steps} steps ({steps_per_epoch}/epoch), batch {tc.batch_size} on "
+        f"{jax.device_count()} {jax.devices()[0].platform} device(s); init {init_time:.1f} s")
+
+    bar = None
+    if tc.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total_steps, initial=start_step, unit="step", dynamic_ncols=True,
+                   mininterval=1.0)
+
+    def meta() -> dict:
+        return {"step": step, "epoch": step / steps_per_epoch,
+                "early_stopping": stopper.state(), "skipped_steps": skipped,
+                "config_name": config.name}
+
+    pending: list[dict] = []
+    last_val: dict[str, Any] = {}
+    stopped_early = False
+    step = start_step
+    t_log, n_log = time.time(), 0
+    compile_time = None
+
+    def flush() -> None:
+        nonlocal pending, skipped, t_log, n_log
+        if not pending:
+            return
+        host = _fetch(pending)
+        first = step - len(host) + 1
+        for i, m in enumerate(host):
+            if m["finite"] < 1.0:
+                if tc.skip_nonfinite:
+                    skipped += 1
+                    log(f"skipped step {first + i}: {_nonfinite_message(first + i, m)}")
+                else:
+                    raise NonFiniteLossError(_nonfinite_message(first + i, m))
+        dt = max(time.time() - t_log, 1e-9)
+        ips = n_log * tc.batch_size / dt
+        mean = {k: float(np.mean([m[k] for m in host])) for k in host[0]}
+        logger.write(step, {f"train/{k}": v for k, v in mean.items() if k != "finite"}
+                     | {"train/images_per_s": ips}, epoch=step / steps_per_epoch)
+        if bar is not None:
+            bar.set_postfix(loss=f"{mean['loss']:.3f}", cls=f"{mean['cls']:.3f}",
+                            box=f"{mean['box']:.3f}", dist=f"{mean['distance']:.3f}",
+                            img_s=f"{ips:.1f}", refresh=False)
+        pending, t_log, n_log = [], time.time(), 0
+
+    try:
+        while step < total_steps:
+            batch = next(iterator)
+            tb = time.time()
+            state, metrics = train_step(state, shard_batch(batch, mesh))
+            if compile_time is None:
+                jax.block_until_ready(metrics)
+                compile_time = time.time() - tb
+                t_log = time.time()
+            else:
+                n_log += 1
+            pending.append(metrics)
+            step += 1
+            if bar is not None:
+                bar.update(1)
+            if step % max(tc.log_every, 1) == 0:
+                flush()
+            at_epoch_end = step % steps_per_epoch == 0
+            do_eval = (
+                (tc.eval_every_steps > 0 and step % tc.eval_every_steps == 0)
+                or (tc.eval_every_steps <= 0 and at_epoch_end
+                    and (step // steps_per_epoch) % max(tc.eval_every_epochs, 1) == 0)
+                or step == total_steps
+            )
+            if do_eval:
+                flush()
+                tv = time.time()
+                last_val = validate(eval_step, state, val_frames, config, mesh)
+                last_val["val/seconds"] = time.time() - tv
+                logger.write(step, last_val, epoch=step / steps_per_epoch)
+                should_stop = stopper.update(last_val.get(tc.early_stop_metric), step)
+                log(_val_line(step, step / steps_per_epoch, last_val, stopper))
+                ckpt.save(step, state, _encode_state(iterator.get_state()), meta(),
+                          metrics=last_val)
+                if should_stop:
+                    log(f"early stopping at step {step}: {tc.early_stop_metric} did not improve "
+                        f"for {stopper.patience} validations (best {stopper.best} at step "
+                        f"{stopper.best_step})")
+                    stopped_early = True
+                    break
+            elif tc.checkpoint_every_steps > 0 and step % tc.checkpoint_every_steps == 0:
+                flush()
+                ckpt.save(step, state, _encode_state(iterator.get_state()), meta())
+            if stop_after_steps is not None and step >= stop_after_steps:
+                flush()
+                break
+        flush()
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+        ckpt.close()
+        if hasattr(iterator, "close"):
+            iterator.close()
+
+    plot_training_curves(workdir / "metrics.jsonl", workdir / "training_curves.png")
+    summary = {
+        "config": config.name,
+        "steps": step,
+        "total_steps": total_steps,
+        "stopped_early": stopped_early,
+        "best": stopper.state(),
+        "skipped_steps": skipped,
+        "init_seconds": init_time,
+        "compile_seconds": compile_time,
+        "last_validation": last_val,
+        "devices": [str(d) for d in jax.devices()],
+    }
+    (workdir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return summary
+
+
+def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
+    def f(k, fmt=".3f"):
+        x = v.get(k)
+        return "n/a" if x is None else format(x, fmt)
+
+    extra = f" mAP {f('val/mAP')}" if "val/mAP" in v else ""
+    return (f"[val] step {step} epoch {epoch:.2f}: loss {f('val/loss')} (cls {f('val/cls')}, "
+            f"box {f('val/box')}, dist {f('val/distance')}){extra} | MAE {f('val/mae')} m, "
+            f"RMSE {f('val/rmse')}, MRE {f('val/mre')}, anchor recall "
+            f"{f('val/anchor_recall', '.2f')} | best {stopper.best} @ {stopper.best_step}, "
+            f"patience {stopper.bad}/{stopper.patience}")
+
+
+def _encode_state(state: Any) -> Any:
+    """grain iterator state -> JSON (bytes become {'__bytes__': latin-1 text})."""
+    if isinstance(state, bytes):
+        return {"__bytes__": state.decode("latin-1")}
+    if isinstance(state, dict):
+        return {k: _encode_state(v) for k, v in state.items()}
+    if isinstance(state, list | tuple):
+        return [_encode_state(v) for v in state]
+    return state
+
+
+def _decode_state(state: Any) -> Any:
+    if isinstance(state, dict):
+        if set(state) == {"__bytes__"}:
+            return state["__bytes__"].encode("latin-1")
+        return {k: _decode_state(v) for k, v in state.items()}
+    if isinstance(state, list):
+        return [_decode_state(v) for v in state]
+    return state
+
+

@@ -1,0 +1,128 @@
+"""Jitted train and evaluation steps over fixed shapes.
+
+The model, loss and matcher are closed over, so a step is `(state, batch) -> (state, metrics)`:
+compiled once per run, with the state donated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from distinajax.boxes import BoxCoder
+from distinajax.evaluation.nms_free import distance_stats
+from distinajax.matching import Matcher, assign_targets
+from distinajax.training.state import TrainState
+
+LOSS_TERMS = ("cls", "box", "distance")
+
+
+def _apply(model, params, batch_stats, images, train: bool):
+    variables = {"params": params}
+    if batch_stats:
+        variables["batch_stats"] = batch_stats
+    if train and batch_stats:
+        out, updated = model.apply(variables, images, train=True, mutable=["batch_stats"])
+        return out, updated["batch_stats"]
+    return model.apply(variables, images, train=train), batch_stats
+
+
+def make_train_step(
+    model,
+    tx: optax.GradientTransformation,
+    schedule: optax.Schedule,
+    loss_fn: Callable,
+    anchors: jax.Array,
+    matcher: Matcher,
+    *,
+    skip_nonfinite: bool = False,
+    donate: bool = True,
+) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+    """Builds the jitted step: value_and_grad of the total loss, clip + Adam update.
+
+    Returned metrics: loss, cls, box, distance, num_pos, grad_norm, learning_rate, and
+    `finite` (1.0 when every term and the gradient norm are finite). With `skip_nonfinite`
+    a non-finite step leaves the state unchanged but for the step counter.
+    """
+    anchors = jnp.asarray(anchors)
+    coder = BoxCoder()
+
+    def step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+        targets = assign_targets(anchors, batch, matcher, coder)
+
+        def objective(params):
+            outputs, new_stats = _apply(
+                model, params, state.batch_stats, batch["image"], train=True
+            )
+            loss, terms = loss_fn(outputs, targets)
+            return loss, (terms, new_stats)
+
+        (_, (terms, new_stats)), grads = jax.value_and_grad(objective, has_aux=True)(
+            state.params
+        )
+        grad_norm = optax.global_norm(grads)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        finite = jnp.isfinite(grad_norm)
+        for k in ("loss", *LOSS_TERMS):
+            finite &= jnp.isfinite(terms[k])
+        new_state = state.replace(
+            step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state
+        )
+        if skip_nonfinite:
+            keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+            new_state = state.replace(
+                step=state.step + 1,
+                params=jax.tree.map(keep, params, state.params),
+                batch_stats=jax.tree.map(keep, new_stats, state.batch_stats),
+                opt_state=jax.tree.map(keep, opt_state, state.opt_state),
+            )
+        metrics = dict(terms)
+        metrics.update(
+            grad_norm=grad_norm,
+            learning_rate=jnp.asarray(schedule(state.step), jnp.float32),
+            finite=finite.astype(jnp.float32),
+        )
+        return new_state, metrics
+
+    return jax.jit(step, donate_argnums=(0,) if donate else ())
+
+
+def make_eval_step(
+    model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher
+) -> Callable[[TrainState, dict], dict]:
+    """Jitted validation step: per-image losses (padding images weighted 0) and the sums of
+    the NMS-free distance metrics. Returns sums; divide by `images` (losses) or reduce with
+    `nms_free.reduce_stats`."""
+    anchors = jnp.asarray(anchors)
+    coder = BoxCoder()
+
+    def step(state: TrainState, batch: dict) -> tuple[dict, dict]:
+        outputs = model.apply(state.variables(), batch["image"], train=False)
+        targets = assign_targets(anchors, batch, matcher, coder)
+
+        def per_image(out, tgt):
+            add_b = lambda t: jax.tree.map(lambda x: x[None], t)  # noqa: E731
+            return loss_fn(add_b(out), add_b(tgt))[1]
+
+        terms = jax.vmap(per_image)(outputs, targets)  # each [B]
+        valid = batch.get("valid", jnp.ones(batch["image"].shape[:1], bool)).astype(jnp.float32)
+        has_pos = (terms["num_pos"] > 0).astype(jnp.float32) * valid
+        sums = {
+            "images": jnp.sum(valid),
+            "images_with_objects": jnp.sum(has_pos),
+            "cls": jnp.sum(terms["cls"] * valid),
+            "box": jnp.sum(terms["box"] * valid),
+            "distance": jnp.sum(terms["distance"] * has_pos),
+        }
+        return sums, distance_stats(outputs, batch, anchors, matcher)
+
+    return jax.jit(step)
+
+
+def make_predict_fn(model) -> Callable:
+    """Jitted forward pass in inference mode: (variables, images) -> outputs."""
+    return jax.jit(lambda variables, images: model.apply(variables, images, train=False))
