@@ -6,7 +6,13 @@ generated frames), it only proves the whole loop: train, validate, checkpoint, r
 """
 
 from distinajax.config import (
-    AnchorConfig, Config, DataConfig, EvalConfig, LossConfig, ModelConfig, OptimConfig,
+    AnchorConfig,
+    Config,
+    DataConfig,
+    EvalConfig,
+    LossConfig,
+    ModelConfig,
+    OptimConfig,
     TrainConfig,
 )
 

@@ -42,11 +42,13 @@ def train_main(argv: list[str] | None = None) -> int:
         print(json.dumps(config_lib.to_dict(cfg), indent=2))
         return 0
     workdir = Path(args.workdir or f"runs/{cfg.name}")
+    enable_compilation_cache()
+    from distinajax.interop.torch_import import MissingTorchError, WeightImportError
     from distinajax.training.loop import train_and_evaluate
 
     try:
         summary = train_and_evaluate(cfg, workdir, resume=args.resume)
-    except (ConfigError, FileNotFoundError, NotImplementedError) as e:
+    except (ConfigError, FileNotFoundError, WeightImportError, MissingTorchError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     v = summary.get("last_validation", {})
@@ -69,6 +71,7 @@ def evaluate_main(argv: list[str] | None = None) -> int:
                    help="override an evaluation/data field (repeatable)")
     p.add_argument("--out", default=None, help="output folder (default RUN/eval_<split>)")
     args = p.parse_args(argv)
+    enable_compilation_cache()
     from distinajax.evaluation.runner import evaluate_run
 
     try:
@@ -78,3 +81,16 @@ def evaluate_main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def enable_compilation_cache() -> None:
+    """Persistent XLA cache (default ~/.cache/distinajax/jax): a second run of the same
+    config skips compilation. JAX_COMPILATION_CACHE_DIR overrides the folder."""
+    import os
+
+    import jax
+
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(
+        Path.home() / ".cache" / "distinajax" / "jax")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -2,9 +2,24 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# One persistent XLA compilation cache for the whole suite (and its subprocesses): the tiny
+# model is compiled by many tests, and every compile after the first becomes a cache read.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "jax")
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# Tests check behaviour, not speed: XLA's backend optimisations double compile time, and the
+# tiny models here run for a few steps only.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
 
 # Real KITTI files live beside the project, never inside it: ../shared/data.
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -22,3 +37,22 @@ def shared_data_path(*parts: str) -> Path:
 def shared_data() -> Path:
     """The shared real-data folder (see its README.md); skips the test when absent."""
     return shared_data_path()
+
+
+@pytest.fixture(scope="session")
+def tiny_synthetic_root(tmp_path_factory) -> Path:
+    """24 generated KITTI-format frames (with split files), made once per test session."""
+    from distinajax.data import synthetic
+
+    root = tmp_path_factory.mktemp("synthetic_tiny")
+    synthetic.generate(root, frames=24, seed=16)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_config(tiny_synthetic_root):
+    """configs/tiny.py pointed at the session's generated frames."""
+    from distinajax import config as config_lib
+
+    cfg = config_lib.load_preset("tiny")
+    return config_lib.replace(cfg, data={"root": str(tiny_synthetic_root)})

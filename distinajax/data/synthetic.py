@@ -21,6 +21,14 @@ parallel and byte-identical on rerun.
 writes DIR/image_2/XXXXXX.png, DIR/label_2/XXXXXX.txt, DIR/calib/XXXXXX.txt,
 DIR/{train,val,test}.txt and, last, DIR/synthetic.json (the manifest that marks the set
 complete; see `is_complete`).
+
+Python API:
+    generate(out_dir, frames, seed=16, layouts_csv=None, workers=0) -> stats dict
+    is_complete(out_dir, frames, seed=16, layouts_csv=None) -> bool
+    render_frame(seed, index, layout=None) -> (image [375, 1242, 3] BGR, labels, objects)
+    sample_layout(seed, index) -> (scene, objects)     # the layout of a frame, no rendering
+    load_kitti_layouts(csv_path) -> [(filename, objects)]
+    box_corners(h, w, l, x, y, z, ry) / project(points) / observation_angle(ry, x, z)
 """
 
 from __future__ import annotations
@@ -46,7 +54,11 @@ GENERATOR_VERSION = 1  # bump when the rendering changes: older caches are then 
 MANIFEST = "synthetic.json"
 IMAGE_H, IMAGE_W = 375, 1242
 CAMERA_HEIGHT = 1.65  # metres above the ground; the ground plane is y = +1.65
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+# Huffman-only PNG with the SUB filter: sensor noise defeats LZ matching anyway, and this
+# encodes 2-4x faster than the defaults at about KITTI's file size (~650 KB a frame).
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+              cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER,
+              cv2.IMWRITE_PNG_FILTER_SUB]
 
 # KITTI's rectified calibration of the 2011_09_26 drive (P2 is the left colour camera).
 CALIB: dict[str, tuple[float, ...]] = {
@@ -77,7 +89,8 @@ CLASS_DIMS: dict[str, tuple[tuple[float, float, float], ...]] = {
     "Van": ((2.21, 1.90, 5.08), (0.32, 0.17, 0.83), (1.65, 1.52, 3.18), (2.91, 2.52, 6.91)),
     "Truck": ((3.25, 2.59, 10.11), (0.45, 0.22, 2.86), (2.32, 2.06, 5.42), (4.2, 3.01, 16.79)),
     "Pedestrian": ((1.76, 0.66, 0.84), (0.11, 0.14, 0.23), (1.14, 0.30, 0.30), (2.01, 1.2, 1.44)),
-    "Person_sitting": ((1.27, 0.59, 0.80), (0.11, 0.08, 0.22), (1.05, 0.48, 0.5), (1.64, 0.78, 1.33)),
+    "Person_sitting": ((1.27, 0.59, 0.80), (0.11, 0.08, 0.22), (1.05, 0.48, 0.50),
+                       (1.64, 0.78, 1.33)),
     "Cyclist": ((1.74, 0.60, 1.76), (0.09, 0.12, 0.18), (1.41, 0.34, 1.19), (2.09, 0.93, 2.17)),
     "Tram": ((3.53, 2.54, 16.09), (0.18, 0.22, 7.85), (2.99, 2.05, 8.0), (3.84, 2.81, 30.0)),
     "Misc": ((1.91, 1.51, 3.58), (0.81, 0.67, 2.86), (0.76, 0.40, 0.77), (3.91, 2.68, 12.6)),
@@ -117,8 +130,8 @@ def rotation_y(ry: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def box_corners(h: float, w: float, l: float, x: float, y: float, z: float, ry: float
-                ) -> np.ndarray:  # fmt: skip
+def box_corners(h: float, w: float, l: float, x: float, y: float, z: float,  # noqa: E741
+                ry: float) -> np.ndarray:  # fmt: skip
     """[8, 3] corners of a KITTI 3D box; (x, y, z) is its bottom centre, 4 bottom then 4 top."""
     xs = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * (l / 2)
     ys = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * h
@@ -161,8 +174,8 @@ def _clip_near(poly: np.ndarray) -> np.ndarray | None:
     return np.asarray(out) if len(out) >= 3 else None
 
 
-def _footprint(x: float, z: float, l: float, w: float, ry: float, margin: float = 0.0
-               ) -> np.ndarray:  # fmt: skip
+def _footprint(x: float, z: float, l: float, w: float, ry: float,  # noqa: E741
+               margin: float = 0.0) -> np.ndarray:  # fmt: skip
     """[4, 2] (x, z) corners of a ground footprint."""
     c, s = math.cos(ry), math.sin(ry)
     hl, hw = l / 2 + margin, w / 2 + margin
@@ -171,15 +184,18 @@ def _footprint(x: float, z: float, l: float, w: float, ry: float, margin: float 
                      -s * local[:, 0] + c * local[:, 1] + z], 1)  # fmt: skip
 
 
-def _separating_axis(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+def _separating_axis(a: np.ndarray, b: np.ndarray) -> tuple[float, float] | None:
     """An axis that separates two convex [N, 2] polygons, or None when they overlap."""
-    for poly in (a, b):
-        edges = np.roll(poly, -1, 0) - poly
-        for e in edges:
-            n = np.array([-e[1], e[0]])
-            pa, pb = a @ n, b @ n
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                return n
+    pa, pb = a.tolist(), b.tolist()  # plain floats: this runs thousands of times a frame
+    for poly in (pa, pb):
+        n = len(poly)
+        for i in range(n):
+            (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % n]
+            nx, ny = y0 - y1, x1 - x0
+            da = [nx * x + ny * y for x, y in pa]
+            db = [nx * x + ny * y for x, y in pb]
+            if max(da) < min(db) or max(db) < min(da):
+                return nx, ny
     return None
 
 
@@ -188,7 +204,8 @@ def _in_front(a: np.ndarray, b: np.ndarray, cam: np.ndarray) -> int:
     n = _separating_axis(a, b)
     if n is None:
         return 0
-    pa, pb, pc = a @ n, b @ n, cam @ n
+    axis = np.asarray(n)
+    pa, pb, pc = a @ axis, b @ axis, float(cam @ axis)
     a_low = pa.max() < pb.min()
     if a_low:
         return 1 if pc < pa.max() else (-1 if pc > pb.min() else 0)
@@ -477,6 +494,7 @@ def sample_objects(rng: np.random.Generator, scene: Scene) -> list[SceneObject]:
                     [EGO_BOX[1], EGO_BOX[3]], [EGO_BOX[0], EGO_BOX[3]]])  # fmt: skip
     placed: list[SceneObject] = []
     prints: list[np.ndarray] = []
+    screens: list[tuple[np.ndarray, float]] = []
     for _ in range(n):
         cls = names[int(rng.choice(len(names), p=class_p))]
         h, w, l = _sample_dims(rng, cls)  # noqa: E741
@@ -503,10 +521,46 @@ def sample_objects(rng: np.random.Generator, scene: Scene) -> list[SceneObject]:
                 continue
             if any(_separating_axis(fp, other) is None for other in prints):
                 continue
+            sbox = _screen_box(obj)
+            if _hidden(sbox, obj.z, screens):
+                continue
             placed.append(dress(rng, obj))
             prints.append(fp)
+            screens.append((sbox, obj.z))
             break
     return placed
+
+
+def _screen_box(o: SceneObject) -> np.ndarray:
+    """[4] frame-clipped image extent of an object's 3D box (depths clamped at 0.5 m)."""
+    c = o.corners()
+    c[:, 2] = np.maximum(c[:, 2], 0.5)
+    uv = project(c)
+    lo = np.maximum(uv.min(0), 0.0)
+    hi = np.minimum(uv.max(0), (IMAGE_W - 1.0, IMAGE_H - 1.0))
+    return np.concatenate([lo, hi])
+
+
+def _covered(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of box a covered by box b."""
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    area = (a[2] - a[0]) * (a[3] - a[1])
+    return 0.0 if iw <= 0 or ih <= 0 or area <= 0 else iw * ih / area
+
+
+def _hidden(box: np.ndarray, z: float, others: Sequence[tuple[np.ndarray, float]],
+            limit: float = 0.85) -> bool:  # fmt: skip
+    """Would a new object (or one already placed) be almost entirely behind another one?
+
+    KITTI labels what can be seen; a layout of objects that hide each other completely would
+    give fewer labels and a nearer distance mix than KITTI's."""
+    for other, oz in others:
+        if oz < z and _covered(box, other) > limit:
+            return True
+        if z < oz and _covered(other, box) > limit:
+            return True
+    return False
 
 
 def sample_layout(seed: int, index: int) -> tuple[Scene, list[SceneObject]]:
@@ -611,18 +665,20 @@ def _face_quad(corners: np.ndarray, face: int, s0: float, s1: float, t0: float, 
     """[4, 3] sub-rectangle of a face in bilinear coordinates s (along) and t (bottom to top).
 
     On the side faces s runs from the rear (0) to the front (1) when rear_to_front."""
-    a, b, c, d = corners[_FACES[face]]
     if face == SIDE1 and rear_to_front:
         s0, s1 = 1 - s1, 1 - s0
-    out = []
-    for s, t in ((s0, t0), (s1, t0), (s1, t1), (s0, t1)):
-        out.append((1 - t) * ((1 - s) * a + s * b) + t * ((1 - s) * d + s * c))
-    return np.asarray(out)
+    weights = [[(1 - t) * (1 - s), (1 - t) * s, t * s, t * (1 - s)]
+               for s, t in ((s0, t0), (s1, t0), (s1, t1), (s0, t1))]  # A B C D of the face
+    return np.asarray(weights) @ corners[_FACES[face]]
+
+
+_UNIT = {n: np.stack([np.cos(t), np.sin(t), np.zeros(n)], 1)
+         for n in (8, 12) for t in [np.linspace(0, 2 * math.pi, n, endpoint=False)]}
 
 
 def _circle_on_side(x: float, y: float, zside: float, r: float, n: int = 12) -> np.ndarray:
-    t = np.linspace(0, 2 * math.pi, n, endpoint=False)
-    return np.stack([x + r * np.cos(t), y + r * np.sin(t), np.full(n, zside)], 1)
+    """[n, 3] circle of radius r around (x, y) in the plane z = zside."""
+    return _UNIT[n] * r + (x, y, zside)
 
 
 def _wheels(hexa: _Hexa, xs: Sequence[float], r: float, w: float) -> None:
@@ -663,9 +719,11 @@ def _car_parts(o: SceneObject, cam: np.ndarray) -> list:
                         (roof[0] * l, roof[1] * l), (-0.39 * w, 0.39 * w), -h),
                   (None, "paint", "paint", "paint", "paint", "paint"))  # fmt: skip
     for face in (SIDE0, SIDE1):
-        cabin.decals.append((face, _face_quad(cabin.corners, face, 0.07, 0.93, 0.1, 0.88), "glass"))
+        cabin.decals.append((face, _face_quad(cabin.corners, face, 0.07, 0.93, 0.1, 0.88),
+                             "glass"))  # fmt: skip
     for face in (FRONT, REAR):
-        cabin.decals.append((face, _face_quad(cabin.corners, face, 0.05, 0.95, 0.06, 0.92), "glass"))
+        cabin.decals.append((face, _face_quad(cabin.corners, face, 0.05, 0.95, 0.06, 0.92),
+                             "glass"))  # fmt: skip
     return [body, cabin]  # the camera is always above the body: body first
 
 
@@ -677,8 +735,8 @@ def _van_parts(o: SceneObject, cam: np.ndarray) -> list:
         body.decals.append((side, _face_quad(body.corners, side, 0, 1, 0, 0.22), "trim"))
     _lights(body, 0.6, 0.85, 0.22)
     _wheels(body, (-0.33 * l, 0.3 * l), min(0.36, 0.17 * h), w)
-    upper = _Hexa(_hexa((-0.5 * l, 0.36 * l), (-0.49 * w, 0.49 * w), -hb,
-                        (-0.49 * l, 0.2 * l), (-0.46 * w, 0.46 * w), -h),
+    upper = _Hexa(_hexa((-0.5 * l, 0.41 * l), (-0.49 * w, 0.49 * w), -hb,
+                        (-0.49 * l, 0.31 * l), (-0.46 * w, 0.46 * w), -h),
                   (None,) + ("paint",) * 5)  # fmt: skip
     s0 = 0.05 if o.variant == 0 else 0.74  # minibus: windows all along; panel van: cab only
     for face in (SIDE0, SIDE1):
@@ -863,68 +921,115 @@ class _Shader:
     """Lambertian shading with sky light and distance haze, colours in BGR 0..255."""
 
     def __init__(self, scene: Scene):
-        self.sun = scene.sun
+        self.sun = tuple(float(v) for v in scene.sun)
         self.ambient, self.diffuse = scene.ambient, scene.diffuse
-        self.haze = scene.colors["haze"]
-        self.sky = scene.colors["sky_hor"]
+        self.haze = tuple(float(v) for v in scene.colors["haze"])
+        self.sky = tuple(float(v) for v in scene.colors["sky_hor"])
         self.fog = scene.fog
 
-    def __call__(self, albedo: np.ndarray, normal: np.ndarray, dist: float, glass: bool = False
-                 ) -> Color:  # fmt: skip
-        up = max(0.0, -float(normal[1]))
+    def light(self, normal: Sequence[float], dist: float) -> tuple[float, float, float]:
+        """(diffuse factor, glass factor, haze weight) of a surface; plain floats, as this
+        runs thousands of times a frame."""
+        nx, ny, nz = (float(v) for v in normal)
+        up = -ny if ny < 0 else 0.0
+        lam = max(0.0, nx * self.sun[0] + ny * self.sun[1] + nz * self.sun[2])
+        k = 255 * (self.ambient + self.diffuse * lam + 0.12 * up)
+        return k, 0.12 + 0.3 * up, 1.0 - math.exp(-dist / self.fog)
+
+    def color(self, albedo: Sequence[float], light: tuple[float, float, float],
+              glass: bool = False) -> Color:  # fmt: skip
+        k, sky, fa = light
         if glass:  # dark, and reflecting the sky more the more it faces up
-            c = albedo * 255 * (0.5 + 0.3 * self.diffuse) + self.sky * (0.12 + 0.3 * up)
+            kg = 255 * (0.5 + 0.3 * self.diffuse)
+            c = [a * kg + s * sky for a, s in zip(albedo, self.sky, strict=True)]
         else:
-            lam = max(0.0, float(normal @ self.sun))
-            c = albedo * 255 * (self.ambient + self.diffuse * lam + 0.12 * up)
-        a = 1.0 - math.exp(-dist / self.fog)
-        c = c * (1 - a) + self.haze * a
-        return tuple(np.clip(c, 0, 255).tolist())
+            c = [a * k for a in albedo]
+        return tuple(min(255.0, max(0.0, ci * (1 - fa) + hi * fa))
+                     for ci, hi in zip(c, self.haze, strict=True))  # fmt: skip
+
+    def __call__(self, albedo: Sequence[float], normal: Sequence[float], dist: float,
+                 glass: bool = False) -> Color:  # fmt: skip
+        return self.color(albedo, self.light(normal, dist), glass)
 
 
-def _materials(o: SceneObject) -> dict[str, np.ndarray]:
-    return {
-        "paint": np.asarray(o.color), "cargo": np.asarray(o.color2), "cloth": np.asarray(o.color),
-        "cloth2": np.asarray(o.color2), "trim": np.array([0.08, 0.08, 0.09]),
-        "tyre": np.array([0.05, 0.05, 0.05]), "hub": np.array([0.45, 0.45, 0.47]),
-        "glass": np.array([0.16, 0.14, 0.13]), "tail": np.array([0.10, 0.10, 0.75]),
-        "head": np.array([0.80, 0.88, 0.92]), "plate": np.array([0.85, 0.88, 0.90]),
-        "skin": np.array([0.45, 0.55, 0.72]), "hair": np.array([0.08, 0.1, 0.14]),
-        "helmet": np.asarray(o.color2), "frame": np.array([0.15, 0.15, 0.2]),
-    }  # fmt: skip
+_FIXED_MATERIALS: dict[str, Color] = {
+    "trim": (0.08, 0.08, 0.09), "tyre": (0.05, 0.05, 0.05), "hub": (0.45, 0.45, 0.47),
+    "glass": (0.16, 0.14, 0.13), "tail": (0.10, 0.10, 0.75), "head": (0.80, 0.88, 0.92),
+    "plate": (0.85, 0.88, 0.90), "skin": (0.45, 0.55, 0.72), "hair": (0.08, 0.1, 0.14),
+    "frame": (0.15, 0.15, 0.2),
+}  # fmt: skip
+
+
+def _materials(o: SceneObject) -> dict[str, Color]:
+    return {"paint": o.color, "cargo": o.color2, "cloth": o.color, "cloth2": o.color2,
+            "helmet": o.color2, **_FIXED_MATERIALS}  # fmt: skip
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (np.cross is slow for small arrays)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)  # fmt: skip
 
 
 def _hexa_ops(corners: np.ndarray, mats: Sequence[str | None], decals: Sequence,
-              albedo: dict[str, np.ndarray], shade: _Shader, ops: list[_Op],
-              to_world: Callable[[np.ndarray], np.ndarray]) -> None:  # fmt: skip
+              albedo: dict[str, Color], shade: _Shader, ops: list[_Op],
+              to_world: Callable[[np.ndarray], np.ndarray] | None) -> None:  # fmt: skip
     """Appends the visible faces (and their decals) of one convex part, world corners given."""
     centre = corners.mean(0)
     quads = corners[_FACES]  # [6, 4, 3]
     fc = quads.mean(1)
-    normals = np.cross(quads[:, 1] - quads[:, 0], quads[:, 3] - quads[:, 0])
-    # Degenerate faces (a limb's zero-length edge) fall back to the other diagonal.
-    bad = np.linalg.norm(normals, axis=1) < 1e-9
+    normals = _cross(quads[:, 1] - quads[:, 0], quads[:, 3] - quads[:, 0])
+    norm = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    # Degenerate faces (a limb's zero-length edge) fall back to the diagonals.
+    bad = norm < 1e-9
     if bad.any():
-        normals[bad] = np.cross(quads[bad, 2] - quads[bad, 0], quads[bad, 3] - quads[bad, 1])
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    normals *= np.sign(np.sum(normals * (fc - centre), 1, keepdims=True) + 1e-12)
-    visible = np.sum(normals * (fc - CAMERA_CENTRE), 1) < 0
-    dist = float(np.linalg.norm(centre))
-    for f in range(6):
-        if not visible[f] or mats[f] is None:
-            continue
+        normals[bad] = _cross(quads[bad, 2] - quads[bad, 0], quads[bad, 3] - quads[bad, 1])
+        norm = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    normals /= np.maximum(norm, 1e-12)[:, None]
+    normals *= np.sign(np.einsum("ij,ij->i", normals, fc - centre) + 1e-12)[:, None]
+    visible = (np.einsum("ij,ij->i", normals, fc - CAMERA_CENTRE) < 0).tolist()
+    shown = [f for f in range(6) if visible[f] and mats[f] is not None]
+    if not shown:
+        return
+    dist = math.sqrt(float(centre @ centre))
+    mine = [(face, local, dmat) for face, local, dmat in decals if visible[face]]
+    # All points of the part (corners, then decals) in one transform and one projection.
+    sizes = [len(d[1]) for d in mine]
+    pts = corners
+    if mine and to_world is not None:
+        pts = np.concatenate([corners, to_world(np.concatenate([d[1] for d in mine]))])
+    else:
+        mine = []
+    near_ok = bool(pts[:, 2].min() >= Z_NEAR)
+    if near_ok:
+        fixed = _fix(project(pts))
+    starts = np.cumsum([8] + sizes).tolist()
+    for f in shown:
         mat = mats[f]
-        poly = _clip_near(quads[f])
-        if poly is None:
-            continue
-        ops.append(("poly", project(poly), shade(albedo[mat], normals[f], dist, mat == "glass")))
-        for face, local, dmat in decals:
+        if near_ok:
+            poly = fixed[_FACES[f]]
+        else:  # partly behind the camera: clip each polygon
+            clipped = _clip_near(quads[f])
+            if clipped is None:
+                continue
+            poly = _fix(project(clipped))
+        light = shade.light(normals[f], dist)
+        ops.append(("poly", poly, shade.color(albedo[mat], light, mat == "glass")))
+        colors: dict[str, Color] = {}
+        for k, (face, _, dmat) in enumerate(mine):
             if face != f:
                 continue
-            dpoly = _clip_near(to_world(local))
-            if dpoly is not None:
-                ops.append(("poly", project(dpoly),
-                            shade(albedo[dmat], normals[f], dist, dmat == "glass")))  # fmt: skip
+            if near_ok:
+                dpoly = fixed[starts[k] : starts[k + 1]]
+            else:
+                clipped = _clip_near(pts[starts[k] : starts[k + 1]])
+                if clipped is None:
+                    continue
+                dpoly = _fix(project(clipped))
+            if dmat not in colors:
+                colors[dmat] = shade.color(albedo[dmat], light, dmat == "glass")
+            ops.append(("poly", dpoly, colors[dmat]))
 
 
 def _object_ops(o: SceneObject, shade: _Shader) -> list[_Op]:
@@ -939,7 +1044,7 @@ def _object_ops(o: SceneObject, shade: _Shader) -> list[_Op]:
     albedo = _materials(o)
     ops: list[_Op] = []
     dist = float(np.linalg.norm(loc))
-    facing = -(loc - CAMERA_CENTRE) / max(dist, 1e-6)
+    facing = (-(loc - CAMERA_CENTRE) / max(dist, 1e-6)).tolist()
     for part in _BUILDERS[o.cls](o, cam_local):
         if isinstance(part, _Hexa):
             _hexa_ops(to_world(part.corners), part.mats, part.decals, albedo, shade, ops, to_world)
@@ -950,22 +1055,21 @@ def _object_ops(o: SceneObject, shade: _Shader) -> list[_Op]:
             if pts[:, 2].min() < Z_NEAR:
                 continue
             px = FOCAL * part.ring / float(pts[:, 2].mean())
-            ops.append(("ring", project(pts), max(1, round(px)),
+            ops.append(("ring", _fix(project(pts)), max(1, round(px)),
                         shade(albedo[part.mat], facing, dist)))  # fmt: skip
         elif isinstance(part, _Ball):
             c = to_world(part.centre[None])
             if c[0, 2] < Z_NEAR + part.radius:
                 continue
-            ops.append(("circle", project(c)[0], FOCAL * part.radius / float(c[0, 2]),
-                        shade(albedo[part.mat], facing, dist)))  # fmt: skip
+            ops.append(_circle(project(c)[0], FOCAL * part.radius / float(c[0, 2]),
+                               shade(albedo[part.mat], facing, dist)))  # fmt: skip
         elif isinstance(part, _Rod):
             ab = to_world(np.stack([part.a, part.b]))
             if ab[:, 2].min() < Z_NEAR:
                 continue
             px = FOCAL * 2 * part.radius / float(ab[:, 2].mean())
-            uv = project(ab)
-            ops.append(("line", uv[0], uv[1], max(1, round(px)),
-                        shade(albedo[part.mat], facing, dist)))  # fmt: skip
+            ops.append(_line(project(ab), max(1, round(px)), shade(albedo[part.mat], facing,
+                                                                    dist)))  # fmt: skip
     return ops
 
 
@@ -973,49 +1077,66 @@ _SHIFT = 4
 _ONE = 1 << _SHIFT
 
 
-def _fix(pts: np.ndarray, offset: tuple[int, int] = (0, 0)) -> np.ndarray:
-    """Float pixel coordinates -> int32 fixed point (cv2 `shift`), optionally shifted."""
-    p = np.round((np.asarray(pts, np.float64) - np.asarray(offset)) * _ONE)
-    return np.clip(p, -(2**28), 2**28).astype(np.int32)
+def _fix(pts: np.ndarray) -> np.ndarray:
+    """Float pixel coordinates [N, 2] -> int32 fixed point for cv2's `shift`."""
+    return np.rint(np.asarray(pts) * _ONE).astype(np.int32)
+
+
+# Draw operations hold fixed-point coordinates, so replaying them (image, id buffer, own
+# silhouette) costs no conversions: ("poly", [N, 2]), ("circle", [2], r), ("ring", [N, 2],
+# thickness), ("line", [2, 2], thickness); the colour is always last.
+def _poly(pts: np.ndarray, color: Any) -> _Op:
+    return ("poly", _fix(pts), color)
+
+
+def _circle(centre: np.ndarray, radius: float, color: Any) -> _Op:
+    return ("circle", _fix(centre), max(1, round(radius * _ONE)), color)
+
+
+def _line(ab: np.ndarray, thickness: int, color: Any) -> _Op:
+    return ("line", _fix(ab), thickness, color)
 
 
 def _replay(ops: Sequence[_Op], target: np.ndarray, value: Any = None,
             offset: tuple[int, int] = (0, 0), aa: bool = True) -> None:  # fmt: skip
     """Draws ops into target; value None: each op's colour, else that value (id / mask)."""
     line = cv2.LINE_AA if aa else cv2.LINE_8
+    off = np.array(offset, np.int32) * _ONE
+    shifted = bool(offset[0] or offset[1])
     for op in ops:
         kind = op[0]
         color = op[-1] if value is None else value
+        pts = op[1] - off if shifted else op[1]
         if kind == "poly":
-            cv2.fillConvexPoly(target, _fix(op[1], offset), color, line, _SHIFT)
+            cv2.fillConvexPoly(target, pts, color, line, _SHIFT)
         elif kind == "circle":
-            c = _fix(op[1], offset)
-            r = max(1, round(op[2] * _ONE))
-            cv2.circle(target, (int(c[0]), int(c[1])), r, color, -1, line, _SHIFT)
+            cv2.circle(target, (int(pts[0]), int(pts[1])), op[2], color, -1, line, _SHIFT)
         elif kind == "ring":
-            cv2.polylines(target, [_fix(op[1], offset)], True, color, op[2], line, _SHIFT)
+            cv2.polylines(target, [pts], True, color, op[2], line, _SHIFT)
         elif kind == "line":
-            a, b = _fix(op[1], offset), _fix(op[2], offset)
-            cv2.line(target, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), color, op[3], line,
-                     _SHIFT)  # fmt: skip
+            a, b = pts.tolist()
+            cv2.line(target, a, b, color, op[2], line, _SHIFT)
 
 
 def _ops_bounds(ops: Sequence[_Op]) -> tuple[int, int, int, int] | None:
     """Pixel bounds (x0, y0, x1, y1), exclusive end, of the ops clipped to the frame."""
-    lo, hi = np.array([np.inf, np.inf]), np.array([-np.inf, -np.inf])
+    lo, hi = [math.inf, math.inf], [-math.inf, -math.inf]
     for op in ops:
-        if op[0] in ("poly", "ring"):
-            pts, pad = op[1], (op[2] if op[0] == "ring" else 1)
+        pts = np.asarray(op[1]).reshape(-1, 2)
+        if op[0] == "poly":
+            pad = _ONE
         elif op[0] == "circle":
-            pts, pad = op[1][None], op[2] + 1
+            pad = op[2] + _ONE
         else:
-            pts, pad = np.stack([op[1], op[2]]), op[3]
-        lo = np.minimum(lo, pts.min(0) - pad)
-        hi = np.maximum(hi, pts.max(0) + pad)
-    if not np.isfinite(lo).all():
+            pad = (op[2] + 1) * _ONE
+        mn, mx = pts.min(0), pts.max(0)
+        lo = [min(lo[0], mn[0] - pad), min(lo[1], mn[1] - pad)]
+        hi = [max(hi[0], mx[0] + pad), max(hi[1], mx[1] + pad)]
+    if not math.isfinite(lo[0]):
         return None
-    x0, y0 = max(0, int(math.floor(lo[0]))), max(0, int(math.floor(lo[1])))
-    x1, y1 = min(IMAGE_W, int(math.ceil(hi[0])) + 1), min(IMAGE_H, int(math.ceil(hi[1])) + 1)
+    x0, y0 = max(0, int(lo[0]) // _ONE), max(0, int(lo[1]) // _ONE)
+    x1 = min(IMAGE_W, -(-int(hi[0]) // _ONE) + 1)
+    y1 = min(IMAGE_H, -(-int(hi[1]) // _ONE) + 1)
     if x0 >= x1 or y0 >= y1:
         return None
     return x0, y0, x1, y1
@@ -1070,26 +1191,39 @@ def _draw_order(objects: Sequence[SceneObject]) -> list[int]:
 # Background
 
 
-_NOISE: dict[str, np.ndarray] = {}
+_CACHE: dict[str, Any] = {}
 
 
-def _sensor_noise() -> np.ndarray:
-    """[H, W + 256, 3] int16 noise made once per process from a fixed seed."""
-    if "sensor" not in _NOISE:
+def _camera_maps() -> tuple[np.ndarray, np.ndarray]:
+    """Per-process constants [H, W + 256, 3] uint8 from a fixed seed: sensor noise split in
+    a part to add and a part to subtract; the subtracted part also darkens the corners
+    (vignetting), which saves a per-pixel multiplication."""
+    if "noise" not in _CACHE:
         g = np.random.default_rng(12345)
-        _NOISE["sensor"] = np.round(g.normal(0, 2.2, (IMAGE_H, IMAGE_W + 256, 3))).astype(np.int16)
-    return _NOISE["sensor"]
+        n = np.round(g.normal(0, 1.8, (IMAGE_H, IMAGE_W + 256, 3))).astype(np.int16)
+        yy, xx = np.mgrid[0:IMAGE_H, 0:IMAGE_W + 256].astype(np.float32)
+        cx = (IMAGE_W + 256) / 2
+        r2 = ((xx - cx) / (IMAGE_W / 2)) ** 2 + ((yy - IMAGE_H / 2) / IMAGE_W) ** 2
+        vig = np.round(14.0 * r2).astype(np.int16)[..., None]
+        _CACHE["noise"] = (np.maximum(n, 0).astype(np.uint8),
+                           np.clip(np.maximum(-n, 0) + vig, 0, 255).astype(np.uint8))  # fmt: skip
+    return _CACHE["noise"]
 
 
-def _vignette() -> np.ndarray:
-    if "vignette" not in _NOISE:
-        yy, xx = np.mgrid[0:IMAGE_H, 0:IMAGE_W].astype(np.float32)
-        r2 = ((xx - IMAGE_W / 2) / (IMAGE_W / 2)) ** 2 + ((yy - IMAGE_H / 2) / IMAGE_W) ** 2
-        _NOISE["vignette"] = (1.0 - 0.12 * r2)[..., None].astype(np.float32)
-    return _NOISE["vignette"]
+_JOINT = (np.arange(256) % 5) == 0  # paving joints every 0.5 m (texture cells are 0.1 m)
+
+
+def _ground_texture() -> np.ndarray:
+    """[256 * 256] float32 ground texture (smooth blotches plus grain), one per process."""
+    if "ground" not in _CACHE:
+        g = np.random.default_rng(54321)
+        tex = _smooth_noise(g, (256, 256), 2.0) + 0.5 * g.standard_normal((256, 256))
+        _CACHE["ground"] = tex.astype(np.float32).ravel()
+    return _CACHE["ground"]
 
 
 def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
+    """Gaussian-blurred white noise, unit std, float32 [shape]."""
     n = rng.standard_normal(shape).astype(np.float32)
     n = cv2.GaussianBlur(n, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
     return n / max(float(n.std()), 1e-6)
@@ -1098,24 +1232,26 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float
 def _draw_sky(img: np.ndarray, scene: Scene, rng: np.random.Generator) -> int:
     """Sky gradient with soft clouds and a distant skyline band; returns the horizon row."""
     horizon = int(math.floor(P2[1, 2]))
-    t = (np.arange(horizon + 1, dtype=np.float32) / horizon)[:, None, None] ** 0.7
-    sky = scene.colors["sky_top"] * (1 - t) + scene.colors["sky_hor"] * t  # [R, 1, 3]
-    clouds = cv2.resize(_smooth_noise(rng, (12, 40), 1.0), (IMAGE_W, horizon + 1))
+    rows = horizon + 1
+    # The sky is smooth: shade it at 1/8 resolution and upscale.
+    sh, sw = rows // 8 + 1, IMAGE_W // 8
+    t = (np.arange(sh, dtype=np.float32) / (sh - 1))[:, None, None] ** 0.7
+    sky = scene.colors["sky_top"] * (1 - t) + scene.colors["sky_hor"] * t  # [sh, 1, 3]
+    clouds = cv2.resize(_smooth_noise(rng, (6, 20), 1.0), (sw, sh))
     cover = rng.uniform(0.0, 0.8)
     k = np.clip(clouds - (1.2 - cover), 0, 1)[..., None] * 0.8
     sky = sky * (1 - k) + np.array([245.0, 245, 245]) * k
-    img[: horizon + 1] = np.clip(sky, 0, 255).astype(np.uint8)
+    sky = cv2.resize(np.clip(sky, 0, 255).astype(np.uint8), (IMAGE_W, rows))
     # Skyline: trees / far buildings as a noisy band just above the horizon.
     prof = cv2.resize(_smooth_noise(rng, (1, 60), 1.5), (IMAGE_W, 1))[0]
     fine = cv2.resize(_smooth_noise(rng, (1, 400), 1.0), (IMAGE_W, 1))[0]
-    base = rng.uniform(4, 22)
-    height = np.clip(base + 9 * prof + 3 * fine, 1, 60)
-    rows = np.arange(horizon + 1, dtype=np.float32)[:, None]
-    band = rows >= (P2[1, 2] - height)[None, :]
-    shade = 0.85 + 0.15 * cv2.resize(_smooth_noise(rng, (20, 200), 1.0), (IMAGE_W, horizon + 1))
+    height = np.clip(rng.uniform(4, 22) + 9 * prof + 3 * fine, 1, 60)
+    band = np.arange(rows, dtype=np.float32)[:, None] >= (P2[1, 2] - height)[None, :]
+    shade = 0.85 + 0.15 * _smooth_noise(rng, (rows // 2, IMAGE_W // 6), 0.8)
     col = scene.colors["band"] * 0.6 + scene.colors["haze"] * 0.4
-    band_img = np.clip(col[None, None] * shade[..., None], 0, 255).astype(np.uint8)
-    img[: horizon + 1][band] = band_img[band]
+    band_img = cv2.resize(np.clip(col * shade[..., None], 0, 255).astype(np.uint8),
+                          (IMAGE_W, rows), interpolation=cv2.INTER_NEAREST)  # fmt: skip
+    img[:rows] = cv2.copyTo(band_img, band.view(np.uint8), sky)
     return horizon
 
 
@@ -1123,37 +1259,22 @@ def _draw_ground(img: np.ndarray, scene: Scene, rng: np.random.Generator, horizo
     """Per-pixel ray cast onto the ground plane y = 1.65: road, markings, kerbs, sidewalks."""
     f, cx, cy = FOCAL, P2[0, 2], P2[1, 2]
     t0, t1, t2 = P2[:, 3]
-    v = np.arange(horizon + 1, IMAGE_H, dtype=np.float32)
-    zz = (f * CAMERA_HEIGHT + t1 - v * t2) / np.maximum(v - cy, 1e-3)
-    zz = np.minimum(zz, 2000.0).astype(np.float32)  # [R]
-    u = np.arange(IMAGE_W, dtype=np.float32)
-    xx = (u[None, :] * (zz[:, None] + t2) - cx * zz[:, None] - t0) / f  # [R, W]
-    d = xx - np.asarray(scene.centre_x(zz), np.float32)[:, None]
+    v = np.arange(horizon + 1, IMAGE_H, dtype=np.float64)
+    zz = np.minimum((f * CAMERA_HEIGHT + t1 - v * t2) / np.maximum(v - cy, 1e-3), 2000.0)
+    # x = (u (z + t2) - cx z - t0) / f, and d = x - centre(z): d = u a - b per row.
+    a = ((zz + t2) / f).astype(np.float32)[:, None]
+    b = ((cx * zz + t0) / f + scene.centre_x(zz)).astype(np.float32)[:, None]
+    # Half horizontal resolution (columns at u = 2k + 0.5), upscaled at the end: the final
+    # blur hides it and it halves the cost.
+    u = np.arange(IMAGE_W // 2, dtype=np.float32) * 2 + 0.5
+    d = u[None, :] * a - b  # [R, W/2] lateral offset, m
     rl, rr = scene.road_l, scene.road_r
     kerb = 0.2
-    edges = np.array([rl - kerb - scene.walk_l, rl - kerb, rl, rr, rr + kerb,
-                      rr + kerb + scene.walk_r], np.float32)  # fmt: skip
-    region = np.searchsorted(edges, d)  # 0 verge, 1 walk, 2 kerb, 3 road, 4 kerb, 5 walk, 6 verge
-    c = scene.colors
-    palette = np.stack([c["verge"], c["walk"], c["curb"], c["asphalt"], c["curb"], c["walk"],
-                        c["verge"]]).astype(np.float32)  # fmt: skip
-    strength = np.array([0.22, 0.08, 0.05, 0.07, 0.05, 0.08, 0.22], np.float32)
-    col = palette[region]  # [R, W, 3]
-    # Texture in ground coordinates, so it shrinks with distance like the real thing.
-    tex = _smooth_noise(rng, (256, 256), 2.0) + 0.5 * rng.standard_normal((256, 256)).astype(
-        np.float32)  # fmt: skip
-    iz = (zz * 10).astype(np.int64) & 255
-    ix = (d * 10).astype(np.int64) & 255
-    # Far rows alias into pixel noise: fade the texture out with distance.
-    fade = np.clip(30.0 / zz, 0.15, 1.0)[:, None]
-    mult = 1.0 + strength[region] * tex[iz[:, None], ix] * fade
-    # Tiles on the sidewalk: darker joints every 0.5 m.
-    walk = (region == 1) | (region == 5)
-    joints = walk & ((np.abs(((d * 2.0) % 1.0) - 0.5) > 0.46) |
-                     (np.abs(((zz[:, None] * 2.0) % 1.0) - 0.5) > 0.46))  # fmt: skip
-    mult = mult - 0.12 * joints * fade
-    col *= mult[..., None]
-    # Lane markings (0.12-0.15 m wide): dashed between lanes, solid at the edges.
+    edges = (rl - kerb - scene.walk_l, rl - kerb, rl, rr, rr + kerb, rr + kerb + scene.walk_r)
+    region = np.zeros(d.shape, np.uint8)  # 0 verge, 1 walk, 2 kerb, 3 road, 4 kerb, 5 walk,
+    for e in edges:  # 6 verge, 7 marking
+        region += d > e
+    # Lane markings (0.14 m wide): dashed between lanes, solid at the edges.
     dash_len, period = scene.dash
     dash = ((zz + rng.uniform(0, period)) % period < dash_len)[:, None]
     lines: list[tuple[float, bool]] = []
@@ -1165,16 +1286,38 @@ def _draw_ground(img: np.ndarray, scene: Scene, rng: np.random.Generator, horizo
         lines += [(scene.n_same * scene.lane_w - 0.25 * (not scene.park_r), True)]
         if scene.n_onc:
             lines += [(-scene.n_onc * scene.lane_w + 0.25 * (not scene.park_l), True)]
-    mark = np.zeros(d.shape, bool)
     for pos, solid in lines:
         on = np.abs(d - pos) < 0.07
-        mark |= on if solid else (on & dash)
-    wear = 0.85 + 0.15 * np.clip(tex[iz[:, None], ix], -1, 1)
-    col[mark] = c["marking"] * wear[mark][:, None]
-    # Aerial perspective towards the horizon.
-    a = (1.0 - np.exp(-zz / scene.fog))[:, None, None]
-    col = col * (1 - a) + c["haze"] * a
-    img[horizon + 1 :] = np.clip(col, 0, 255).astype(np.uint8)
+        region[(on if solid else on & dash)] = 7
+    c = scene.colors
+    # Texture in ground coordinates (10 cells a metre), so it shrinks with distance; a
+    # per-process tile, shifted per frame.
+    tex = _ground_texture()
+    oz, ox = (int(v) for v in rng.integers(256, size=2))
+    iz = ((zz * 10).astype(np.int32) + oz) & 255
+    ix = ((d * 10).astype(np.int32) + ox) & 255
+    tval = np.take(tex, (iz * 256)[:, None] + ix)
+    fade = np.clip(30.0 / zz, 0.15, 1.0).astype(np.float32)[:, None]  # far texture aliases
+    strength = np.array([0.22, 0.08, 0.05, 0.07, 0.05, 0.08, 0.22, 0.08], np.float32)
+    mult = np.take(strength, region)
+    mult *= tval
+    mult *= fade
+    mult += 1.0
+    if scene.walk_r or scene.walk_l:  # paving joints every 0.5 m
+        walk = (region == 1) | (region == 5)
+        joints = walk & (np.take(_JOINT, ix) | np.take(_JOINT, iz)[:, None])
+        mult -= 0.12 * joints * fade
+    fog = (1.0 - np.exp(-zz / scene.fog)).astype(np.float32)[:, None]
+    palette = np.stack([c["verge"], c["walk"], c["curb"], c["asphalt"], c["curb"], c["walk"],
+                        c["verge"], c["marking"]]).astype(np.float32)  # fmt: skip
+    mult *= 1 - fog
+    col = np.take(palette, region, axis=0)  # [R, W, 3]; np.take is much faster than indexing
+    # cv2 does the per-pixel arithmetic several times faster than numpy broadcasting.
+    col = cv2.multiply(col, cv2.merge([mult, mult, mult]))
+    haze = fog * c["haze"].astype(np.float32)[None, :]  # [R, 3]
+    col = cv2.add(col, np.ascontiguousarray(np.broadcast_to(haze[:, None, :], col.shape)))
+    col = cv2.convertScaleAbs(col)  # values are >= 0: a saturating cast
+    img[horizon + 1 :] = cv2.resize(col, (IMAGE_W, col.shape[0]), interpolation=cv2.INTER_LINEAR)
 
 
 def _side_geometry(scene: Scene, objects: Sequence[SceneObject]) -> tuple[float, float]:
@@ -1193,91 +1336,123 @@ def _side_geometry(scene: Scene, objects: Sequence[SceneObject]) -> tuple[float,
     return right, left
 
 
+_WALLS = ((0.80, 0.85, 0.88), (0.62, 0.72, 0.80), (0.88, 0.88, 0.86), (0.55, 0.58, 0.60),
+          (0.35, 0.42, 0.62), (0.60, 0.70, 0.75), (0.45, 0.55, 0.70), (0.72, 0.78, 0.74))
+
+
 def _building_ops(scene: Scene, rng: np.random.Generator, side: int, start: float,
                   shade: _Shader) -> list[tuple[float, list[_Op]]]:  # fmt: skip
     """Rows of box buildings with window grids along one side: [(distance, ops)]."""
     out = []
     z = rng.uniform(-15, 0)
-    palette = [(0.80, 0.85, 0.88), (0.62, 0.72, 0.80), (0.88, 0.88, 0.86), (0.55, 0.58, 0.60),
-               (0.35, 0.42, 0.62), (0.60, 0.70, 0.75), (0.45, 0.55, 0.70), (0.72, 0.78, 0.74)]
-    win_col = np.array([0.20, 0.18, 0.16])
+    facade = SIDE1 if side > 0 else SIDE0  # a building's local +z points left of the road
+    win = (0.20, 0.18, 0.16)
     while z < 170:
         length = rng.uniform(8, 26)
         if rng.random() < 0.3:
             z += rng.uniform(2, 10)  # a gap between buildings
         zm = z + length / 2
+        z += length
         setback = rng.uniform(0.0, 2.5) if scene.kind == "urban" else rng.uniform(1.0, 8.0)
         depth = 12.0
         height = rng.uniform(6, 20) if scene.kind == "urban" else rng.uniform(5, 10)
-        d_c = side * (start + setback + depth / 2)
-        theta = scene.heading(zm)
-        ry = theta - math.pi / 2
-        loc = np.array([float(scene.centre_x(zm)) + d_c, CAMERA_HEIGHT, zm])
-        rot = rotation_y(ry)
+        col = np.asarray(_WALLS[int(rng.integers(len(_WALLS)))]) + rng.uniform(-0.05, 0.05, 3)
+        spacing, ww = rng.uniform(2.4, 3.6), rng.uniform(0.35, 0.6)
+        shop = rng.random() < 0.7
+        loc = np.array([float(scene.centre_x(zm)) + side * (start + setback + depth / 2),
+                        CAMERA_HEIGHT, zm])  # fmt: skip
+        rot = rotation_y(scene.heading(zm) - math.pi / 2)
         corners = _box(-length / 2, length / 2, -depth / 2, depth / 2, 0.0, -height)
         world = corners @ rot.T + loc
-        col = np.asarray(palette[int(rng.integers(len(palette)))]) + rng.uniform(-0.05, 0.05, 3)
-        facade = SIDE1 if side > 0 else SIDE0  # local +z points to the left of the road
-        decals = []
-        n_floor = int(height // 3.0)
-        n_col = max(1, int(length // rng.uniform(2.4, 3.6)))
-        ww = rng.uniform(0.35, 0.6)
-        for fl in range(1, n_floor):
-            t0 = (fl * 3.0 + 0.9) / height
-            t1 = min(0.97, t0 + 1.4 / height)
-            for k in range(n_col):
-                s0 = (k + 0.5 - ww / 2) / n_col
-                decals.append((facade, _face_quad(corners, facade, s0, s0 + ww / n_col, t0, t1,
-                                                  False), "win"))  # fmt: skip
-        if rng.random() < 0.7:  # shop front / doors on the ground floor
-            decals.append((facade, _face_quad(corners, facade, 0.1, 0.9, 0.02,
-                                              min(0.5, 2.4 / height), False), "win"))  # fmt: skip
-        albedo = {"wall": np.clip(col, 0, 1), "win": win_col}
+        if world[:, 2].max() < Z_NEAR:
+            continue
+        uz = np.maximum(world[:, 2], Z_NEAR)
+        u = (FOCAL * world[:, 0] + P2[0, 2] * uz + P2[0, 3]) / (uz + P2[2, 3])
+        if u.min() > IMAGE_W or u.max() < 0:
+            continue  # outside the field of view
         ops: list[_Op] = []
-        _hexa_ops(world, (None, "wall", "wall", "wall", "wall", "wall"), decals, albedo, shade,
-                  ops, lambda p, r=rot, c=loc: p @ r.T + c)  # fmt: skip
-        out.append((float(np.hypot(loc[0], zm)), ops))
-        z += length
+        _hexa_ops(world, (None, "wall", "wall", "wall", "wall", "wall"), (),
+                  {"wall": tuple(np.clip(col, 0, 1).tolist())}, shade, ops, None)  # fmt: skip
+        dist = float(np.hypot(loc[0], zm))
+        quad = world[_FACES[facade]]
+        normal = _cross(quad[1] - quad[0], quad[3] - quad[0])
+        if np.dot(normal, quad.mean(0) - CAMERA_CENTRE) > 0:
+            normal = -normal
+        if np.dot(normal, quad.mean(0) - CAMERA_CENTRE) < 0:  # facade visible: windows
+            n_floor, n_col = int(height // 3.0), max(1, int(length // spacing))
+            fl, k = np.meshgrid(np.arange(1, n_floor), np.arange(n_col), indexing="ij")
+            s0 = ((k + 0.5 - ww / 2) / n_col).ravel()
+            s1 = s0 + ww / n_col
+            t0 = ((fl * 3.0 + 0.9) / height).ravel()
+            t1 = np.minimum(0.97, t0 + 1.4 / height)
+            if shop:
+                s0, s1 = np.append(s0, 0.1), np.append(s1, 0.9)
+                t0, t1 = np.append(t0, 0.02), np.append(t1, min(0.5, 2.4 / height))
+            a_, b_, c_, d_ = quad
+            s = np.stack([s0, s1, s1, s0], 1)[..., None]  # [K, 4, 1]
+            t = np.stack([t0, t0, t1, t1], 1)[..., None]
+            pts = (1 - t) * ((1 - s) * a_ + s * b_) + t * ((1 - s) * d_ + s * c_)  # [K, 4, 3]
+            ok = pts[..., 2].min(1) >= Z_NEAR
+            if ok.any():
+                uv = project(pts[ok].reshape(-1, 3)).reshape(-1, 4, 2)
+                big = (uv[..., 1].max(1) - uv[..., 1].min(1)) > 1.0  # skip sub-pixel windows
+                color = shade(win, (normal / np.linalg.norm(normal)).tolist(), dist, True)
+                ops += [("poly", q, color) for q in _fix(uv[big])]
+        out.append((dist, ops))
     return out
+
+
+_GREENS = ((0.15, 0.35, 0.22), (0.12, 0.30, 0.25), (0.18, 0.40, 0.30), (0.10, 0.25, 0.18))
 
 
 def _tree_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, shade: _Shader,
               spacing: tuple[float, float]) -> list[tuple[float, list[_Op]]]:  # fmt: skip
-    """Trees (trunk + clustered crown discs) and a few poles along one side."""
+    """Trees (trunk + a cluster of crown discs) along one side: [(distance, ops)]."""
     out = []
-    z = rng.uniform(-5, 8)
-    greens = [(0.15, 0.35, 0.22), (0.12, 0.30, 0.25), (0.18, 0.40, 0.30), (0.10, 0.25, 0.18)]
-    while z < 160:
-        r = rng.uniform(1.5, 3.5)
-        d = side * (start + r * 0.7 + rng.uniform(0.3, 2.5))
-        x = float(scene.centre_x(z)) + d
-        if z > Z_NEAR + r + 0.5:
-            trunk_h = rng.uniform(1.5, 3.5)
-            ops: list[_Op] = []
-            dist = math.hypot(x, z)
-            base = np.array([[x - 0.15, CAMERA_HEIGHT, z], [x + 0.15, CAMERA_HEIGHT, z],
-                             [x + 0.12, CAMERA_HEIGHT - trunk_h - r * 0.5, z],
-                             [x - 0.12, CAMERA_HEIGHT - trunk_h - r * 0.5, z]])  # fmt: skip
-            ops.append(("poly", project(base), shade(np.array([0.12, 0.18, 0.25]),
-                                                     np.array([0, 0, -1.0]), dist)))  # fmt: skip
-            cy = CAMERA_HEIGHT - trunk_h - r
-            green = np.asarray(greens[int(rng.integers(len(greens)))])
-            for k in range(6):
-                off = rng.normal(0, 0.45 * r, 3) * np.array([1, 0.6, 0.3])
-                c = np.array([[x + off[0], cy + off[1], z + off[2]]])
-                if c[0, 2] < Z_NEAR + r:
-                    continue
-                light = np.array([0.0, -1.0, 0.0]) if k > 2 else np.array([0.0, 0.3, -1.0])
-                col = shade(green * rng.uniform(0.8, 1.25), light / np.linalg.norm(light), dist)
-                ops.append(("circle", project(c)[0], FOCAL * r * rng.uniform(0.55, 0.85)
-                            / float(c[0, 2]), col))  # fmt: skip
-            out.append((dist, ops))
-        z += rng.uniform(*spacing)
+    n = int(170 / spacing[0]) + 2
+    # All random numbers of the row at once: fewer generator calls.
+    steps = rng.uniform(*spacing, n)
+    radius = rng.uniform(1.5, 3.5, n)
+    inset = rng.uniform(0.3, 2.5, n)
+    trunk = rng.uniform(1.5, 3.5, n)
+    kind = rng.integers(len(_GREENS), size=n)
+    offsets = rng.normal(0, 1, (n, 6, 3)) * np.array([0.45, 0.27, 0.14])
+    sizes = rng.uniform(0.55, 0.85, (n, 6))
+    tint = rng.uniform(0.8, 1.25, (n, 6))
+    zs = rng.uniform(-5, 8) + np.cumsum(steps)
+    haze = np.asarray(shade.haze)
+    # Lower crown discs face the camera, upper ones the sky.
+    k_front, _, _ = shade.light((0.0, 0.29, -0.96), 0.0)
+    k_top, _, _ = shade.light((0.0, -1.0, 0.0), 0.0)
+    k_disc = np.array([k_front] * 3 + [k_top] * 3)[:, None]
+    greens = np.asarray(_GREENS)
+    for i in np.flatnonzero((zs < 160) & (zs > Z_NEAR + radius + 0.5)).tolist():
+        z, r = float(zs[i]), float(radius[i])
+        x = float(scene.centre_x(z)) + side * (start + r * 0.7 + inset[i])
+        u = (FOCAL * x + P2[0, 2] * z + P2[0, 3]) / (z + P2[2, 3])
+        if not -FOCAL * 2 * r / z < u < IMAGE_W + FOCAL * 2 * r / z:
+            continue  # outside the field of view
+        dist = math.hypot(x, z)
+        ybot, ytop = CAMERA_HEIGHT, CAMERA_HEIGHT - trunk[i] - r * 0.5
+        base = np.array([[x - 0.15, ybot, z], [x + 0.15, ybot, z], [x + 0.12, ytop, z],
+                         [x - 0.12, ytop, z]])  # fmt: skip
+        ops: list[_Op] = [_poly(project(base), shade((0.12, 0.18, 0.25), (0, 0, -1.0), dist))]
+        centres = np.array([x, CAMERA_HEIGHT - trunk[i] - r, z]) + offsets[i] * r
+        keep = centres[:, 2] > Z_NEAR + r
+        fixed = _fix(project(centres)).tolist()
+        radii = np.maximum(1, np.rint(FOCAL * r * sizes[i] / centres[:, 2] * _ONE)).astype(int)
+        fa = 1.0 - math.exp(-dist / shade.fog)
+        cols = np.clip(greens[kind[i]] * tint[i][:, None] * k_disc * (1 - fa) + haze * fa, 0, 255)
+        for k, col in enumerate(cols.tolist()):
+            if keep[k]:
+                ops.append(("circle", fixed[k], int(radii[k]), tuple(col)))
+        out.append((dist, ops))
     return out
 
 
 def _pole_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, shade: _Shader
               ) -> list[tuple[float, list[_Op]]]:  # fmt: skip
+    """Street lamps: a pole and an arm over the road, every 20-40 m."""
     out = []
     z = rng.uniform(3, 20)
     spacing = rng.uniform(20, 40)
@@ -1288,15 +1463,15 @@ def _pole_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, s
                         [x - side * 1.2, CAMERA_HEIGHT - height + 0.2, z]])  # fmt: skip
         uv = project(pts)
         dist = math.hypot(x, z)
-        col = shade(np.array([0.35, 0.36, 0.38]), np.array([0, 0, -1.0]), dist)
+        col = shade((0.35, 0.36, 0.38), (0, 0, -1.0), dist)
         th = max(1, round(FOCAL * 0.14 / z))
-        out.append((dist, [("line", uv[0], uv[1], th, col), ("line", uv[1], uv[2], th, col)]))
+        out.append((dist, [_line(uv[:2], th, col), _line(uv[1:], th, col)]))
         z += spacing
     return out
 
 
 def _wall_ops(scene: Scene, side: int, start: float, shade: _Shader, height: float,
-              color: np.ndarray) -> list[tuple[float, list[_Op]]]:  # fmt: skip
+              color: Color) -> list[tuple[float, list[_Op]]]:  # fmt: skip
     """A low wall / guard rail along one side, in straight 10 m pieces."""
     out = []
     for z0 in np.arange(-10.0, 160.0, 10.0):
@@ -1305,8 +1480,8 @@ def _wall_ops(scene: Scene, side: int, start: float, shade: _Shader, height: flo
         rot = rotation_y(scene.heading(zm) - math.pi / 2)
         corners = _box(-5.02, 5.02, -0.1, 0.1, -0.25 * (height < 1), -height)
         ops: list[_Op] = []
-        _hexa_ops(corners @ rot.T + loc, (None, "wall", "wall", "wall", "wall", "wall"), [],
-                  {"wall": color}, shade, ops, lambda p: p)  # fmt: skip
+        _hexa_ops(corners @ rot.T + loc, (None, "wall", "wall", "wall", "wall", "wall"), (),
+                  {"wall": color}, shade, ops, None)  # fmt: skip
         out.append((float(np.hypot(loc[0], zm)), ops))
     return out
 
@@ -1326,10 +1501,9 @@ def _draw_scenery(img: np.ndarray, scene: Scene, objects: Sequence[SceneObject],
             others += _tree_ops(scene, rng, side, start, shade, (4, 12))
             if rng.random() < 0.4:
                 buildings += _building_ops(scene, rng, side, start + rng.uniform(8, 15), shade)
-        else:
-            if rng.random() < 0.6:
-                others += _wall_ops(scene, side, start, shade, rng.uniform(0.6, 0.8),
-                                    np.array([0.70, 0.72, 0.74]))  # fmt: skip
+        elif rng.random() < 0.6:
+            others += _wall_ops(scene, side, start, shade, rng.uniform(0.6, 0.8),
+                                (0.70, 0.72, 0.74))  # fmt: skip
         if scene.kind != "rural" and rng.random() < 0.6:
             others += _pole_ops(scene, rng, side, start, shade)
     # Buildings stand behind trees and poles of the same side: draw them first, far to near.
@@ -1343,22 +1517,22 @@ def _draw_shadows(img: np.ndarray, scene: Scene, objects: Sequence[SceneObject])
     mask = np.zeros(img.shape[:2], np.uint8)
     sun = scene.sun
     reach = -sun[[0, 2]] / max(1e-3, -sun[1])  # ground offset per metre of height
+    ground = np.full((8, 1), CAMERA_HEIGHT)
     for o in objects:
         fp = o.footprint(0.05)
         top = fp + reach * o.h * 0.9
         hull = cv2.convexHull(np.concatenate([fp, top]).astype(np.float32))[:, 0].astype(float)
-        poly = np.stack([hull[:, 0], np.full(len(hull), CAMERA_HEIGHT), hull[:, 1]], 1)
-        poly = _clip_near(poly)
-        if poly is not None:
-            _replay([("poly", project(poly), 255)], mask)
-        contact = _clip_near(np.stack([fp[:, 0], np.full(4, CAMERA_HEIGHT), fp[:, 1]], 1))
-        if contact is not None:  # darker right under the object
-            _replay([("poly", project(contact), 255)], mask)
-    if not mask.any():
+        for poly in (hull, fp):  # the swept shadow, and darker right under the object
+            p3 = _clip_near(np.concatenate([poly[:, :1], ground[: len(poly)], poly[:, 1:]], 1))
+            if p3 is not None:
+                _replay([_poly(project(p3), 255)], mask)
+    x, y, w, h = cv2.boundingRect(mask)
+    if not w or not h:
         return
-    mask = cv2.GaussianBlur(mask, (5, 5), 0)
-    k = 1.0 - scene.shadow * (mask.astype(np.float32) / 255.0)
-    img[:] = np.clip(img * k[..., None], 0, 255).astype(np.uint8)
+    x0, y0, x1, y1 = max(0, x - 3), max(0, y - 3), min(IMAGE_W, x + w + 3), min(IMAGE_H, y + h + 3)
+    roi = cv2.GaussianBlur(mask[y0:y1, x0:x1], (5, 5), 0)
+    keep = cv2.merge([255 - cv2.multiply(roi, scene.shadow)] * 3)
+    img[y0:y1, x0:x1] = cv2.multiply(img[y0:y1, x0:x1], keep, scale=1 / 255)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1378,6 +1552,7 @@ class Label:
     loc: tuple[float, float, float]  # x y z (bottom centre, camera coordinates)
     ry: float
     visible: float = 1.0  # visible share of the silhouette (not written)
+    index: int = -1  # the object's index in the rendered layout (not written)
 
     def line(self) -> str:
         x1, y1, x2, y2 = self.box
@@ -1391,16 +1566,16 @@ class Label:
                 f"{x:.2f} {y:.2f} {z:.2f} {self.ry:.2f}")  # fmt: skip
 
 
-def _label(o: SceneObject, box: tuple[float, float, float, float], visible: float,
+def _label(o: SceneObject, index: int, box: tuple[float, float, float, float], visible: float,
            truncated: float) -> Label:  # fmt: skip
     x1, y1, x2, y2 = box
-    small = (y2 - y1 + 1) < MIN_BOX_HEIGHT or (x2 - x1 + 1) < 3
+    small = (y2 - y1) < MIN_BOX_HEIGHT or (x2 - x1) < 2
     dontcare = small or visible < MIN_VISIBLE or o.z < MIN_DEPTH
     occluded = 0 if visible >= FULLY_VISIBLE else (1 if visible >= 0.5 else 2)
     return Label(
-        type="DontCare" if dontcare else o.cls, truncated=round(truncated, 2), occluded=occluded,
-        alpha=round(o.alpha, 2), box=box, dims=(o.h, o.w, o.l), loc=(o.x, o.y, o.z), ry=o.ry,
-        visible=visible,
+        type="DontCare" if dontcare else o.cls, truncated=_round2(truncated), occluded=occluded,
+        alpha=_round2(o.alpha), box=box, dims=(o.h, o.w, o.l), loc=(o.x, o.y, o.z), ry=o.ry,
+        visible=visible, index=index,
     )  # fmt: skip
 
 
@@ -1408,22 +1583,25 @@ def _label(o: SceneObject, box: tuple[float, float, float, float], visible: floa
 # Frames
 
 
-def render_scene(scene: Scene, objects: Sequence[SceneObject], rng: np.random.Generator
-                 ) -> tuple[np.ndarray, list[Label]]:  # fmt: skip
+def render_scene(scene: Scene, objects: Sequence[SceneObject], rng: np.random.Generator,
+                 ids_out: list[np.ndarray] | None = None) -> tuple[np.ndarray, list[Label]]:
     """Renders one frame. Returns the BGR image [375, 1242, 3] uint8 and its labels, one per
-    object with at least one visible pixel, in the order of `objects`."""
+    object with at least one visible pixel, in the order of `objects` (Label.index).
+
+    ids_out: when given, the object-id buffer [375, 1242] (0 background, k + 1 object k) is
+    appended to it."""
     img = np.empty((IMAGE_H, IMAGE_W, 3), np.uint8)
     shade = _Shader(scene)
     horizon = _draw_sky(img, scene, rng)
     _draw_ground(img, scene, rng, horizon)
     _draw_shadows(img, scene, objects)
     _draw_scenery(img, scene, objects, rng, shade)
-    ids = np.zeros((IMAGE_H, IMAGE_W), np.uint8)
+    ids = np.zeros((IMAGE_H, IMAGE_W), np.uint8 if len(objects) < 255 else np.uint16)
     all_ops = [_object_ops(o, shade) for o in objects]
     for k in _draw_order(objects):
         _replay(all_ops[k], img)
         _replay(all_ops[k], ids, value=k + 1, aa=False)
-    labels: list[tuple[int, Label]] = []
+    labels: list[Label] = []
     for k, (o, ops) in enumerate(zip(objects, all_ops, strict=True)):
         bounds = _ops_bounds(ops)
         if bounds is None:
@@ -1440,19 +1618,42 @@ def render_scene(scene: Scene, objects: Sequence[SceneObject], rng: np.random.Ge
         rows = np.flatnonzero(vis.any(1))
         box = (float(x0 + cols[0]), float(y0 + rows[0]), float(x0 + cols[-1]),
                float(y0 + rows[-1]))  # fmt: skip
-        labels.append((k, _label(o, box, min(1.0, n_vis / n_own), _box_truncation(o))))
+        labels.append(_label(o, k, box, min(1.0, n_vis / n_own), _box_truncation(o)))
     _finish(img, rng)
-    return img, [lab for _, lab in labels]
+    if ids_out is not None:
+        ids_out.append(ids)
+    return img, labels
 
 
 def _finish(img: np.ndarray, rng: np.random.Generator) -> None:
     """Camera look: slight blur, white balance and exposure, vignetting, sensor noise."""
-    blurred = cv2.GaussianBlur(img, (3, 3), rng.uniform(0.5, 0.9))
-    gain = (rng.uniform(0.9, 1.1) * (1 + rng.uniform(-0.04, 0.04, 3))).astype(np.float32)
-    off = int(rng.integers(256))
-    noise = _sensor_noise()[:, off : off + IMAGE_W]
-    out = blurred.astype(np.float32) * (_vignette() * gain) + noise
-    img[:] = np.clip(out, 0, 255).astype(np.uint8)
+    pos, neg = _camera_maps()
+    cv2.GaussianBlur(img, (3, 3), rng.uniform(0.5, 0.9), dst=img)
+    gain = rng.uniform(0.9, 1.1) * (1 + rng.uniform(-0.04, 0.04, 3))
+    lut = np.clip(np.arange(256)[:, None] * gain[None, :], 0, 255).astype(np.uint8)
+    cv2.LUT(img, lut[:, None, :], dst=img)
+    off = int(rng.integers(256))  # the noise maps are wider than the frame: a random window
+    cv2.add(img, pos[:, off : off + IMAGE_W], img)  # saturating uint8 arithmetic
+    cv2.subtract(img, neg[:, off : off + IMAGE_W], img)
+
+
+def fit_road(scene: Scene, objects: Sequence[SceneObject], limit: float = 20.0) -> Scene:
+    """Widens a straight road's parking lanes so that given vehicles (KITTI layouts) stand on
+    asphalt rather than on the verge; vehicles beyond `limit` m to a side stay off-road."""
+    right, left = scene.road_r, -scene.road_l
+    for o in objects:
+        if o.cls in ("Pedestrian", "Cyclist", "Person_sitting", "Misc"):
+            continue
+        d = o.x - scene.x0
+        reach = abs(d) + 0.5 * max(o.w, o.l * abs(math.cos(o.ry))) + 0.3
+        if reach > limit:
+            continue
+        if d >= 0:
+            right = max(right, reach)
+        else:
+            left = max(left, reach)
+    return dataclasses.replace(scene, park_r=scene.park_r + right - scene.road_r,
+                               park_l=scene.park_l + left + scene.road_l)  # fmt: skip
 
 
 def render_frame(seed: int, index: int, layout: Sequence[SceneObject] | None = None
@@ -1467,7 +1668,7 @@ def render_frame(seed: int, index: int, layout: Sequence[SceneObject] | None = N
         scene = sample_scene(rng)
         objects = sample_objects(rng, scene)
     else:
-        scene = sample_scene(rng, straight=True)
+        scene = fit_road(sample_scene(rng, straight=True), layout)
         objects = [dress(rng, o) for o in layout]
     image, labels = render_scene(scene, objects, rng)
     return image, labels, objects

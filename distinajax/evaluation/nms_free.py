@@ -5,6 +5,7 @@ are candidates; the one with the highest score for the object's class gives the 
 distance. Sums of absolute, squared, relative and squared-log errors are accumulated on the
 device and reduced to MAE, RMSE, MRE and RMSLE at the end. Objects with no assigned anchor
 are counted apart (`missed`): their share is the anchor recall, not a distance error.
+Objects without a usable reference distance (not finite, or <= 0) are in neither count.
 """
 
 from __future__ import annotations
@@ -55,7 +56,10 @@ def distance_stats(
     if "valid" in batch:  # padding images of the last evaluation batch
         valid = valid & batch["valid"][:, None]
     target = batch["distances"].astype(jnp.float32)
-    use = valid & has & (target > 0)
+    # Only objects with a usable reference distance count, as in the paper protocol; the
+    # same filter on `missed` keeps anchor_recall = count / (count + missed) over one set.
+    valid = valid & (target > 0) & jnp.isfinite(target)
+    use = valid & has
     w = use.astype(jnp.float32)
     safe_t = jnp.where(use, target, 1.0)
     p = jnp.where(use, pred, 1.0)

@@ -103,18 +103,25 @@ def evaluate_frames(
     stats = None
     times: list[float] = []
     n_timed = 0
+
+    def infer(batch: dict[str, np.ndarray], dev: dict[str, jax.Array]) -> list[Detections]:
+        decoded = jax.device_get(decode(predict(variables, dev["image"])))
+        return to_detections(decoded, batch["scale"], batch["image_size"],
+                             score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
+                             max_detections=ec.max_detections)
+
+    first: tuple[dict, dict] | None = None
     ds = pipeline.build_eval_dataset(frames, dc, batch_size=ec.batch_size)
     for bi, batch in enumerate(pipeline.make_iterator(ds, workers=0)):
         dev = shard_batch(batch, mesh)
         jax.block_until_ready(dev["image"])  # data loading stays outside the timing
         t0 = time.perf_counter()
-        decoded = jax.device_get(decode(predict(variables, dev["image"])))
-        dets = to_detections(decoded, batch["scale"], batch["image_size"],
-                             score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
-                             max_detections=ec.max_detections)
+        dets = infer(batch, dev)
         dt = time.perf_counter() - t0
         valid = np.asarray(batch["valid"], bool)
-        if bi > 0 and valid.all():  # the first batch compiles; padded batches would skew
+        if bi == 0:
+            first = (batch, dev)
+        elif valid.all():  # the first batch compiles; padded batches would skew
             times.append(dt)
             n_timed += int(valid.sum())
         _, st = eval_step(state, dev)
@@ -130,6 +137,16 @@ def evaluate_frames(
                 focal = float(p2[0, 0]) if p2 is not None else KITTI_FOCAL
                 baseline.add(Detections(det.boxes, det.scores, det.labels,
                                         pinhole_distances(det, names, focal), det.levels), gt)
+    retimed = False
+    if timing and not times and first is not None:
+        # A split of one batch (or one full batch and a padded one): run the first batch
+        # again, now compiled, so MIT is still reported.
+        batch, dev = first
+        t0 = time.perf_counter()
+        infer(batch, dev)
+        times.append(time.perf_counter() - t0)
+        n_timed = int(np.asarray(batch["valid"], bool).sum())
+        retimed = True
     results = evaluator.compute(include_curves=True)
     results["nms_free"] = reduce_stats(jax.device_get(stats)) if stats is not None else None
     if baseline is not None:
@@ -145,6 +162,9 @@ def evaluate_frames(
             "timed_batches": len(times),
             "what": "jitted forward + device decode + host NMS, after warm-up",
         }
+        if retimed:
+            results["timing"]["note"] = ("the split has no full batch after the first: its "
+                                         "first batch was timed again once compiled")
     else:
         results["timing"] = None
     return results

@@ -149,8 +149,9 @@ class CBAM(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
-        fc1 = nn.Dense(self.reduced, dtype=self.dtype, name="mlp_fc1")
-        fc2 = nn.Dense(c, dtype=self.dtype, name="mlp_fc2")
+        # No biases in the MLP or the spatial conv, as the reference's CBAM.
+        fc1 = nn.Dense(self.reduced, use_bias=False, dtype=self.dtype, name="mlp_fc1")
+        fc2 = nn.Dense(c, use_bias=False, dtype=self.dtype, name="mlp_fc2")
         mlp = lambda v: fc2(nn.relu(fc1(v)))  # noqa: E731
         avg = jnp.mean(x, axis=(1, 2), keepdims=True)
         mx = jnp.max(x, axis=(1, 2), keepdims=True)
@@ -158,12 +159,14 @@ class CBAM(nn.Module):
         desc = jnp.concatenate(
             [jnp.mean(x, axis=-1, keepdims=True), jnp.max(x, axis=-1, keepdims=True)], axis=-1
         )
-        att = conv(1, 7, name="spatial", dtype=self.dtype, kernel_init=kaiming_fan_out)(desc)
+        att = conv(1, 7, bias=False, name="spatial", dtype=self.dtype,
+                   kernel_init=kaiming_fan_out)(desc)
         return x * nn.sigmoid(att)
 
 
 class CBAMDistanceHead(nn.Module):
-    """4 x (3x3 conv + ReLU + CBAM), then the output conv."""
+    """4 x (3x3 conv + CBAM), then the output conv (the reference has no ReLU here: the
+    attention's sigmoid gates are the only non-linearity between the convs)."""
 
     num_anchors: int
     channels: int = 256
@@ -174,7 +177,7 @@ class CBAMDistanceHead(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         for i in range(self.depth):
-            x = nn.relu(conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype)(x))
+            x = conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype)(x)
             x = CBAM(dtype=self.dtype, name=f"cbam{i + 1}")(x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
 

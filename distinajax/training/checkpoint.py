@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -118,9 +120,22 @@ class Checkpointer:
             except Exception as e:  # noqa: BLE001 - any failure means: try the previous one
                 log.warning("checkpoint %s/%d cannot be restored (%s: %s); trying the "
                             "previous one", self.directory, step, type(e).__name__, e)
+                aside = self._move_aside(step)
                 print(f"WARNING: checkpoint step {step} in {self.directory} is corrupt or "
-                      f"partial ({type(e).__name__}: {e}); using the previous one")
+                      f"partial ({type(e).__name__}: {e}); moved to {aside}; using the "
+                      "previous one")
         return None
+
+    def _move_aside(self, step: int) -> Path:
+        """Moves a bad step out of the manager's folder (kept for inspection, never reused),
+        so the run can write that step again."""
+        src = self.directory / str(step)
+        dst = self.directory.parent / "corrupt_checkpoints" / f"{step}_{int(time.time())}"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.exists():
+            shutil.move(str(src), str(dst))
+        self.manager.reload()
+        return dst
 
     def close(self) -> None:
         self.manager.close()

@@ -177,11 +177,6 @@ def train_and_evaluate(
         config = saved
     config_lib.save(config, cfg_path)
     tc = config.train
-    if config.model.backbone_weights:
-        raise NotImplementedError(
-            "model.backbone_weights: importing converted ImageNet weights is not implemented "
-            "yet (the converter `distinajax.convert` is a separate, open piece of work)"
-        )
 
     mesh = make_mesh()
     _check_batch(tc.batch_size, "train.batch_size")
@@ -208,6 +203,18 @@ def train_and_evaluate(
     rng = jax.random.key(tc.seed)
     t0 = time.time()
     model, state = create_train_state(config, tx, rng)
+    if config.model.backbone_weights and not resume:
+        # A converted folder, a run folder or a weights file (ImageNet or a detector);
+        # what does not fit starts fresh and is reported (docs/interop.md).
+        from distinajax.interop.torch_import import init_variables_from
+
+        variables = init_variables_from(config.model.backbone_weights, config,
+                                        state.variables(), log=log)
+        state = state.replace(
+            params=variables["params"],
+            batch_stats=variables.get("batch_stats", state.batch_stats),
+            opt_state=tx.init(variables["params"]),
+        )
     replicated = NamedSharding(mesh, P())
     state = jax.device_put(state, replicated)
     jax.block_until_ready(state)
@@ -289,6 +296,8 @@ def train_and_evaluate(
                             img_s=f"{ips:.1f}", refresh=False)
         pending, t_log, n_log = [], time.time(), 0
 
+    # Seconds to sleep after each step: throttles a run for interruption tests and demos.
+    step_delay = float(os.environ.get("DISTINAJAX_STEP_DELAY", "0") or 0)
     try:
         while step < total_steps:
             batch = next(iterator)
@@ -302,6 +311,8 @@ def train_and_evaluate(
                 n_log += 1
             pending.append(metrics)
             step += 1
+            if step_delay:
+                time.sleep(step_delay)
             if bar is not None:
                 bar.update(1)
             if step % max(tc.log_every, 1) == 0:

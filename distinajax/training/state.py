@@ -46,9 +46,16 @@ def create_train_state(config: Config, tx: optax.GradientTransformation, rng: ja
             opt_state=tx.init(params),
         )
 
+    # Initialisation runs once: compiling it without XLA's backend optimisations cuts its
+    # compile time by more than half and costs well under a second of run time.
+    if isinstance(rng, jax.core.Tracer):  # under eval_shape / an outer jit
+        state = init(rng)
+    else:
+        compiled = init.lower(rng).compile(
+            compiler_options={"xla_backend_optimization_level": 0})
+        state = compiled(rng)
     if init_variables is None:
-        return model, init(rng)
-    state = init(rng)
+        return model, state
     params = init_variables.get("params", state.params)
     return model, state.replace(
         params=params,

@@ -63,7 +63,7 @@ def make_train_step(
         (_, (terms, new_stats)), grads = jax.value_and_grad(objective, has_aux=True)(
             state.params
         )
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         finite = jnp.isfinite(grad_norm)

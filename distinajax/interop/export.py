@@ -1,0 +1,155 @@
+"""`jax.export` of the inference function: images -> decoded top-k detections, no model code.
+
+The exported function is `(variables, images [b, H, W, 3] float32) -> {boxes [b, T, 4]
+canvas px, scores [b, T], labels [b, T] int32, distances [b, T] metres, levels [b, T]}`:
+the forward pass plus the device-side decode of `evaluation.postprocess.make_decode_fn`
+(sigmoid, top-k T = min(pre_nms_topk, anchors * classes), box decode). The batch size `b`
+is symbolic; the canvas (H, W) is fixed, because the anchors are computed for it. NMS is
+left to the host (`postprocess.to_detections`, or any NMS).
+
+File format (one `.npz` zip, read with `allow_pickle=False`): `__exported__` the
+serialised `jax.export.Exported` (uint8), `__meta__` a JSON description (uint8), and the
+weights as `params/...` / `batch_stats/...` arrays. Weights are arguments rather than
+constants, so the StableHLO stays small and the weights can be swapped.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import traverse_util
+
+from distinajax import config as config_lib
+from distinajax.config import Config
+
+FORMAT = "distinajax.jaxexport/1"
+OUTPUTS = ("boxes", "scores", "labels", "distances", "levels")
+# jax.default_backend() -> jax.export platform name.
+_BACKEND_TO_PLATFORM = {"cpu": "cpu", "gpu": "cuda", "cuda": "cuda", "rocm": "rocm",
+                        "tpu": "tpu"}
+
+
+def make_inference_fn(config: Config, model: Any = None):
+    """-> fn(variables, images [B, H, W, 3]) -> decoded dict (see the module docstring)."""
+    from distinajax.anchors import AnchorGenerator
+    from distinajax.evaluation.postprocess import make_decode_fn
+    from distinajax.models import build_model
+
+    model = model or build_model(config.model, config.anchors.num_anchors)
+    canvas = tuple(config.data.canvas)
+    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(canvas)
+    decode = make_decode_fn(anchors.boxes, anchors.levels, canvas,
+                            pre_nms_topk=config.eval.pre_nms_topk)
+
+    def infer(variables, images):
+        return decode(model.apply(variables, images, train=False))
+
+    return infer
+
+
+def export_inference(
+    variables: dict,
+    config: Config,
+    path: str | Path,
+    *,
+    platforms: Sequence[str] = ("cpu", "cuda"),
+    model: Any = None,
+) -> Path:
+    """Exports the jitted inference function for `platforms` and writes it with the weights.
+
+    variables: {'params', 'batch_stats'} of the model `config.model` describes.
+    platforms: jax.export platform names; lowering for one needs no such device here.
+    -> the written path (suffix kept as given, e.g. `model.jaxexport`).
+    """
+    _require_flatbuffers()
+    h, w = config.data.canvas
+    (b,) = jax.export.symbolic_shape("b")
+    images = jax.ShapeDtypeStruct((b, h, w, 3), jnp.float32)
+    # Weights as float32 numpy: the exported signature then never carries a device layout.
+    variables = jax.tree.map(lambda x: np.asarray(jax.device_get(x)), variables)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), variables)
+    fn = jax.jit(make_inference_fn(config, model))
+    exp = jax.export.export(fn, platforms=tuple(platforms))(abstract, images)
+    meta = {
+        "format": FORMAT,
+        "platforms": list(exp.platforms),
+        "canvas": [h, w],
+        "input": "images [b, H, W, 3] float32 RGB, (x / 255 - ImageNet mean) / std, "
+                 "padded bottom/right with 0",
+        "outputs": {k: str(v) for k, v in zip(
+            sorted(OUTPUTS), [a.str_short() for a in exp.out_avals], strict=True)},
+        "class_names": list(config.data.classes),
+        "pre_nms_topk": config.eval.pre_nms_topk,
+        "eval": config_lib.to_dict(config)["eval"],
+        "config": config_lib.to_dict(config),
+        "jax_version": jax.__version__,
+        "calling_convention_version": exp.calling_convention_version,
+    }
+    arrays = {"/".join(k): v for k, v in traverse_util.flatten_dict(variables).items()}
+    arrays["__exported__"] = np.frombuffer(bytes(exp.serialize()), np.uint8)
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:  # np.savez on a path would append `.npz`
+        np.savez(f, **arrays)
+    return path
+
+
+def _require_flatbuffers() -> None:
+    try:
+        import flatbuffers  # noqa: F401  (jax.export's serialisation needs it)
+    except ImportError as e:
+        raise ImportError("serialising a jax.export needs the 'flatbuffers' package: "
+                          "pip install flatbuffers") from e
+
+
+class ExportedInference:
+    """A loaded export: `model(images)` -> dict of jax arrays, no model code involved."""
+
+    def __init__(self, exported: jax.export.Exported, variables: dict, meta: dict):
+        self.exported = exported
+        self.meta = meta
+        self.canvas: tuple[int, int] = tuple(meta["canvas"])
+        self.class_names: list[str] = list(meta.get("class_names", []))
+        self.platforms: tuple[str, ...] = tuple(exported.platforms)
+        platform = _BACKEND_TO_PLATFORM.get(jax.default_backend(), jax.default_backend())
+        if platform not in self.platforms:
+            raise RuntimeError(f"this export runs on {list(self.platforms)}; the default JAX "
+                               f"backend here is {platform!r} (re-export with it in "
+                               "platforms)")
+        self.variables = jax.device_put(variables)  # once: every call reuses them
+        self._call = jax.jit(exported.call)
+
+    @property
+    def config(self) -> Config:
+        return config_lib.from_dict(self.meta["config"])
+
+    def __call__(self, images: Any) -> dict[str, jax.Array]:
+        """images [B, H, W, 3] float32 (normalised, on the canvas) -> decoded dict."""
+        shape = tuple(np.shape(images))
+        if len(shape) != 4 or shape[1:] != (*self.canvas, 3):
+            raise ValueError(f"images must be [B, {self.canvas[0]}, {self.canvas[1]}, 3], "
+                             f"got {list(shape)}")
+        return self._call(self.variables, jnp.asarray(images, jnp.float32))
+
+
+def load_exported(path: str | Path) -> ExportedInference:
+    """Reads a file written by `export_inference` -> a callable (deserialize + `.call`)."""
+    _require_flatbuffers()
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        if "__exported__" not in z.files or "__meta__" not in z.files:
+            raise ValueError(f"{path} is not a distinajax export (no __exported__/__meta__)")
+        blob = bytearray(z["__exported__"].tobytes())
+        meta = json.loads(z["__meta__"].tobytes().decode())
+        flat = {tuple(k.split("/")): z[k] for k in z.files if not k.startswith("__")}
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: unknown export format {meta.get('format')!r}")
+    exported = jax.export.deserialize(blob)
+    return ExportedInference(exported, traverse_util.unflatten_dict(flat), meta)

@@ -1,0 +1,453 @@
+"""Run a trained model on images, folders, globs or videos; paint and log the detections.
+
+    python -m distinajax.predict --workdir RUN [--checkpoint best] INPUTS... --out DIR
+        [--score 0.3] [--nms-iou 0.5] [--max-detections 100] [--batch N] [--show-gt]
+        [--max-frames N] [--jsonl predictions.jsonl]
+
+INPUTS are image files, folders (their images and videos, not recursive), glob patterns
+("frames/*.png", quoted) or video files (.mp4, .avi, .mov, .mkv). For each image an
+annotated copy `<stem>_pred<suffix>` is written to DIR; for each video an annotated
+`<stem>_pred.mp4` (codec mp4v, the source's frame rate). DIR/predictions.jsonl gets one JSON
+object per image or video frame:
+
+    {"source": path, "kind": "image" | "video", "frame": index (0 for images),
+     "height": h, "width": w, "output": annotated file,
+     "detections": [{"box": [x1, y1, x2, y2] original px, "class": name, "label": id,
+                     "score": s, "distance": metres, "level": FPN level}, ...],
+     "ground_truth": [...]  (with --show-gt, when ../label_2/<stem>.txt exists)}
+
+The network sees exactly what evaluation feeds it: `pipeline.preprocess_image` (resize,
+ImageNet normalisation, zero padding to the run's canvas) on RGB pixels, video frames
+included. Images go through the jitted model in batches of the run's eval batch size (the
+last batch padded), then the device decode (`make_decode_fn`) and host NMS (`to_detections`)
+that `evaluate.py` uses. Nothing opens a window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import sys
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distinajax.evaluation.metrics import Detections, GroundTruth
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
+DEFAULT_FPS = 10.0  # when a video does not report its frame rate
+
+
+# ------------------------------------------------------------------------------- inputs
+
+
+def is_image(path: Path) -> bool:
+    return path.suffix.lower() in IMAGE_SUFFIXES
+
+
+def is_video(path: Path) -> bool:
+    return path.suffix.lower() in VIDEO_SUFFIXES
+
+
+def collect_inputs(inputs: Sequence[str]) -> list[Path]:
+    """Expands files, folders and glob patterns into a list of image/video paths.
+
+    Order: as given, folders and globs sorted; duplicates dropped. Raises FileNotFoundError
+    for an input that names nothing, ValueError for a file of an unknown kind.
+    """
+    out: list[Path] = []
+    seen: set[Path] = set()
+
+    def add(path: Path) -> None:
+        key = path.resolve()
+        if key not in seen:
+            seen.add(key)
+            out.append(path)
+
+    for item in inputs:
+        path = Path(item).expanduser()
+        if path.is_dir():
+            for p in sorted(path.iterdir()):
+                if p.is_file() and (is_image(p) or is_video(p)):
+                    add(p)
+        elif path.is_file():
+            if not (is_image(path) or is_video(path)):
+                raise ValueError(f"{path}: not an image ({', '.join(IMAGE_SUFFIXES)}) or a "
+                                 f"video ({', '.join(VIDEO_SUFFIXES)})")
+            add(path)
+        else:
+            matches = [Path(m) for m in sorted(glob.glob(str(path), recursive=True))]
+            matches = [m for m in matches if m.is_file() and (is_image(m) or is_video(m))]
+            if not matches:
+                raise FileNotFoundError(f"{item}: no such file or folder, and no image or "
+                                        "video matches it as a pattern")
+            for m in matches:
+                add(m)
+    return out
+
+
+def read_image_bgr(path: Path) -> np.ndarray | None:
+    """[h, w, 3] uint8 BGR, or None when the file cannot be decoded."""
+    try:
+        data = np.fromfile(path, np.uint8)  # cv2.imread mishandles non-ASCII paths
+    except OSError:
+        return None
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    return image if image is not None and image.size else None
+
+
+def write_image(path: Path, image_bgr: np.ndarray) -> None:
+    ok, buf = cv2.imencode(path.suffix or ".png", image_bgr)
+    if not ok:
+        raise OSError(f"cannot encode {path}")
+    buf.tofile(path)
+
+
+def kitti_label_path(image_path: Path) -> Path:
+    """ROOT/image_2/ID.png -> ROOT/label_2/ID.txt (the KITTI layout)."""
+    return image_path.parent.parent / "label_2" / f"{image_path.stem}.txt"
+
+
+def load_ground_truth(image_path: Path, image_size: tuple[int, int], config: Any
+                      ) -> GroundTruth | None:
+    """The KITTI label next to an image as GroundTruth (None when there is none). Objects
+    that fail to parse are left out (collect mode)."""
+    from distinajax.data.kitti import parse_label_text
+
+    label = kitti_label_path(image_path)
+    if not label.is_file():
+        return None
+    dc = config.data
+    boxes, labels, dists, ignore = parse_label_text(
+        label.read_bytes(), label, classes=dc.classes, class_map=dc.class_map,
+        distance_target=dc.distance_target, image_size=image_size, on_error="collect",
+    )  # fmt: skip
+    return GroundTruth(boxes, labels, dists, ignore)
+
+
+# ------------------------------------------------------------------------------ predictor
+
+
+class Predictor:
+    """A restored run, ready for batched inference on RGB images of any size.
+
+    predict_batch(images) -> Detections per image (boxes in that image's pixels).
+    """
+
+    def __init__(
+        self,
+        workdir: str | Path,
+        checkpoint: str | int = "best",
+        *,
+        score_threshold: float = 0.3,
+        nms_iou: float = 0.5,
+        max_detections: int = 100,
+        batch_size: int | None = None,
+    ):
+        from distinajax.anchors import AnchorGenerator
+        from distinajax.evaluation.postprocess import make_decode_fn
+        from distinajax.evaluation.runner import restore_run
+        from distinajax.training.step import make_predict_fn
+
+        self.config, model, state, self.step = restore_run(workdir, checkpoint)
+        self.checkpoint = checkpoint
+        self.class_names = list(self.config.data.classes)
+        self.canvas = tuple(self.config.data.canvas)
+        self.batch_size = int(batch_size or self.config.eval.batch_size)
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size={self.batch_size} must be >= 1")
+        self.score_threshold = float(score_threshold)
+        self.nms_iou = float(nms_iou)
+        self.max_detections = int(max_detections)
+        anchors = AnchorGenerator.from_config(self.config.anchors, self.config.model.levels)(
+            self.canvas)
+        self._variables = state.variables()
+        self._forward = make_predict_fn(model)
+        self._decode = make_decode_fn(anchors.boxes, anchors.levels, self.canvas,
+                                      pre_nms_topk=self.config.eval.pre_nms_topk)
+
+    def preprocess(self, image_rgb: np.ndarray) -> tuple[np.ndarray, float]:
+        """[h, w, 3] uint8 RGB -> ([H, W, 3] float32 canvas, scale): the eval transform."""
+        from distinajax.data.pipeline import preprocess_image
+
+        return preprocess_image(image_rgb, self.config.data)
+
+    def predict_batch(self, images_rgb: Sequence[np.ndarray]) -> list[Detections]:
+        """Up to `batch_size` RGB uint8 images -> their Detections (original pixels).
+
+        The batch is padded to `batch_size` with blank canvases so one compiled shape
+        serves every call.
+        """
+        n = len(images_rgb)
+        if not 0 < n <= self.batch_size:
+            raise ValueError(f"predict_batch takes 1..{self.batch_size} images, got {n}")
+        h, w = self.canvas
+        canvas = np.zeros((self.batch_size, h, w, 3), np.float32)
+        scales = np.ones((self.batch_size,), np.float32)
+        sizes = np.tile(np.asarray([[h, w]], np.int32), (self.batch_size, 1))
+        for i, img in enumerate(images_rgb):
+            canvas[i], scales[i] = self.preprocess(img)
+            sizes[i] = img.shape[:2]
+        decoded = jax.device_get(self._decode(self._forward(self._variables,
+                                                            jnp.asarray(canvas))))
+        from distinajax.evaluation.postprocess import to_detections
+
+        dets = to_detections(
+            {k: np.asarray(v)[:n] for k, v in decoded.items()}, scales[:n], sizes[:n],
+            score_threshold=self.score_threshold, iou_threshold=self.nms_iou,
+            max_detections=self.max_detections,
+        )  # fmt: skip
+        return dets
+
+    def predict(self, images_rgb: Iterable[np.ndarray]) -> Iterator[Detections]:
+        """Any number of RGB images, in batches -> Detections, in order."""
+        for chunk in _chunks(images_rgb, self.batch_size):
+            yield from self.predict_batch(chunk)
+
+
+def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
+    chunk: list[Any] = []
+    for item in items:
+        chunk.append(item)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+# ------------------------------------------------------------------------------- records
+
+
+def _r(x: float, digits: int) -> float:
+    return round(float(x), digits)
+
+
+def detection_records(det: Detections, class_names: Sequence[str]) -> list[dict[str, Any]]:
+    """One JSON-ready dict per detection, highest score first."""
+    out = []
+    for i in np.argsort(-det.scores, kind="stable"):
+        label = int(det.labels[i])
+        out.append({
+            "box": [_r(v, 2) for v in det.boxes[i]],
+            "class": class_names[label] if 0 <= label < len(class_names) else str(label),
+            "label": label,
+            "score": _r(det.scores[i], 4),
+            "distance": _r(det.distances[i], 3),
+            "level": int(det.levels[i]),
+        })  # fmt: skip
+    return out
+
+
+def ground_truth_records(gt: GroundTruth, class_names: Sequence[str]) -> list[dict[str, Any]]:
+    return [
+        {"box": [_r(v, 2) for v in b], "class": class_names[int(c)], "label": int(c),
+         "distance": _r(d, 3)}
+        for b, c, d in zip(gt.boxes, gt.labels, gt.distances, strict=True)
+    ]
+
+
+def frame_record(
+    source: Path, kind: str, frame: int, image_shape: tuple[int, ...], det: Detections,
+    class_names: Sequence[str], output: Path | None, gt: GroundTruth | None = None,
+) -> dict[str, Any]:
+    rec: dict[str, Any] = {
+        "source": str(source),
+        "kind": kind,
+        "frame": int(frame),
+        "height": int(image_shape[0]),
+        "width": int(image_shape[1]),
+        "output": None if output is None else str(output),
+        "detections": detection_records(det, class_names),
+    }
+    if gt is not None:
+        rec["ground_truth"] = ground_truth_records(gt, class_names)
+    return rec
+
+
+class _Names:
+    """Unique output names in one folder: `<stem>_pred<suffix>`, then `_pred_1`, ..."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir = out_dir
+        self.used: set[str] = set()
+
+    def __call__(self, source: Path, suffix: str) -> Path:
+        base, k = f"{source.stem}_pred", 0
+        name = f"{base}{suffix}"
+        while name in self.used:
+            k += 1
+            name = f"{base}_{k}{suffix}"
+        self.used.add(name)
+        return self.out_dir / name
+
+
+# ------------------------------------------------------------------------------- drivers
+
+
+def predict_images(
+    predictor: Predictor, paths: Sequence[Path], out_dir: Path, jsonl: IO[str], names: _Names,
+    *, show_gt: bool = False, log=print,
+) -> tuple[int, int, list[str]]:
+    """-> (images done, detections, errors). One JSONL line and one picture per image."""
+    from distinajax.evaluation.draw import draw_detections
+
+    done = n_det = 0
+    errors: list[str] = []
+    for chunk in _chunks(paths, predictor.batch_size):
+        loaded = []
+        for p in chunk:
+            bgr = read_image_bgr(p)
+            if bgr is None:
+                errors.append(f"{p}: cannot read or decode the image")
+                log(f"warning: {errors[-1]}; skipped")
+                continue
+            loaded.append((p, bgr))
+        if not loaded:
+            continue
+        dets = predictor.predict_batch([cv2.cvtColor(b, cv2.COLOR_BGR2RGB) for _, b in loaded])
+        for (p, bgr), det in zip(loaded, dets, strict=True):
+            gt = load_ground_truth(p, bgr.shape[:2], predictor.config) if show_gt else None
+            out_path = names(p, p.suffix.lower())
+            write_image(out_path, draw_detections(bgr, det, predictor.class_names,
+                                                  ground_truth=gt))
+            rec = frame_record(p, "image", 0, bgr.shape, det, predictor.class_names, out_path, gt)
+            jsonl.write(json.dumps(rec) + "\n")
+            done += 1
+            n_det += len(det)
+    return done, n_det, errors
+
+
+def _video_frames(cap: cv2.VideoCapture, max_frames: int) -> Iterator[np.ndarray]:
+    n = 0
+    while not max_frames or n < max_frames:
+        ok, frame = cap.read()
+        if not ok:
+            return
+        n += 1
+        yield frame
+
+
+def predict_video(
+    predictor: Predictor, path: Path, out_path: Path, jsonl: IO[str], *, max_frames: int = 0,
+) -> tuple[int, int]:
+    """Annotates every frame of a video into `out_path` (mp4v) -> (frames, detections)."""
+    from distinajax.evaluation.draw import draw_detections
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise OSError(f"{path}: OpenCV cannot open the video")
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    fps = fps if fps and np.isfinite(fps) and fps > 0 else DEFAULT_FPS
+    writer: cv2.VideoWriter | None = None
+    index = n_det = 0
+    try:
+        for chunk in _chunks(_video_frames(cap, max_frames), predictor.batch_size):
+            # Frames come BGR from OpenCV; the network was trained on RGB.
+            dets = predictor.predict_batch([cv2.cvtColor(f, cv2.COLOR_BGR2RGB) for f in chunk])
+            for frame, det in zip(chunk, dets, strict=True):
+                if writer is None:
+                    h, w = frame.shape[:2]
+                    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*"mp4v"),
+                                             fps, (w, h))
+                    if not writer.isOpened():
+                        raise OSError(f"{out_path}: OpenCV cannot write an mp4v video")
+                writer.write(draw_detections(frame, det, predictor.class_names))
+                rec = frame_record(path, "video", index, frame.shape, det,
+                                   predictor.class_names, out_path)
+                jsonl.write(json.dumps(rec) + "\n")
+                index += 1
+                n_det += len(det)
+    finally:
+        cap.release()
+        if writer is not None:
+            writer.release()
+    return index, n_det
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m distinajax.predict",
+        description="Detect objects and their distances in images or videos with a trained run.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="image files, folders, glob patterns or video files")
+    p.add_argument("--workdir", required=True, help="the run directory of train.py")
+    p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--score", type=float, default=0.3, help="score threshold (default 0.3)")
+    p.add_argument("--nms-iou", type=float, default=0.5, help="NMS IoU threshold (default 0.5)")
+    p.add_argument("--max-detections", type=int, default=100,
+                   help="detections kept per image after NMS (default 100)")
+    p.add_argument("--batch", type=int, default=None,
+                   help="images per forward pass (default: the run's eval.batch_size)")
+    p.add_argument("--max-frames", type=int, default=0,
+                   help="frames read from each video (0: all)")
+    p.add_argument("--show-gt", action="store_true",
+                   help="also draw the KITTI ground truth found at ../label_2/<id>.txt")
+    p.add_argument("--jsonl", default="predictions.jsonl",
+                   help="name of the JSON-lines file in --out (default predictions.jsonl)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        paths = collect_inputs(args.inputs)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not paths:
+        print("error: no images or videos in the inputs", file=sys.stderr)
+        return 2
+    checkpoint: str | int = int(args.checkpoint) if args.checkpoint.isdigit() else args.checkpoint
+    try:
+        predictor = Predictor(args.workdir, checkpoint, score_threshold=args.score,
+                              nms_iou=args.nms_iou, max_detections=args.max_detections,
+                              batch_size=args.batch)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = _Names(out_dir)
+    images = [p for p in paths if is_image(p)]
+    videos = [p for p in paths if is_video(p)]
+    t0 = time.perf_counter()
+    n_frames = n_det = 0
+    errors: list[str] = []
+    warn = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
+    with (out_dir / args.jsonl).open("w", encoding="utf-8") as jsonl:
+        if images:
+            done, det, errs = predict_images(predictor, images, out_dir, jsonl, names,
+                                             show_gt=args.show_gt, log=warn)
+            n_frames, n_det, errors = n_frames + done, n_det + det, errors + errs
+        for v in videos:
+            try:
+                done, det = predict_video(predictor, v, names(v, ".mp4"), jsonl,
+                                          max_frames=args.max_frames)
+            except OSError as e:
+                errors.append(str(e))
+                warn(f"warning: {e}; skipped")
+                continue
+            n_frames, n_det = n_frames + done, n_det + det
+    dt = time.perf_counter() - t0
+    print(f"{predictor.config.name} @ step {predictor.step}: {n_frames} frames "
+          f"({len(images)} images, {len(videos)} videos), {n_det} detections with score > "
+          f"{args.score}, {dt:.1f} s ({n_frames / max(dt, 1e-9):.1f} frames/s incl. compile "
+          f"and I/O); wrote {out_dir / args.jsonl}")
+    if errors:
+        print(f"{len(errors)} input(s) failed:\n  " + "\n  ".join(errors), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,71 @@
+"""Configs: presets, overrides coerced to field types, clear errors, round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from distinajax import config as config_lib
+from distinajax import losses
+from distinajax.config import ConfigError
+
+
+def test_presets_load_and_round_trip(tmp_path):
+    for name in ("tiny", "quickstart", "distinanet", "distinanet_bboxext"):
+        cfg = config_lib.load_preset(name)
+        path = tmp_path / f"{name}.json"
+        config_lib.save(cfg, path)
+        assert config_lib.load(path) == cfg
+    assert config_lib.load_preset("distinanet_bboxext").model.variant == "bboxext"
+    paper = config_lib.load_preset("distinanet")
+    assert (paper.model.depth, paper.model.distance_head, paper.loss.distance_loss) == (
+        101, "bottleneck", "huber")
+    assert (paper.optim.learning_rate, paper.train.batch_size, paper.train.epochs,
+            paper.train.patience) == (5e-5, 1, 200, 20)
+
+
+def test_unknown_preset_lists_known():
+    with pytest.raises(ConfigError, match="known presets"):
+        config_lib.load_preset("nope")
+
+
+def test_overrides_are_coerced_to_field_types():
+    cfg = config_lib.apply_overrides(config_lib.Config(), [
+        "model.depth=50", "model.levels=3,4,5", "optim.learning_rate=2e-4",
+        "train.skip_nonfinite=true", "data.canvas=(160, 512)", "loss.distance_loss=l1",
+        "data.class_map=Van:Car,Misc:ignore",
+    ])
+    assert cfg.model.depth == 50
+    assert cfg.model.levels == (3, 4, 5)
+    assert cfg.optim.learning_rate == pytest.approx(2e-4)
+    assert cfg.train.skip_nonfinite is True
+    assert cfg.data.canvas == (160, 512)
+    assert cfg.data.class_map == (("Van", "Car"), ("Misc", "ignore"))
+
+
+@pytest.mark.parametrize("override, message", [
+    ("model.depth=19", r"choose one of \[18, 34, 50, 101, 152\]"),
+    ("model.distance_head=big", "bottleneck"),
+    ("model.colour=red", "unknown key 'colour'.*valid"),
+    ("modle.depth=18", "unknown config section 'modle'"),
+    ("train.batch_size=two", "expected int"),
+    ("train.progress=maybe", "expected a boolean"),
+    ("model.levels=2,3", "each level must be one of"),
+    ("data.canvas=100,320", "multiples of 32"),
+    ("loss.distance_loss=l3", "huber"),
+    ("depth=18", "section.key=value"),
+])
+def test_bad_overrides_fail_with_the_valid_choices(override, message):
+    with pytest.raises(ConfigError, match=message):
+        config_lib.apply_overrides(config_lib.Config(), [override])
+
+
+def test_distance_loss_names_match_registry():
+    assert sorted(config_lib.DISTANCE_LOSS_NAMES) == sorted(losses.DISTANCE_LOSSES)
+
+
+def test_config_is_frozen():
+    cfg = config_lib.Config()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.model.depth = 50  # type: ignore[misc]

@@ -1,0 +1,118 @@
+"""End to end: the tiny model, targets and loss together can fit one fixed batch.
+
+A jitted `value_and_grad` of the total loss (matching inside), batch norm with mutable
+running averages, Adam. If any piece were wired wrong (anchor order vs head order, target
+encoding, loss signs, a stopped gradient) the loss would not fall this fast.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from distinajax.anchors import AnchorGenerator
+from distinajax.config import LossConfig, ModelConfig
+from distinajax.losses import make_detection_loss
+from distinajax.matching import Matcher, assign_targets
+from distinajax.models import build_model, init_variables
+
+CANVAS = (32, 64)
+LEVELS = (3, 4)  # fewer levels and head convs: the compile is most of this test's time
+STEPS = 20
+CONFIG = ModelConfig(depth=18, fpn_channels=32, head_channels=32, head_convs=2, levels=LEVELS,
+                     num_classes=2, norm="batch", distance_head="base")
+# (image, slot, box x1y1x2y2, class, distance in metres); slot 1 of image 1 stays padding.
+OBJECTS = [
+    (0, 0, (4, 4, 36, 28), 0, 10.0),
+    (0, 1, (36, 2, 60, 30), 1, 25.0),
+    (1, 0, (16, 4, 48, 30), 1, 18.0),
+]
+
+
+def make_batch() -> tuple[np.ndarray, dict[str, jnp.ndarray]]:
+    """Noise images with a bright (class 0) or dark (class 1) rectangle on every box."""
+    boxes = np.zeros((2, 2, 4), np.float32)
+    labels = np.zeros((2, 2), np.int32)
+    distances = np.zeros((2, 2), np.float32)
+    valid = np.zeros((2, 2), bool)
+    images = np.random.default_rng(16).normal(0, 0.3, (2, *CANVAS, 3)).astype(np.float32)
+    for i, j, box, label, dist in OBJECTS:
+        boxes[i, j], labels[i, j], distances[i, j], valid[i, j] = box, label, dist, True
+        x1, y1, x2, y2 = box
+        images[i, y1:y2, x1:x2] += 2.0 if label == 0 else -2.0
+    batch = {"boxes": boxes, "labels": labels, "distances": distances, "box_valid": valid}
+    return images, jax.tree.map(jnp.asarray, batch)
+
+
+@pytest.fixture(scope="module")
+def history():
+    model = build_model(CONFIG)
+    anchors = jnp.asarray(AnchorGenerator(LEVELS)(CANVAS).boxes)
+    matcher = Matcher()
+    loss_fn = make_detection_loss(LossConfig())
+    images, batch = make_batch()
+    # An RBG key compiles init much faster than threefry on CPU; any generic values do.
+    variables = init_variables(model, jax.random.key(16, impl="unsafe_rbg"), CANVAS)
+    params, stats = variables["params"], variables["batch_stats"]
+    tx = optax.adam(1e-3)
+    opt_state = tx.init(params)
+
+    def loss(params, stats):
+        targets = assign_targets(anchors, batch, matcher)
+        out, upd = model.apply({"params": params, "batch_stats": stats}, images, train=True,
+                               mutable=["batch_stats"])
+        total, terms = loss_fn(out, targets)
+        return total, (terms, upd["batch_stats"], targets["matches"])
+
+    @jax.jit
+    def step(params, stats, opt_state):
+        (_, (terms, stats, matches)), grads = jax.value_and_grad(loss, has_aux=True)(
+            params, stats
+        )
+        updates, opt_state = tx.update(grads, opt_state, params)
+        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+        return optax.apply_updates(params, updates), stats, opt_state, terms, matches, finite
+
+    terms_seen, finite_seen, matches = [], [], None
+    first_stats = stats
+    for _ in range(STEPS):
+        params, stats, opt_state, terms, matches, finite = step(params, stats, opt_state)
+        terms_seen.append({k: float(v) for k, v in terms.items()})
+        finite_seen.append(bool(finite))
+    return {"terms": terms_seen, "finite": finite_seen, "matches": np.asarray(matches),
+            "stats": (first_stats, stats)}
+
+
+def test_every_object_has_positive_anchors(history) -> None:
+    # Otherwise the fit below would say nothing about the box and distance terms.
+    matches = history["matches"]
+    for i, j, *_ in OBJECTS:
+        assert np.sum(matches[i] == j) >= 1, (i, j)
+    assert history["terms"][0]["num_pos"] > 0
+
+
+def test_total_loss_falls(history) -> None:
+    terms = history["terms"]
+    first, last = terms[0]["loss"], terms[-1]["loss"]
+    assert all(np.isfinite(t["loss"]) for t in terms) and all(history["finite"])
+    assert last < 0.5 * first, [round(t["loss"], 3) for t in terms]
+    assert terms[-1]["box"] < 0.5 * terms[0]["box"]
+    assert terms[-1]["cls"] < terms[0]["cls"]
+
+
+def test_distance_loss_falls(history) -> None:
+    terms = history["terms"]
+    assert terms[0]["distance"] > 1.0  # distances of 10-25 m against an output of ~0
+    assert terms[-1]["distance"] < 0.5 * terms[0]["distance"], [
+        round(t["distance"], 3) for t in terms
+    ]
+
+
+def test_batch_norm_running_averages_move_in_training(history) -> None:
+    before, after = history["stats"]
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), before, after)
+    assert moved["backbone"]["bn1"]["mean"] > 0 and moved["backbone"]["bn1"]["var"] > 0
+    assert all(np.isfinite(v) for v in jax.tree.leaves(moved))

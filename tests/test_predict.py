@@ -1,0 +1,193 @@
+"""`python -m distinajax.predict` on images and a video, the input expansion and the drawing."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from distinajax import config as config_lib
+from distinajax.evaluation.draw import (
+    GT_COLOR,
+    class_color,
+    detection_text,
+    draw_detections,
+    format_distance,
+)
+from distinajax.evaluation.metrics import Detections, GroundTruth
+from distinajax.predict import collect_inputs, kitti_label_path, main
+
+ROOT = Path(__file__).resolve().parents[1]
+KITTI_SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_sample"
+N_IMAGES, N_FRAMES = 3, 5
+DET_FIELDS = {"box", "class", "label", "score", "distance", "level"}
+
+
+def make_run(workdir: Path) -> Path:
+    """A run directory holding the tiny model's initial state as its 'best' checkpoint:
+    enough for predict (what it paints does not depend on training)."""
+    from distinajax.training.checkpoint import Checkpointer
+    from distinajax.training.optim import make_optimizer
+    from distinajax.training.state import create_train_state
+
+    cfg = config_lib.load_preset("tiny")
+    workdir.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, workdir / "config.json")
+    tx, _ = make_optimizer(cfg.optim, 1)
+    _, state = create_train_state(cfg, tx, jax.random.key(0))
+    ckpt = Checkpointer(workdir / "checkpoints", metric=cfg.train.early_stop_metric,
+                        mode=cfg.train.early_stop_mode)
+    try:
+        ckpt.save(0, state, {}, {"step": 0}, metrics={cfg.train.early_stop_metric: 1.0})
+    finally:
+        ckpt.close()
+    return workdir
+
+
+def make_images(root: Path) -> list[Path]:
+    """3 KITTI frames from kitti_sample when present, else generated PNGs in the KITTI
+    layout (image_2/ + label_2/) of two sizes."""
+    if KITTI_SAMPLE.is_dir():
+        return sorted((KITTI_SAMPLE / "image_2").glob("*.png"))[:N_IMAGES]
+    rng = np.random.default_rng(0)
+    (root / "image_2").mkdir(parents=True)
+    (root / "label_2").mkdir()
+    paths = []
+    for i, (h, w) in enumerate([(150, 480), (200, 300), (150, 480)]):
+        img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        cv2.rectangle(img, (40, 50), (140, 120), (20, 20, 200), cv2.FILLED)
+        path = root / "image_2" / f"{i:06d}.png"
+        cv2.imwrite(str(path), img)
+        (root / "label_2" / f"{i:06d}.txt").write_text(
+            "Car 0.00 0 0.0 40.0 50.0 140.0 120.0 1.5 1.6 3.9 1.0 1.6 12.5 0.0\n")
+        paths.append(path)
+    return paths
+
+
+def make_video(path: Path) -> Path:
+    """N_FRAMES frames, 320 x 120, a square moving right (mp4v)."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 5.0, (320, 120))
+    assert writer.isOpened()
+    for i in range(N_FRAMES):
+        frame = np.full((120, 320, 3), 90, np.uint8)
+        cv2.rectangle(frame, (20 + 40 * i, 30), (80 + 40 * i, 90), (30, 180, 30), cv2.FILLED)
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+@pytest.fixture(scope="module")
+def predicted(tmp_path_factory):
+    """One predict run over N_IMAGES images and one video (one model compile)."""
+    tmp = tmp_path_factory.mktemp("predict")
+    run = make_run(tmp / "run")
+    images = make_images(tmp / "data")
+    video = make_video(tmp / "clip.mp4")
+    out = tmp / "out"
+    # Score 0: an untrained model scores ~0.01 everywhere, and detections must exist to be
+    # painted and logged; max 4 per image keeps the pictures legible.
+    rc = main(["--workdir", str(run), *map(str, images), str(video), "--out", str(out),
+               "--score", "0", "--max-detections", "4", "--show-gt"])
+    lines = (out / "predictions.jsonl").read_text().splitlines()
+    return images, video, out, rc, [json.loads(x) for x in lines]
+
+
+def test_predict_exit_code_and_line_count(predicted):
+    _, _, _, rc, records = predicted
+    assert rc == 0
+    assert len(records) == N_IMAGES + N_FRAMES
+
+
+def test_predict_image_records(predicted):
+    images, _, out, _, records = predicted
+    recs = [r for r in records if r["kind"] == "image"]
+    assert [r["source"] for r in recs] == [str(p) for p in images]
+    for rec, path in zip(recs, images, strict=True):
+        src = cv2.imread(str(path))
+        assert (rec["height"], rec["width"]) == src.shape[:2] and rec["frame"] == 0
+        assert 0 < len(rec["detections"]) <= 4
+        scores = [d["score"] for d in rec["detections"]]
+        assert scores == sorted(scores, reverse=True)
+        for d in rec["detections"]:
+            assert set(d) == DET_FIELDS
+            x1, y1, x2, y2 = d["box"]  # original pixels, inside the image
+            assert 0 <= x1 <= x2 <= rec["width"] and 0 <= y1 <= y2 <= rec["height"]
+            assert 3 <= d["level"] <= 7 and isinstance(d["class"], str)
+        assert len(rec["ground_truth"]) >= 1  # --show-gt found ../label_2/<id>.txt
+        painted = cv2.imread(rec["output"])
+        assert Path(rec["output"]).parent == out and painted.shape == src.shape
+        assert np.any(painted != src)
+
+
+def test_predict_video_records_and_output(predicted):
+    _, video, out, _, records = predicted
+    recs = [r for r in records if r["kind"] == "video"]
+    assert [r["frame"] for r in recs] == list(range(N_FRAMES))
+    assert all(r["source"] == str(video) for r in recs)
+    assert all((r["height"], r["width"]) == (120, 320) for r in recs)
+    assert all(set(d) == DET_FIELDS for r in recs for d in r["detections"])
+    cap = cv2.VideoCapture(recs[0]["output"])
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    assert Path(recs[0]["output"]).parent == out and len(frames) == N_FRAMES
+    assert frames[0].shape == (120, 320, 3)
+
+
+def test_collect_inputs(tmp_path):
+    for name in ("b.png", "a.jpg", "c.mp4", "notes.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "d.png").write_bytes(b"x")
+    folder = collect_inputs([str(tmp_path)])
+    assert [p.name for p in folder] == ["a.jpg", "b.png", "c.mp4"]  # sorted, not recursive
+    both = collect_inputs([str(tmp_path / "*.png"), str(tmp_path / "b.png"),
+                           str(tmp_path / "**" / "*.png")])
+    assert [p.name for p in both] == ["b.png", "d.png"]  # duplicates dropped
+    with pytest.raises(FileNotFoundError):
+        collect_inputs([str(tmp_path / "missing*.png")])
+    with pytest.raises(ValueError):
+        collect_inputs([str(tmp_path / "notes.txt")])
+    assert kitti_label_path(Path("/r/image_2/000007.png")) == Path("/r/label_2/000007.txt")
+
+
+def test_main_reports_bad_inputs(tmp_path, capsys):
+    assert main(["--workdir", str(tmp_path), str(tmp_path / "nope.png"), "--out",
+                 str(tmp_path / "o")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_draw_detections_paints_box_and_label():
+    img = np.full((120, 400, 3), 40, np.uint8)
+    det = Detections(boxes=[[100.0, 50.0, 200.0, 110.0], [0.0, 0.0, 30.0, 20.0]],
+                     scores=[0.9, 0.5], labels=[0, 3], distances=[12.34, 3.0])
+    gt = GroundTruth(boxes=[[300.0, 30.0, 380.0, 80.0]], labels=[1], distances=[20.0])
+    out = draw_detections(img, det, ["Car", "Van", "Truck", "Pedestrian"], ground_truth=gt)
+    assert out.shape == img.shape and np.array_equal(img, np.full_like(img, 40))  # a copy
+    assert tuple(out[80, 100]) == class_color(0)  # left edge of the Car box
+    assert tuple(out[110, 150]) == class_color(0)  # bottom edge
+    assert tuple(out[55, 340]) == (40, 40, 40)  # inside the GT box: untouched
+    assert tuple(out[55, 300]) == GT_COLOR  # its left edge
+    # Labels: filled in the class colour above the box / inside at the image top.
+    label = out[30:50, 100:200].reshape(-1, 3)
+    assert np.sum(np.all(label == class_color(0), axis=1)) > 200
+    assert np.sum(np.all(out[0:20, 0:60].reshape(-1, 3) == class_color(3), axis=1)) > 50
+    assert tuple(out[115, 10]) == (40, 40, 40)  # far from everything: untouched
+    assert detection_text("Car", 0.9, 12.34) == "Car 0.90 12.3 m"
+    assert format_distance(float("nan")) == "? m"
+
+
+def test_top_level_wrapper_help():
+    res = subprocess.run([sys.executable, str(ROOT / "predict.py"), "--help"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 0 and "--workdir" in res.stdout and "--max-detections" in res.stdout
