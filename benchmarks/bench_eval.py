@@ -73,21 +73,13 @@ def reference_postprocess(
     return b, s[order], np.concatenate(keep_l)[order], np.concatenate(keep_d)[order], candidates
 
 
-def _timed(fn, repeats: int) -> list[float]:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return times
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--depth", type=int, default=18)
     p.add_argument("--canvas", type=int, nargs=2, default=[160, 512], metavar=("H", "W"))
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--iters", type=int, default=4, help="timed batches of B images per row")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved repeats; best is kept")
     p.add_argument("--width", type=int, default=256, help="FPN and head channels")
     p.add_argument("--head-convs", type=int, default=4)
     p.add_argument("--candidates", type=int, default=500,
@@ -145,62 +137,72 @@ def main() -> None:
     jax.block_until_ready(decode(forward(variables, singles[0])))
     compile_s["batch1"] = time.perf_counter() - t0
 
-    stats: dict[str, dict[str, float]] = {}
-
-    def run_reference() -> None:
+    def run_reference() -> dict[str, float]:
         cand = kept = 0
+        t_fwd = t_post = 0.0
         for x in singles:
-            out = jax.device_get(forward(variables, x))
-            out = {k: np.asarray(v[0]) for k, v in out.items()}
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(forward(variables, x))
+            t1 = time.perf_counter()
+            out = {k: np.asarray(v[0]) for k, v in jax.device_get(out).items()}
             b, *_, c = reference_postprocess(
                 out, anchors.boxes, canvas, scale, size, score_threshold=args.score,
                 nms_iou=args.nms_iou, max_det=args.max_det)
+            t_fwd, t_post = t_fwd + t1 - t0, t_post + time.perf_counter() - t1
             cand, kept = cand + c, kept + len(b)
-        stats["reference"] = {"candidates": cand / n_img, "kept": kept / n_img}
+        return {"forward": t_fwd, "post": t_post, "candidates": cand, "kept": kept}
 
-    def run_ours(inputs: list[jax.Array], name: str) -> None:
+    def run_ours(inputs: list[jax.Array]) -> dict[str, float]:
         cand = kept = 0
+        t_fwd = t_post = 0.0
         for x in inputs:
-            dec = jax.device_get(decode(forward(variables, x)))
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(forward(variables, x))
+            t1 = time.perf_counter()
+            dec = jax.device_get(decode(out))
             n = x.shape[0]
             dets = to_detections(dec, np.full(n, scale), np.tile([size], (n, 1)), **nms_kw)
+            t_fwd, t_post = t_fwd + t1 - t0, t_post + time.perf_counter() - t1
             cand += int(np.sum(dec["scores"] > args.score))
             kept += sum(len(d) for d in dets)
-        stats[name] = {"candidates": cand / n_img, "kept": kept / n_img}
+        return {"forward": t_fwd, "post": t_post, "candidates": cand, "kept": kept}
 
     rows = {
-        "reference": lambda: run_reference(),
-        "batch1": lambda: run_ours(singles, "batch1"),
-        f"batch{bsz}": lambda: run_ours(batches, f"batch{bsz}"),
+        "reference": run_reference,
+        "batch1": lambda: run_ours(singles),
+        f"batch{bsz}": lambda: run_ours(batches),
     }
-    run_reference()  # warm-up of the batch-1 path outside cv2/numpy first-call costs
-    results = {}
-    for name, fn in rows.items():
-        results[name] = min(_timed(fn, 2))  # best of 2 passes over all images
-    fwd1 = min(_timed(lambda: [jax.block_until_ready(forward(variables, x)) for x in singles], 2))
-    fwdb = min(_timed(lambda: [jax.block_until_ready(forward(variables, x)) for x in batches], 2))
+    run_reference()  # warm-up: first calls of cv2 / numpy paths
+    # Rounds interleave the rows so that a change in machine load hits all of them; each
+    # row keeps its fastest round.
+    best: dict[str, dict[str, float]] = {}
+    for _ in range(args.rounds):
+        for name, fn in rows.items():
+            r = fn()
+            if name not in best or r["forward"] + r["post"] < sum(
+                    best[name][k] for k in ("forward", "post")):
+                best[name] = r
 
     dev = jax.devices()[0]
     print(f"ResNet-{args.depth} DistinaNet, FPN/head width {args.width}, {args.head_convs} head "
           f"convs, canvas {canvas[0]}x{canvas[1]}, {anchors.num} anchors x "
-          f"{mcfg.num_classes} classes; {n_img} images per row; {dev.platform} "
-          f"({dev.device_kind}), {jax.device_count()} device(s)")
+          f"{mcfg.num_classes} classes; {n_img} images per row, best of {args.rounds} "
+          f"rounds; {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s)")
     print(f"compile (forward+decode): batch {bsz} {compile_s['batchB']:.1f} s, batch 1 "
           f"{compile_s['batch1']:.1f} s (not in the timings)\n")
-    ref = results["reference"]
-    head = f"{'path':10s} {'images/s':>9s} {'ms/image':>9s} {'speed-up':>9s} " \
-           f"{'cand/img':>9s} {'kept/img':>9s}"
+    ref = best["reference"]["forward"] + best["reference"]["post"]
+    head = (f"{'path':10s} {'images/s':>9s} {'ms/image':>9s} {'forward':>9s} {'post':>9s} "
+            f"{'speed-up':>9s} {'cand/img':>9s} {'kept/img':>9s}")
     print(head)
     print("-" * len(head))
-    for name, t in results.items():
-        st = stats[name if name in stats else f"batch{bsz}"]
-        print(f"{name:10s} {n_img / t:9.2f} {1000 * t / n_img:9.1f} {ref / t:8.2f}x "
-              f"{st['candidates']:9.1f} {st['kept']:9.1f}")
-    print(f"\nforward only: batch 1 {n_img / fwd1:.2f} images/s, batch {bsz} "
-          f"{n_img / fwdb:.2f} images/s")
-    print("cand/img: (anchor, class) scores above the threshold (ours: among the top-k); "
-          "kept/img: after NMS and max-det")
-
+    for name, r in best.items():
+        t = r["forward"] + r["post"]
+        print(f"{name:10s} {n_img / t:9.2f} {1000 * t / n_img:9.1f} "
+              f"{1000 * r['forward'] / n_img:9.1f} {1000 * r['post'] / n_img:9.1f} "
+              f"{ref / t:8.2f}x {r['candidates'] / n_img:9.1f} {r['kept'] / n_img:9.1f}")
+    print("\nms/image = forward (jitted, to completion) + post (outputs to the host, decode, "
+          "NMS, mapping back);\ncand/img: (anchor, class) scores above the threshold (ours: "
+          "among the top-k); kept/img: after NMS and max-det")
 
 if __name__ == "__main__":
     main()

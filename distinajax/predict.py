@@ -30,7 +30,7 @@ import glob
 import json
 import sys
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -39,7 +39,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from distinajax.anchors import AnchorGenerator
+from distinajax.data.pipeline import preprocess_image
+from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
+from distinajax.evaluation.postprocess import make_decode_fn, to_detections
+from distinajax.evaluation.runner import restore_run
+from distinajax.training.step import make_predict_fn
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
@@ -152,11 +158,6 @@ class Predictor:
         max_detections: int = 100,
         batch_size: int | None = None,
     ):
-        from distinajax.anchors import AnchorGenerator
-        from distinajax.evaluation.postprocess import make_decode_fn
-        from distinajax.evaluation.runner import restore_run
-        from distinajax.training.step import make_predict_fn
-
         self.config, model, state, self.step = restore_run(workdir, checkpoint)
         self.checkpoint = checkpoint
         self.class_names = list(self.config.data.classes)
@@ -176,8 +177,6 @@ class Predictor:
 
     def preprocess(self, image_rgb: np.ndarray) -> tuple[np.ndarray, float]:
         """[h, w, 3] uint8 RGB -> ([H, W, 3] float32 canvas, scale): the eval transform."""
-        from distinajax.data.pipeline import preprocess_image
-
         return preprocess_image(image_rgb, self.config.data)
 
     def predict_batch(self, images_rgb: Sequence[np.ndarray]) -> list[Detections]:
@@ -198,8 +197,6 @@ class Predictor:
             sizes[i] = img.shape[:2]
         decoded = jax.device_get(self._decode(self._forward(self._variables,
                                                             jnp.asarray(canvas))))
-        from distinajax.evaluation.postprocess import to_detections
-
         dets = to_detections(
             {k: np.asarray(v)[:n] for k, v in decoded.items()}, scales[:n], sizes[:n],
             score_threshold=self.score_threshold, iou_threshold=self.nms_iou,
@@ -227,8 +224,10 @@ def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
 # ------------------------------------------------------------------------------- records
 
 
-def _r(x: float, digits: int) -> float:
-    return round(float(x), digits)
+def _r(x: float, digits: int) -> float | None:
+    # None, not NaN: the lines stay valid JSON even if a model outputs NaN.
+    x = float(x)
+    return round(x, digits) if np.isfinite(x) else None
 
 
 def detection_records(det: Detections, class_names: Sequence[str]) -> list[dict[str, Any]]:
@@ -294,12 +293,10 @@ class _Names:
 
 
 def predict_images(
-    predictor: Predictor, paths: Sequence[Path], out_dir: Path, jsonl: IO[str], names: _Names,
-    *, show_gt: bool = False, log=print,
+    predictor: Predictor, paths: Sequence[Path], jsonl: IO[str], names: _Names,
+    *, show_gt: bool = False, log: Callable[[str], None] = print,
 ) -> tuple[int, int, list[str]]:
     """-> (images done, detections, errors). One JSONL line and one picture per image."""
-    from distinajax.evaluation.draw import draw_detections
-
     done = n_det = 0
     errors: list[str] = []
     for chunk in _chunks(paths, predictor.batch_size):
@@ -320,7 +317,7 @@ def predict_images(
             write_image(out_path, draw_detections(bgr, det, predictor.class_names,
                                                   ground_truth=gt))
             rec = frame_record(p, "image", 0, bgr.shape, det, predictor.class_names, out_path, gt)
-            jsonl.write(json.dumps(rec) + "\n")
+            jsonl.write(json.dumps(rec, allow_nan=False) + "\n")
             done += 1
             n_det += len(det)
     return done, n_det, errors
@@ -340,8 +337,6 @@ def predict_video(
     predictor: Predictor, path: Path, out_path: Path, jsonl: IO[str], *, max_frames: int = 0,
 ) -> tuple[int, int]:
     """Annotates every frame of a video into `out_path` (mp4v) -> (frames, detections)."""
-    from distinajax.evaluation.draw import draw_detections
-
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise OSError(f"{path}: OpenCV cannot open the video")
@@ -363,7 +358,7 @@ def predict_video(
                 writer.write(draw_detections(frame, det, predictor.class_names))
                 rec = frame_record(path, "video", index, frame.shape, det,
                                    predictor.class_names, out_path)
-                jsonl.write(json.dumps(rec) + "\n")
+                jsonl.write(json.dumps(rec, allow_nan=False) + "\n")
                 index += 1
                 n_det += len(det)
     finally:
@@ -426,7 +421,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warn = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
     with (out_dir / args.jsonl).open("w", encoding="utf-8") as jsonl:
         if images:
-            done, det, errs = predict_images(predictor, images, out_dir, jsonl, names,
+            done, det, errs = predict_images(predictor, images, jsonl, names,
                                              show_gt=args.show_gt, log=warn)
             n_frames, n_det, errors = n_frames + done, n_det + det, errors + errs
         for v in videos:

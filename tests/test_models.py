@@ -57,12 +57,23 @@ def resnet_shapes(depth: int):
 
 @pytest.fixture(scope="module")
 def tiny():
-    """The one really initialised model: narrow ResNet-18, batch norm, bottleneck head."""
-    config = ModelConfig(**TINY, distance_bias_init=12.5)
+    """The one really initialised model: narrow ResNet-18, batch norm, bottleneck head.
+    Returns (outputs at init on a noise image, variables)."""
+    return init_with_output(ModelConfig(**TINY, distance_bias_init=12.5), CANVAS)
+
+
+def init_with_output(config: ModelConfig, canvas: tuple[int, int]):
     model = build_model(config)
+    x = jax.random.normal(KEY, (1, *canvas, 3))
     # An RBG key: compiling init with threefry (one inlined hash per parameter) takes ~2.5x
-    # longer on CPU; the values only need to be generic.
-    return model, init_variables(model, jax.random.key(16, impl="unsafe_rbg"), CANVAS)
+    # longer on CPU; the values only need to be generic. One jit gives outputs and variables.
+    out, variables = jax.jit(lambda k: model.init_with_output(k, x, train=False))(
+        jax.random.key(16, impl="unsafe_rbg")
+    )
+    # The project's init_variables builds the same tree (traced only: no second compile).
+    same = jax.eval_shape(lambda k: init_variables(model, k, canvas), jax.random.key(16))
+    assert jax.tree.structure(same) == jax.tree.structure(variables)
+    return out, variables
 
 
 # ------------------------------------------------------------------------------ shapes
@@ -265,6 +276,31 @@ def test_output_layer_init(tiny) -> None:
     assert 0.005 < kernel.std() < 0.015  # normal(0.01)
     # The trunks are not all zero (kaiming init).
     assert np.asarray(p["classification/trunk/conv1/kernel"]).std() > 0
+
+
+def test_outputs_at_init(tiny) -> None:
+    out, _ = tiny
+    n = AnchorGenerator()(CANVAS).num
+    # Zero output kernels: every anchor starts at the prior and at zero box deltas.
+    assert out["cls_logits"].shape == (1, n, NUM_CLASSES)
+    np.testing.assert_allclose(out["cls_logits"], -math.log(99), rtol=1e-5)
+    np.testing.assert_array_equal(out["box_deltas"], 0.0)
+    # The distance output is the bias plus a small (normal(0.01) kernel) perturbation.
+    d = np.asarray(out["distance"])
+    assert d.shape == (1, n) and np.all(np.abs(d - 12.5) < 5.0) and d.std() > 0
+
+
+def test_bboxext_splits_box_and_distance() -> None:
+    """BBoxExt's fifth box-head value per anchor is the distance: at init box deltas are 0
+    and the distance is exactly distance_bias_init. One level and one head conv: cheap."""
+    config = ModelConfig(**TINY, variant="bboxext", levels=(7,), head_convs=1,
+                         distance_bias_init=7.0)
+    out, variables = init_with_output(config, (32, 32))
+    assert out["box_deltas"].shape == (1, 9, 4) and out["distance"].shape == (1, 9)
+    np.testing.assert_array_equal(out["box_deltas"], 0.0)
+    np.testing.assert_allclose(out["distance"], 7.0)
+    bias = np.asarray(variables["params"]["regression"]["output"]["bias"]).reshape(9, 5)
+    np.testing.assert_array_equal(bias, np.tile([0, 0, 0, 0, 7.0], (9, 1)))
 
 
 def test_head_outputs_at_init() -> None:

@@ -71,6 +71,19 @@ def pinhole_distances(det: Detections, class_names: Sequence[str], focal: float)
     return (focal * heights[det.labels] / h_box).astype(np.float32)
 
 
+def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
+                          ) -> tuple[Callable, Callable]:
+    """-> (jitted eval step returning losses, NMS-free sums and top-k, jitted decode).
+    Build once per run and pass to `evaluate_frames(steps=...)` to compile once."""
+    dc = config.data
+    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(dc.canvas)
+    decode = make_decode_fn(anchors.boxes, anchors.levels, dc.canvas,
+                            pre_nms_topk=config.eval.pre_nms_topk)
+    step = make_eval_step(model, loss_fn or make_detection_loss(config.loss), anchors.boxes,
+                          Matcher.from_config(config.anchors), decode_fn=decode)
+    return step, decode
+
+
 def evaluate_frames(
     config: Config,
     model,
@@ -79,54 +92,38 @@ def evaluate_frames(
     *,
     timing: bool = True,
     pinhole: bool = True,
+    timing_batches: int = 10,
+    loss_fn: Callable | None = None,
+    steps: tuple[Callable, Callable] | None = None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """The paper protocol, the NMS-free metrics and inference timing over `frames`."""
+    """The paper protocol, the NMS-free metrics, the losses and (optionally) inference
+    timing over `frames`; one forward pass per batch feeds all metrics."""
     from distinajax.training.loop import make_mesh, shard_batch
 
     ec, dc = config.eval, config.data
     if ec.max_frames:
         frames = frames[: ec.max_frames]
     mesh = make_mesh()
-    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(dc.canvas)
-    matcher = Matcher.from_config(config.anchors)
-    eval_step = make_eval_step(model, make_detection_loss(config.loss), anchors.boxes, matcher)
-    decode = make_decode_fn(anchors.boxes, anchors.levels, dc.canvas,
-                            pre_nms_topk=ec.pre_nms_topk)
-    predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
-    variables = state.variables()
+    step, decode = steps or make_evaluation_steps(config, model, loss_fn)
     names = list(dc.classes)
     kw = dict(num_classes=len(names), class_names=names, iou_threshold=ec.match_iou,
               distance_bin=ec.distance_bin, levels=tuple(config.model.levels))
     evaluator = DetectionEvaluator(**kw)
     baseline = DetectionEvaluator(**kw) if pinhole else None
-    stats = None
-    times: list[float] = []
-    n_timed = 0
-
-    def infer(batch: dict[str, np.ndarray], dev: dict[str, jax.Array]) -> list[Detections]:
-        decoded = jax.device_get(decode(predict(variables, dev["image"])))
-        return to_detections(decoded, batch["scale"], batch["image_size"],
+    sums = stats = None
+    timed_batches: list[dict] = []
+    ds = pipeline.build_eval_dataset(frames, dc, batch_size=ec.batch_size)
+    for batch in pipeline.make_iterator(ds, workers=0):
+        dev = shard_batch(batch, mesh)
+        s, st, decoded = step(state, dev)
+        sums, stats = add_stats(sums, s), add_stats(stats, st)
+        if timing and len(timed_batches) <= timing_batches and np.all(batch["valid"]):
+            timed_batches.append(dev)
+        dets = to_detections(jax.device_get(decoded), batch["scale"], batch["image_size"],
                              score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
                              max_detections=ec.max_detections)
-
-    first: tuple[dict, dict] | None = None
-    ds = pipeline.build_eval_dataset(frames, dc, batch_size=ec.batch_size)
-    for bi, batch in enumerate(pipeline.make_iterator(ds, workers=0)):
-        dev = shard_batch(batch, mesh)
-        jax.block_until_ready(dev["image"])  # data loading stays outside the timing
-        t0 = time.perf_counter()
-        dets = infer(batch, dev)
-        dt = time.perf_counter() - t0
-        valid = np.asarray(batch["valid"], bool)
-        if bi == 0:
-            first = (batch, dev)
-        elif valid.all():  # the first batch compiles; padded batches would skew
-            times.append(dt)
-            n_timed += int(valid.sum())
-        _, st = eval_step(state, dev)
-        stats = add_stats(stats, st)
-        for det, idx, ok in zip(dets, batch["index"], valid, strict=True):
+        for det, idx, ok in zip(dets, batch["index"], batch["valid"], strict=True):
             if not ok:
                 continue
             frame = frames[int(idx)]
@@ -137,37 +134,54 @@ def evaluate_frames(
                 focal = float(p2[0, 0]) if p2 is not None else KITTI_FOCAL
                 baseline.add(Detections(det.boxes, det.scores, det.labels,
                                         pinhole_distances(det, names, focal), det.levels), gt)
-    retimed = False
-    if timing and not times and first is not None:
-        # A split of one batch (or one full batch and a padded one): run the first batch
-        # again, now compiled, so MIT is still reported.
-        batch, dev = first
-        t0 = time.perf_counter()
-        infer(batch, dev)
-        times.append(time.perf_counter() - t0)
-        n_timed = int(np.asarray(batch["valid"], bool).sum())
-        retimed = True
     results = evaluator.compute(include_curves=True)
+    sums = {k: float(v) for k, v in jax.device_get(sums).items()} if sums else {}
+    n = max(sums.get("images", 0.0), 1.0)
+    results["losses"] = {
+        "cls": sums.get("cls", 0.0) / n,
+        "box": sums.get("box", 0.0) / n,
+        "distance": sums.get("distance", 0.0) / max(sums.get("images_with_objects", 0.0), 1.0),
+    }
+    results["losses"]["loss"] = (results["losses"]["cls"] + results["losses"]["box"]
+                                 + config.loss.distance_weight * results["losses"]["distance"])
     results["nms_free"] = reduce_stats(jax.device_get(stats)) if stats is not None else None
     if baseline is not None:
         b = baseline.compute(include_curves=False)
         results["pinhole_baseline"] = {"distance": b["distance"],
                                        "note": "f * H_class / h_box on the same detections"}
-    if timing and times:
-        results["timing"] = {
-            "mean_seconds_per_image": float(np.sum(times) / max(n_timed, 1)),
-            "batch_size": ec.batch_size,
-            "device": str(jax.devices()[0].device_kind),
-            "platform": jax.devices()[0].platform,
-            "timed_batches": len(times),
-            "what": "jitted forward + device decode + host NMS, after warm-up",
-        }
-        if retimed:
-            results["timing"]["note"] = ("the split has no full batch after the first: its "
-                                         "first batch was timed again once compiled")
-    else:
-        results["timing"] = None
+    results["timing"] = _time_inference(model, state, decode, timed_batches, config) \
+        if timing else None
     return results
+
+
+def _time_inference(model, state, decode, batches: list[dict], config: Config) -> dict | None:
+    """Mean seconds per image of forward + device decode + host NMS, after a warm-up batch;
+    the batches are already on the device, so data loading is excluded."""
+    if len(batches) < 2:
+        return None
+    ec = config.eval
+    predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
+    variables = state.variables()
+    times = []
+    for i, dev in enumerate(batches):
+        t0 = time.perf_counter()
+        decoded = jax.device_get(decode(predict(variables, dev["image"])))
+        n = decoded["scores"].shape[0]
+        to_detections(decoded, np.ones(n, np.float32), np.tile(config.data.canvas, (n, 1)),
+                      score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
+                      max_detections=ec.max_detections)
+        if i > 0:  # the first call compiles
+            times.append((time.perf_counter() - t0) / n)
+    d = jax.devices()[0]
+    return {
+        "mean_seconds_per_image": float(np.mean(times)),
+        "median_seconds_per_image": float(np.median(times)),
+        "batch_size": ec.batch_size,
+        "device": str(d.device_kind),
+        "platform": d.platform,
+        "timed_batches": len(times),
+        "what": "jitted forward + device decode + host NMS, after warm-up",
+    }
 
 
 def evaluate_run(

@@ -25,14 +25,13 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config, ConfigError
 from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
-from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.training.checkpoint import Checkpointer
 from distinajax.training.logs import MetricsLogger, plot_training_curves
 from distinajax.training.optim import make_optimizer
 from distinajax.training.state import TrainState, create_train_state
-from distinajax.training.step import LOSS_TERMS, make_eval_step, make_train_step
+from distinajax.training.step import LOSS_TERMS, make_train_step
 
 DEVICE_KEYS = ("image", "boxes", "labels", "distances", "box_valid", "ignore_boxes",
                "ignore_valid", "valid")
@@ -118,36 +117,23 @@ def _nonfinite_message(step: int, m: dict[str, float]) -> str:
             "train.skip_nonfinite=true to skip such steps.")
 
 
-def validate(
-    eval_step: Callable,
-    state: TrainState,
-    frames,
-    config: Config,
-    mesh,
-) -> dict[str, Any]:
-    """Validation losses and NMS-free distance metrics over a whole split."""
-    bs = config.eval.batch_size
-    _check_batch(bs, "eval.batch_size")
-    ds = pipeline.build_eval_dataset(frames, config.data, batch_size=bs)
-    sums: dict | None = None
-    stats: dict | None = None
-    for batch in pipeline.make_iterator(ds, workers=0):
-        s, st = eval_step(state, shard_batch(batch, mesh))
-        sums = add_stats(sums, s)
-        stats = add_stats(stats, st)
-    assert sums is not None and stats is not None
-    sums = {k: float(v) for k, v in jax.device_get(sums).items()}
-    n = max(sums["images"], 1.0)
-    out: dict[str, Any] = {
-        "val/cls": sums["cls"] / n,
-        "val/box": sums["box"] / n,
-        "val/distance": sums["distance"] / max(sums["images_with_objects"], 1.0),
-    }
-    w = config.loss.distance_weight
-    out["val/loss"] = out["val/cls"] + out["val/box"] + w * out["val/distance"]
-    red = reduce_stats(jax.device_get(stats))
-    for k, v in red.items():
+def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable,
+             steps: tuple | None = None) -> dict[str, Any]:
+    """Validation over a whole split: losses, the NMS-free distance metrics (`val/mae`...)
+    and the paper protocol (`val/mAP`, `val/protocol_mae`...), from one forward pass."""
+    from distinajax.evaluation.runner import evaluate_frames
+
+    _check_batch(config.eval.batch_size, "eval.batch_size")
+    r = evaluate_frames(config, model, state, frames, timing=False, pinhole=False,
+                        loss_fn=loss_fn, steps=steps)
+    out: dict[str, Any] = {f"val/{k}": v for k, v in r["losses"].items()}
+    for k, v in (r["nms_free"] or {}).items():
         out[f"val/{k.lower()}" if k in ("MAE", "RMSE", "MRE", "RMSLE") else f"val/{k}"] = v
+    out["val/mAP"] = r["mAP"]
+    pooled = r["distance"]["pooled"]
+    for k in ("MAE", "RMSE", "MRE", "RMSLE"):
+        out[f"val/protocol_{k.lower()}"] = pooled.get(k)
+    out["val/protocol_tp"] = pooled.get("count")
     return out
 
 
@@ -222,8 +208,10 @@ def train_and_evaluate(
 
     train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes, matcher,
                                  skip_nonfinite=tc.skip_nonfinite)
-    eval_step = make_eval_step(model, loss_fn, anchors.boxes, matcher)
 
+    from distinajax.evaluation.runner import make_evaluation_steps
+
+    eval_steps = make_evaluation_steps(config, model, loss_fn)
     ckpt = Checkpointer(workdir / "checkpoints", metric=tc.early_stop_metric,
                         mode=tc.early_stop_mode, keep_latest=max(tc.max_to_keep, 1) + 1)
     stopper = EarlyStopping(tc.patience, tc.early_stop_mode)
@@ -327,7 +315,7 @@ def train_and_evaluate(
             if do_eval:
                 flush()
                 tv = time.time()
-                last_val = validate(eval_step, state, val_frames, config, mesh)
+                last_val = validate(state, model, val_frames, config, loss_fn, eval_steps)
                 last_val["val/seconds"] = time.time() - tv
                 logger.write(step, last_val, epoch=step / steps_per_epoch)
                 should_stop = stopper.update(last_val.get(tc.early_stop_metric), step)
@@ -379,7 +367,9 @@ def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
 
     extra = f" mAP {f('val/mAP')}" if "val/mAP" in v else ""
     return (f"[val] step {step} epoch {epoch:.2f}: loss {f('val/loss')} (cls {f('val/cls')}, "
-            f"box {f('val/box')}, dist {f('val/distance')}){extra} | MAE {f('val/mae')} m, "
+            f"box {f('val/box')}, dist {f('val/distance')}){extra} | NMS-free MAE "
+            f"{f('val/mae')} m, protocol MAE {f('val/protocol_mae')} m "
+            f"({f('val/protocol_tp', '.0f')} TPs), "
             f"RMSE {f('val/rmse')}, MRE {f('val/mre')}, anchor recall "
             f"{f('val/anchor_recall', '.2f')} | best {stopper.best} @ {stopper.best_step}, "
             f"patience {stopper.bad}/{stopper.patience}")

@@ -92,11 +92,13 @@ def make_train_step(
 
 
 def make_eval_step(
-    model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher
-) -> Callable[[TrainState, dict], dict]:
+    model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher,
+    decode_fn: Callable | None = None,
+) -> Callable[[TrainState, dict], tuple]:
     """Jitted validation step: per-image losses (padding images weighted 0) and the sums of
-    the NMS-free distance metrics. Returns sums; divide by `images` (losses) or reduce with
-    `nms_free.reduce_stats`."""
+    the NMS-free distance metrics -> (loss sums, distance sums[, decoded]). Divide loss sums
+    by `images`, reduce distance sums with `nms_free.reduce_stats`. With `decode_fn`
+    (postprocess.make_decode_fn) the same forward pass also returns the top-k detections."""
     anchors = jnp.asarray(anchors)
     coder = BoxCoder()
 
@@ -118,7 +120,10 @@ def make_eval_step(
             "box": jnp.sum(terms["box"] * valid),
             "distance": jnp.sum(terms["distance"] * has_pos),
         }
-        return sums, distance_stats(outputs, batch, anchors, matcher)
+        stats = distance_stats(outputs, batch, anchors, matcher)
+        if decode_fn is None:
+            return sums, stats
+        return sums, stats, decode_fn(outputs)
 
     return jax.jit(step)
 

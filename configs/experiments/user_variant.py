@@ -1,0 +1,18 @@
+"""A user variant run in the same sweep with no library change: a scale-invariant log loss.
+
+Command:  python -m distinajax.sweep table5 --scale quick --out runs/sweeps \\
+              --extra configs/experiments/user_variant.py
+Expected: one more row, "SILog", in Table V's output.
+"""
+
+import jax.numpy as jnp
+
+
+def silog_loss(pred, target):
+    """|log d_hat - log d| per anchor: errors relative to the distance (d_hat kept > 0)."""
+    return jnp.abs(jnp.log(jnp.maximum(pred, 1e-2)) - jnp.log(jnp.maximum(target, 1e-2)))
+
+
+def get_rows():
+    return [("SILog", {"loss": {"distance_loss": "configs.experiments.user_variant:silog_loss"}},
+             None)]
