@@ -101,13 +101,21 @@ def assign_targets(
         anchors, batch["boxes"], batch["box_valid"],
         batch.get("ignore_boxes"), batch.get("ignore_valid"),
     )
+    boxes, gt_labels, distances = batch["boxes"], batch["labels"], batch["distances"]
+    if boxes.shape[1] == 0:
+        # No box slots at all (max_boxes = 0): the gathers below need one row to read. Every
+        # anchor is background or ignored then, so the placeholder never reaches a loss.
+        b = boxes.shape[0]
+        boxes = jnp.zeros((b, 1, 4), boxes.dtype)
+        gt_labels = jnp.zeros((b, 1), gt_labels.dtype)
+        distances = jnp.zeros((b, 1), distances.dtype)
     safe = jnp.maximum(matches, 0)
     take = jax.vmap(lambda x, i: x[i])
-    labels = jnp.where(matches >= 0, take(batch["labels"], safe), matches).astype(jnp.int32)
-    gt = take(batch["boxes"], safe)  # [B, A, 4]
+    labels = jnp.where(matches >= 0, take(gt_labels, safe), matches).astype(jnp.int32)
+    gt = take(boxes, safe)  # [B, A, 4]
     return {
         "matches": matches,
         "labels": labels,
         "box": coder.encode(gt, anchors[None]),
-        "distance": take(batch["distances"], safe).astype(jnp.float32),
+        "distance": take(distances, safe).astype(jnp.float32),
     }

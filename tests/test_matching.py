@@ -254,3 +254,20 @@ def test_assign_targets_all_invalid_ground_truth() -> None:
     t = jax.jit(lambda a, b: assign_targets(a, b, Matcher()))(anchors, batch)
     np.testing.assert_array_equal(t["labels"], -np.ones((2, 2)))
     assert np.all(np.isfinite(t["box"])) and np.all(np.isfinite(t["distance"]))
+
+
+def test_assign_targets_without_any_box_slot() -> None:
+    """max_boxes = 0 (B x 0 ground truth): the matcher supports it, so targets must too."""
+    anchors = jnp.array([GT, [40, 0, 50, 10]], jnp.float32)
+    batch = {
+        "boxes": jnp.zeros((2, 0, 4)),
+        "labels": jnp.zeros((2, 0), jnp.int32),
+        "distances": jnp.zeros((2, 0)),
+        "box_valid": jnp.zeros((2, 0), bool),
+        "ignore_boxes": jnp.array([[GT], [[0, 0, 0, 0]]], jnp.float32),
+        "ignore_valid": jnp.array([[True], [False]]),
+    }
+    t = jax.jit(lambda a, b: assign_targets(a, b, Matcher()))(anchors, batch)
+    np.testing.assert_array_equal(t["labels"], [[IGNORE, BACKGROUND], [BACKGROUND, BACKGROUND]])
+    assert t["box"].shape == (2, 2, 4) and t["distance"].shape == (2, 2)
+    assert np.all(np.isfinite(t["box"]))

@@ -22,12 +22,13 @@ from distinajax.config import DEPTHS, DISTANCE_HEADS, ConfigError, ModelConfig
 from distinajax.models import build_model, init_variables
 from distinajax.models.heads import ClassificationHead, RegressionHead, make_distance_head
 from distinajax.models.layers import FrozenBatchNorm, conv, norm
-from distinajax.models.resnet import ResNet
+from distinajax.models.resnet import BasicBlock, Bottleneck, ResNet
 
 KEY = jax.random.key(16)
 CANVAS = (64, 128)
 TINY = dict(depth=18, fpn_channels=32, head_channels=32)
 NUM_CLASSES = ModelConfig().num_classes
+CHANNELS = {"basic": (128, 256, 512), "bottleneck": (512, 1024, 2048)}  # C3, C4, C5
 
 
 def shapes(config: ModelConfig, canvas: tuple[int, int] = CANVAS, batch: int = 2,
@@ -56,24 +57,38 @@ def resnet_shapes(depth: int):
 
 
 @pytest.fixture(scope="module")
-def tiny():
-    """The one really initialised model: narrow ResNet-18, batch norm, bottleneck head.
-    Returns (outputs at init on a noise image, variables)."""
-    return init_with_output(ModelConfig(**TINY, distance_bias_init=12.5), CANVAS)
-
-
-def init_with_output(config: ModelConfig, canvas: tuple[int, int]):
-    model = build_model(config)
-    x = jax.random.normal(KEY, (1, *canvas, 3))
+def tiny() -> dict:
+    """The one really initialised model: narrow ResNet-18, batch norm, bottleneck head."""
+    model = build_model(ModelConfig(**TINY, distance_bias_init=12.5))
     # An RBG key: compiling init with threefry (one inlined hash per parameter) takes ~2.5x
-    # longer on CPU; the values only need to be generic. One jit gives outputs and variables.
-    out, variables = jax.jit(lambda k: model.init_with_output(k, x, train=False))(
-        jax.random.key(16, impl="unsafe_rbg")
-    )
-    # The project's init_variables builds the same tree (traced only: no second compile).
-    same = jax.eval_shape(lambda k: init_variables(model, k, canvas), jax.random.key(16))
-    assert jax.tree.structure(same) == jax.tree.structure(variables)
-    return out, variables
+    # longer on CPU; the values only need to be generic.
+    return init_variables(model, jax.random.key(16, impl="unsafe_rbg"), CANVAS)
+
+
+def stub_backbone(next_fun, args, kwargs, context):
+    """Replaces ResNet-18's forward by fixed random C3-C5 maps of the right shapes, so that
+    a test of the FPN and heads does not compile the backbone."""
+    if not (isinstance(context.module, ResNet) and context.method_name == "__call__"):
+        return next_fun(*args, **kwargs)
+    b, h, w, _ = args[0].shape
+    keys = jax.random.split(jax.random.key(1), 3)
+    return {
+        f"C{lv}": jax.random.normal(k, (b, -(-h // 2**lv), -(-w // 2**lv), c))
+        for k, lv, c in zip(keys, (3, 4, 5), CHANNELS["basic"], strict=True)
+    }
+
+
+def heads_at_init(config: ModelConfig, canvas: tuple[int, int]):
+    """(outputs, variables) of init on a stubbed backbone, in one small compile."""
+    model = build_model(config)
+    x = jnp.zeros((1, *canvas, 3))
+
+    @jax.jit
+    def run(k):
+        with nn.intercept_methods(stub_backbone):
+            return model.init_with_output(k, x, train=False)
+
+    return run(jax.random.key(16, impl="unsafe_rbg"))
 
 
 # ------------------------------------------------------------------------------ shapes
@@ -164,8 +179,6 @@ def test_bad_model_config_raises() -> None:
 # ---------------------------------------------------------------------------- backbone
 
 
-CHANNELS = {"basic": (128, 256, 512), "bottleneck": (512, 1024, 2048)}
-
 
 @pytest.mark.parametrize("depth", DEPTHS)
 def test_resnet_features_strides_and_channels(depth: int) -> None:
@@ -180,6 +193,37 @@ def test_resnet_features_strides_and_channels(depth: int) -> None:
     names = set(variables["params"])
     for stage, count in enumerate(blocks, start=1):
         assert f"layer{stage}_{count - 1}" in names and f"layer{stage}_{count}" not in names
+
+
+@pytest.mark.parametrize("kind", ["batch", "group"])
+def test_zero_init_residual_blocks_start_as_identity(kind: str) -> None:
+    x = jnp.abs(jax.random.normal(KEY, (1, 4, 4, 8)))  # post-ReLU input: relu(x) == x
+    basic = BasicBlock(planes=8, norm_kind=kind, groups=4, zero_init_residual=True)
+    bottleneck = Bottleneck(planes=4, norm_kind=kind, groups=2, zero_init_residual=True)
+    wide = jnp.abs(jax.random.normal(KEY, (1, 4, 4, 16)))
+
+    @jax.jit
+    def run(k):
+        return (basic.init_with_output(k, x, train=False)[0],
+                bottleneck.init_with_output(k, wide, train=False)[0],
+                bottleneck.init_with_output(k, x, train=False)[0])
+
+    same_basic, same_bottleneck, projected = run(jax.random.key(16, impl="unsafe_rbg"))
+    np.testing.assert_allclose(same_basic, x, rtol=1e-6)
+    np.testing.assert_allclose(same_bottleneck, wide, rtol=1e-6)
+    # With a downsample the shortcut is a projection, which is not zero-initialised.
+    assert projected.shape == (1, 4, 4, 16) and float(jnp.abs(projected).max()) > 0
+    # ModelConfig.zero_init_residual reaches every block.
+    seen: list[bool] = []
+
+    def record(next_fun, args, kwargs, context):
+        if isinstance(context.module, (BasicBlock, Bottleneck)):
+            seen.append(context.module.zero_init_residual)
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(record):
+        shapes(ModelConfig(**TINY, norm=kind, zero_init_residual=True), batch=1)
+    assert len(seen) == 8 and all(seen)
 
 
 def torchvision_resnet_param_count(depth: int) -> int:
@@ -234,7 +278,7 @@ def test_resnet50_parameter_layout() -> None:
 
 
 def test_initialised_parameter_tree_follows_torchvision(tiny) -> None:
-    _, variables = tiny
+    variables = tiny
     p, s = flat(variables["params"]), flat(variables["batch_stats"])
     assert p["backbone/conv1/kernel"].shape == (7, 7, 3, 64)
     assert "backbone/conv1/bias" not in p
@@ -263,7 +307,7 @@ def test_initialised_parameter_tree_follows_torchvision(tiny) -> None:
 
 
 def test_output_layer_init(tiny) -> None:
-    _, variables = tiny
+    variables = tiny
     p = flat(variables["params"])
     # Focal-loss prior: sigmoid(bias) = 0.01, i.e. bias = -log((1 - 0.01) / 0.01) = -log 99.
     np.testing.assert_allclose(p["classification/output/bias"], -math.log(99), rtol=1e-6)
@@ -278,9 +322,11 @@ def test_output_layer_init(tiny) -> None:
     assert np.asarray(p["classification/trunk/conv1/kernel"]).std() > 0
 
 
-def test_outputs_at_init(tiny) -> None:
-    out, _ = tiny
-    n = AnchorGenerator()(CANVAS).num
+@pytest.mark.parametrize("canvas", [(70, 100)])
+def test_outputs_at_init(canvas: tuple[int, int]) -> None:
+    out, variables = heads_at_init(ModelConfig(**TINY, distance_bias_init=12.5), canvas)
+    assert "backbone" not in variables["params"]  # stubbed
+    n = AnchorGenerator()(canvas).num
     # Zero output kernels: every anchor starts at the prior and at zero box deltas.
     assert out["cls_logits"].shape == (1, n, NUM_CLASSES)
     np.testing.assert_allclose(out["cls_logits"], -math.log(99), rtol=1e-5)
@@ -291,16 +337,17 @@ def test_outputs_at_init(tiny) -> None:
 
 
 def test_bboxext_splits_box_and_distance() -> None:
-    """BBoxExt's fifth box-head value per anchor is the distance: at init box deltas are 0
-    and the distance is exactly distance_bias_init. One level and one head conv: cheap."""
-    config = ModelConfig(**TINY, variant="bboxext", levels=(7,), head_convs=1,
-                         distance_bias_init=7.0)
-    out, variables = init_with_output(config, (32, 32))
-    assert out["box_deltas"].shape == (1, 9, 4) and out["distance"].shape == (1, 9)
+    """BBoxExt's fifth box-head value per anchor is the distance: at init the box deltas are
+    0 and the distance is exactly distance_bias_init."""
+    config = ModelConfig(**TINY, variant="bboxext", distance_bias_init=7.0)
+    out, variables = heads_at_init(config, CANVAS)
+    n = AnchorGenerator()(CANVAS).num
+    assert out["box_deltas"].shape == (1, n, 4) and out["distance"].shape == (1, n)
     np.testing.assert_array_equal(out["box_deltas"], 0.0)
     np.testing.assert_allclose(out["distance"], 7.0)
     bias = np.asarray(variables["params"]["regression"]["output"]["bias"]).reshape(9, 5)
     np.testing.assert_array_equal(bias, np.tile([0, 0, 0, 0, 7.0], (9, 1)))
+    assert "distance" not in variables["params"]
 
 
 def test_head_outputs_at_init() -> None:

@@ -135,7 +135,7 @@ def test_evaluate_run_timing_present(evaluated):
     t = results["timing"]
     # Two test frames make one batch: the runner times it again once compiled.
     assert t is not None and t["mean_seconds_per_image"] > 0
-    assert t["batch_size"] == 2 and t["timed_batches"] >= 1 and "note" in t
+    assert t["batch_size"] == 2 and t["timed_batches"] == 1
 
 
 def test_evaluate_run_plots_are_png(evaluated):

@@ -157,8 +157,10 @@ def evaluate_frames(
 def _time_inference(model, state, decode, batches: list[dict], config: Config) -> dict | None:
     """Mean seconds per image of forward + device decode + host NMS, after a warm-up batch;
     the batches are already on the device, so data loading is excluded."""
-    if len(batches) < 2:
+    if not batches:
         return None
+    if len(batches) == 1:  # a split of one full batch: time that batch again once compiled
+        batches = batches * 2
     ec = config.eval
     predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
     variables = state.variables()

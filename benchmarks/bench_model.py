@@ -1,0 +1,528 @@
+"""Train-step and inference speed of the full DistinaNet, per backbone, canvas, batch and
+convolution implementation (XLA's gradients vs `models.fast_conv`'s matmul weight gradient).
+
+For every (depth, canvas, batch, dtype) it builds the model once per `--conv-impl` (the
+implementation is switched by replacing `conv` in the model modules for the duration of the
+build, so the parameter tree is the same), then measures:
+
+  init      create_train_state (its own compile included)
+  compile   lower + compile of make_train_step's step
+  train     median over --runs of one step (state donated, block_until_ready), after warm-up;
+            the implementations alternate run by run, so load changes hit both
+  infer     forward (train=False) + device decode (make_decode_fn) + host NMS (to_detections)
+  memory    process peak RSS during the timed steps of that implementation (the high-water
+            mark is reset before them through /proc/self/clear_refs) and its rise over the
+            RSS before them; XLA's memory_analysis of the compiled step (arguments, outputs,
+            temporaries)
+  flops     cost_analysis()['flops'] of the compiled step; achieved FLOP/s as a share of the
+            peak: the median time of a 4096x4096 float32 matmul (bfloat16 too with
+            --dtype bfloat16), measured in the same run
+
+Synthetic batch: normal-noise images with 3 boxes per image. One config is cheap; a full
+sweep is --depths 18 50 101 --canvas 320x1024 160x512 --batch 1 8. `--layers` instead times
+every convolution shape of the model alone (forward, input gradient, weight gradient).
+
+    .venv/bin/python benchmarks/bench_model.py --depths 18 50 --canvas 320x1024 --batch 1 \
+        --out /tmp/bench_model.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+# Big temporaries go straight to mmap and back to the OS when freed (a fixed threshold turns
+# glibc's adaptive one off), so one implementation's freed buffers do not hide the next
+# one's peak RSS. Must be set before the process starts: re-exec once.
+if os.environ.get("MALLOC_MMAP_THRESHOLD_") is None and __name__ == "__main__":
+    os.environ["MALLOC_MMAP_THRESHOLD_"] = str(1 << 20)
+    os.execv(sys.executable, [sys.executable, *sys.argv])
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from distinajax import config as config_lib  # noqa: E402
+from distinajax.anchors import AnchorGenerator  # noqa: E402
+from distinajax.evaluation.postprocess import make_decode_fn, to_detections  # noqa: E402
+from distinajax.losses import make_detection_loss  # noqa: E402
+from distinajax.matching import Matcher  # noqa: E402
+from distinajax.models import fast_conv, fpn, heads, layers, resnet  # noqa: E402
+from distinajax.training.optim import make_optimizer  # noqa: E402
+from distinajax.training.state import create_train_state  # noqa: E402
+from distinajax.training.step import make_train_step  # noqa: E402
+
+IMPLS = ("xla", "matmul_wgrad")
+_XLA_CONV = layers.conv
+_CONV_USERS = (layers, resnet, fpn, heads)
+
+
+# ----------------------------------------------------------------------------- helpers
+def make_conv(impl: str, operand_dtype: Any = None) -> Callable[..., Any]:
+    """layers.conv with the same signature, returning FastConv for impl matmul_wgrad."""
+    if impl == "xla":
+        return _XLA_CONV
+
+    def conv(features, kernel, stride=1, *, bias=True, name=None, dtype=jnp.float32,
+             kernel_init=layers.kaiming_fan_out, bias_init=layers.nn.initializers.zeros,
+             padding=None):
+        pad = kernel // 2 if padding is None else padding
+        return fast_conv.FastConv(
+            features, (kernel, kernel), strides=(stride, stride),
+            padding=((pad, pad), (pad, pad)), use_bias=bias, kernel_init=kernel_init,
+            bias_init=bias_init, dtype=dtype, param_dtype=jnp.float32, name=name,
+            operand_dtype=operand_dtype, impl=impl)
+
+    return conv
+
+
+@contextlib.contextmanager
+def conv_impl(impl: str, operand_dtype: Any = None) -> Iterator[None]:
+    """Every module that calls `conv` builds with `impl` inside the block (tracing time)."""
+    fn = make_conv(impl, operand_dtype)
+    saved = [m.conv for m in _CONV_USERS]
+    try:
+        for m in _CONV_USERS:
+            m.conv = fn
+        yield
+    finally:
+        for m, f in zip(_CONV_USERS, saved, strict=True):
+            m.conv = f
+
+
+def _median_time(fn: Callable[[], Any], runs: int, warmup: int = 1) -> list[float]:
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
+def measure_peak(n: int = 4096, runs: int = 5, dtype: Any = jnp.float32) -> float:
+    """FLOP/s of an n x n x n matmul (median of `runs`), float32 accumulation."""
+    k1, k2 = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(k1, (n, n), jnp.float32).astype(dtype)
+    b = jax.random.normal(k2, (n, n), jnp.float32).astype(dtype)
+    f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
+    ts = _median_time(lambda: f(a, b), runs)
+    return 2.0 * n**3 / statistics.median(ts)
+
+
+def rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def reset_peak_rss() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def loadavg() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def cost_flops(compiled) -> float | None:
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001 - not every backend has it
+        return None
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float(ca.get("flops", 0.0)) if ca else None
+
+
+def memory_stats(compiled) -> dict[str, float] | None:
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001
+        return None
+    if m is None:
+        return None
+    mib = 1.0 / (1 << 20)
+    out = {}
+    for key in ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
+                "temp_size_in_bytes", "generated_code_size_in_bytes"):
+        if hasattr(m, key):
+            out[key.replace("_size_in_bytes", "_mib")] = round(getattr(m, key) * mib, 1)
+    return out
+
+
+def synthetic_batch(cfg: config_lib.Config, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    h, w = cfg.data.canvas
+    m, mi = cfg.data.max_boxes, cfg.data.max_ignore
+    bw = rng.uniform(0.03, 0.12, (batch, m)) * w
+    bh = rng.uniform(0.08, 0.25, (batch, m)) * h
+    x1, y1 = rng.uniform(0, 1, (batch, m)) * (w - bw), rng.uniform(0, 1, (batch, m)) * (h - bh)
+    boxes = np.stack([x1, y1, x1 + bw, y1 + bh], -1).astype(np.float32)
+    valid = np.zeros((batch, m), bool)
+    valid[:, :3] = True
+    return {
+        "image": rng.normal(size=(batch, h, w, 3)).astype(np.float32),
+        "boxes": boxes,
+        "labels": rng.integers(0, cfg.model.num_classes, (batch, m)).astype(np.int32),
+        "distances": rng.uniform(5, 60, (batch, m)).astype(np.float32),
+        "box_valid": valid,
+        "ignore_boxes": np.zeros((batch, mi, 4), np.float32),
+        "ignore_valid": np.zeros((batch, mi), bool),
+        "valid": np.ones((batch,), bool),
+    }
+
+
+# ----------------------------------------------------------------------------- one config
+class Setup:
+    """Everything one implementation needs for its timed calls."""
+
+    def __init__(self, cfg: config_lib.Config, impl: str, batch: dict[str, jax.Array],
+                 operand_dtype: Any, infer: bool, candidates: int):
+        self.impl = impl
+        self.rec: dict[str, Any] = {"conv_impl": impl}
+        tx, schedule = make_optimizer(cfg.optim, 1000)
+        anchors = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
+        with conv_impl(impl, operand_dtype):
+            t0 = time.perf_counter()
+            model, state = create_train_state(cfg, tx, jax.random.key(16))
+            jax.block_until_ready(state)
+            self.rec["init_s"] = time.perf_counter() - t0
+            step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
+                                   anchors.boxes, Matcher.from_config(cfg.anchors))
+            t0 = time.perf_counter()
+            self.step = step.lower(state, batch).compile()
+            self.rec["compile_s"] = time.perf_counter() - t0
+            self.rec["flops"] = cost_flops(self.step)
+            self.rec["xla_memory"] = memory_stats(self.step)
+            self.infer = None
+            if infer:
+                self._build_infer(cfg, model, state, anchors, batch, candidates)
+        self.state = state
+        self.batch = batch
+
+    def _build_infer(self, cfg, model, state, anchors, batch, candidates):
+        canvas = cfg.data.canvas
+        decode = make_decode_fn(anchors.boxes, anchors.levels, canvas,
+                                pre_nms_topk=cfg.eval.pre_nms_topk)
+        # A fresh init has zero output kernels (every score at the prior): small random
+        # weights instead, and one logit shift so that ~`candidates` scores per image pass
+        # the threshold, loading NMS like a trained model.
+        leaves, treedef = jax.tree.flatten(state.variables())
+        keys = jax.random.split(jax.random.key(1), len(leaves))
+        variables = jax.tree.unflatten(treedef, [
+            0.01 * jax.random.normal(k, x.shape, x.dtype) if x.ndim > 1 and not np.any(x)
+            else x for k, x in zip(keys, leaves, strict=True)])
+        fwd = jax.jit(lambda v, x: model.apply(v, x, train=False))
+        logits = np.asarray(fwd(variables, batch["image"])["cls_logits"])
+        logits = logits.reshape(logits.shape[0], -1)
+        kth = np.sort(logits, axis=1)[:, -max(candidates, 1)]
+        thr = cfg.eval.score_threshold
+        shift = float(np.log(thr / (1 - thr)) - np.median(kth))
+
+        def run(v, x):
+            out = model.apply(v, x, train=False)
+            return decode({**out, "cls_logits": out["cls_logits"] + shift})
+
+        t0 = time.perf_counter()
+        self._infer = jax.jit(run).lower(variables, batch["image"]).compile()
+        self.rec["infer_compile_s"] = time.perf_counter() - t0
+        self._variables = variables
+        n = batch["image"].shape[0]
+        scale = canvas[1] / 1242.0  # KITTI-size originals
+        self._scales = np.full(n, scale)
+        self._sizes = np.tile([[375, 1242]], (n, 1))
+        self._nms = dict(score_threshold=thr, iou_threshold=cfg.eval.nms_iou,
+                         max_detections=cfg.eval.max_detections)
+        self.infer = self._infer_once
+
+    def _infer_once(self):
+        dec = jax.device_get(self._infer(self._variables, self.batch["image"]))
+        return to_detections(dec, self._scales, self._sizes, **self._nms)
+
+    def train_once(self):
+        self.state, metrics = self.step(self.state, self.batch)
+        return metrics
+
+
+def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impls, args,
+                 log) -> list[dict[str, Any]]:
+    cfg = config_lib.replace(
+        config_lib.Config(),
+        model={"depth": depth, "dtype": dtype},
+        data={"canvas": canvas},
+        train={"batch_size": bsz},
+    )
+    batch = jax.device_put(synthetic_batch(cfg, bsz))
+    operand_dtype = jnp.bfloat16 if dtype == "bfloat16" else None
+    setups = []
+    for impl in impls:
+        log(f"  build {impl} ...")
+        setups.append(Setup(cfg, impl, batch, operand_dtype, not args.no_infer,
+                            args.candidates))
+    # First step of each: the same loss from the same parameters (a cheap parity check).
+    first = {s.impl: jax.device_get(s.train_once()) for s in setups}
+    load0 = loadavg()
+    times: dict[str, list[float]] = {s.impl: [] for s in setups}
+    mem: dict[str, dict[str, float]] = {}
+    # Warm-up and memory: each implementation alone, peak RSS reset before it.
+    for s in setups:
+        before = rss_mib()
+        ok = reset_peak_rss()
+        for _ in range(args.warmup):
+            jax.block_until_ready(s.train_once())
+        mem[s.impl] = {"rss_before_mib": round(before, 1),
+                       "peak_rss_mib": round(peak_rss_mib(), 1) if ok else None}
+    for _ in range(args.runs):  # interleaved
+        for s in setups:
+            t0 = time.perf_counter()
+            jax.block_until_ready(s.train_once())
+            times[s.impl].append(time.perf_counter() - t0)
+    infer_times: dict[str, list[float]] = {s.impl: [] for s in setups}
+    if not args.no_infer:
+        for s in setups:
+            for _ in range(args.warmup):
+                s.infer()
+        for _ in range(args.runs):
+            for s in setups:
+                t0 = time.perf_counter()
+                s.infer()
+                infer_times[s.impl].append(time.perf_counter() - t0)
+    load1 = loadavg()
+    rows = []
+    base = None
+    for s in setups:
+        t = statistics.median(times[s.impl])
+        rec = dict(s.rec)
+        rec.update(
+            depth=depth, canvas=f"{canvas[0]}x{canvas[1]}", batch=bsz, dtype=dtype,
+            train_s=t, train_runs=times[s.impl], train_img_s=bsz / t,
+            loss_first_step=float(first[s.impl]["loss"]),
+            grad_norm_first_step=float(first[s.impl]["grad_norm"]),
+            load_before=load0, load_after=load1, **mem[s.impl],
+        )
+        if rec["peak_rss_mib"] is not None:
+            rec["step_rss_rise_mib"] = round(rec["peak_rss_mib"] - rec["rss_before_mib"], 1)
+        if infer_times[s.impl]:
+            ti = statistics.median(infer_times[s.impl])
+            rec.update(infer_s=ti, infer_runs=infer_times[s.impl], infer_img_s=bsz / ti)
+        if rec["flops"]:
+            rec["gflop_per_step"] = rec["flops"] / 1e9
+            rec["achieved_gflop_s"] = rec["flops"] / t / 1e9
+        if base is None:
+            base = rec
+        rec["train_speedup_vs_first"] = base["train_s"] / t
+        rows.append(rec)
+    del setups
+    return rows
+
+
+# ----------------------------------------------------------------------------- --layers
+def _walk_convs(jaxpr, out: dict) -> None:
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "conv_general_dilated":
+            lhs, rhs = (v.aval.shape for v in eqn.invars)
+            pad = tuple(tuple(p) for p in eqn.params["padding"])
+            key = (tuple(lhs), tuple(rhs), tuple(eqn.params["window_strides"]), pad)
+            out[key] = out.get(key, 0) + 1
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    _walk_convs(inner, out)
+
+
+def collect_conv_shapes(cfg: config_lib.Config, bsz: int) -> list[dict[str, Any]]:
+    """Every convolution of the model's forward pass at this canvas (from its jaxpr): input
+    shape, kernel, stride, padding, and how often it occurs (heads run once per level)."""
+    from distinajax.models import build_model
+
+    model = build_model(cfg.model, cfg.anchors.num_anchors)
+    x = jax.ShapeDtypeStruct((bsz, *cfg.data.canvas, 3), jnp.float32)
+    variables = jax.eval_shape(lambda x: model.init(jax.random.key(0), x, train=False), x)
+    jaxpr = jax.make_jaxpr(lambda v, x: model.apply(v, x, train=False))(variables, x)
+    found: dict[tuple, int] = {}
+    _walk_convs(jaxpr.jaxpr, found)
+    return [{"x": lhs, "k": rhs[0], "cout": rhs[3], "s": st[0], "p": pad[0][0], "count": n}
+            for (lhs, rhs, st, pad), n in found.items()]
+
+
+def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args, log):
+    cfg = config_lib.replace(config_lib.Config(), model={"depth": depth},
+                             data={"canvas": canvas})
+    shapes = collect_conv_shapes(cfg, bsz)
+    od = jnp.bfloat16 if dtype == "bfloat16" else None
+    rows = []
+    tot = {impl: {"fwd": 0.0, "dx": 0.0, "dw": 0.0} for impl in IMPLS}
+    for e in shapes:
+        x = jax.random.normal(jax.random.key(0), e["x"], jnp.float32)
+        w = jax.random.normal(jax.random.key(1), (e["k"], e["k"], e["x"][-1], e["cout"]))
+        p = ((e["p"], e["p"]), (e["p"], e["p"]))
+        y_shape = jax.eval_shape(lambda x, w, e=e, p=p: fast_conv.conv2d_xla(
+            x, w, e["s"], p), x, w).shape
+        g = jax.random.normal(jax.random.key(2), y_shape, jnp.float32)
+        flops = 2.0 * np.prod(y_shape) * e["k"] ** 2 * e["x"][-1]
+        rec = dict(e, y=tuple(y_shape), gflop=flops / 1e9)
+        for impl in IMPLS:
+            fn = fast_conv.IMPLS[impl]
+            conv = lambda x, w, fn=fn, e=e, p=p: fn(x, w, e["s"], p, operand_dtype=od)  # noqa: E731
+            f_fwd = jax.jit(conv)
+            f_dx = jax.jit(lambda x, w, g, conv=conv: jax.vjp(lambda a: conv(a, w), x)[1](g)[0])
+            f_dw = jax.jit(lambda x, w, g, conv=conv: jax.vjp(lambda b: conv(x, b), w)[1](g)[0])
+            for part, f, ops in (("fwd", f_fwd, (x, w)), ("dx", f_dx, (x, w, g)),
+                                 ("dw", f_dw, (x, w, g))):
+                t = statistics.median(
+                    _median_time(lambda f=f, ops=ops: f(*ops), args.layer_runs))
+                rec[f"{impl}_{part}_ms"] = 1e3 * t
+                rec[f"{impl}_{part}_gflop_s"] = flops / t / 1e9
+                tot[impl][part] += t * e["count"]
+        rows.append(rec)
+        log(f"  {e['x']} k{e['k']} s{e['s']} -> {e['cout']} x{e['count']}: "
+            + ", ".join(f"{i} fwd/dx/dw {rec[f'{i}_fwd_ms']:.1f}/{rec[f'{i}_dx_ms']:.1f}/"
+                        f"{rec[f'{i}_dw_ms']:.1f} ms" for i in IMPLS))
+    return rows, tot
+
+
+# ----------------------------------------------------------------------------- output
+def markdown(rows: list[dict[str, Any]], peak: dict[str, float]) -> str:
+    head = ("| backbone | canvas | batch | dtype | conv impl | train s/step | train img/s | "
+            "speed-up | infer s | infer img/s | compile s | init s | peak RSS MiB | "
+            "step RSS rise MiB | XLA temp MiB | GFLOP/step | GFLOP/s | % of peak | load |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    pk = peak.get("float32")
+    for r in rows:
+        xm = r.get("xla_memory") or {}
+        share = (100 * r["achieved_gflop_s"] * 1e9 / pk) if pk and r.get("achieved_gflop_s") \
+            else float("nan")
+        lines.append(
+            f"| ResNet-{r['depth']} | {r['canvas']} | {r['batch']} | {r['dtype']} | "
+            f"{r['conv_impl']} | {r['train_s']:.3f} | {r['train_img_s']:.2f} | "
+            f"{r['train_speedup_vs_first']:.2f}x | {r.get('infer_s', float('nan')):.3f} | "
+            f"{r.get('infer_img_s', float('nan')):.2f} | {r['compile_s']:.1f} | "
+            f"{r['init_s']:.1f} | {r.get('peak_rss_mib') or float('nan'):.0f} | "
+            f"{r.get('step_rss_rise_mib', float('nan')):.0f} | "
+            f"{xm.get('temp_mib', float('nan')):.0f} | {r.get('gflop_per_step', 0):.1f} | "
+            f"{r.get('achieved_gflop_s', 0):.1f} | {share:.1f} | "
+            f"{r['load_before'][0]:.2f}/{r['load_after'][0]:.2f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--depths", type=int, nargs="+", default=[18])
+    p.add_argument("--canvas", nargs="+", default=["320x1024"], help="HxW, each")
+    p.add_argument("--batch", type=int, nargs="+", default=[1])
+    p.add_argument("--conv-impl", nargs="+", default=list(IMPLS), choices=IMPLS)
+    p.add_argument("--dtype", nargs="+", default=["float32"], choices=config_lib.DTYPES)
+    p.add_argument("--runs", type=int, default=5, help="timed steps per implementation (>= 5)")
+    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--no-infer", action="store_true", help="skip the inference timing")
+    p.add_argument("--candidates", type=int, default=300,
+                   help="(anchor, class) scores per image above the threshold, about")
+    p.add_argument("--peak-n", type=int, default=4096, help="size of the peak matmul")
+    p.add_argument("--layers", action="store_true",
+                   help="time each conv shape alone (fwd / dx / dw) instead of the model")
+    p.add_argument("--layer-runs", type=int, default=5)
+    p.add_argument("--out", default="", help="JSON file for all records")
+    p.add_argument("--platform", default="", help="jax platform (default: jax's default)")
+    args = p.parse_args()
+    if args.platform:
+        jax.config.update("jax_platforms", args.platform)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    dev = jax.devices()[0]
+    meta = {
+        "date": dt.datetime.now().isoformat(timespec="seconds"),
+        "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
+        "host": platform.node(),
+        "cpu": _cpu_model(),
+        "cpus": os.cpu_count(),
+        "device": f"{dev.platform} ({dev.device_kind})",
+        "jax": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_start": loadavg(),
+    }
+    log(f"{meta['device']}, load {meta['load_start']}: measuring peak ...")
+    peak = {"float32": measure_peak(args.peak_n)}
+    if "bfloat16" in args.dtype:
+        peak["bfloat16"] = measure_peak(args.peak_n, dtype=jnp.bfloat16)
+    log("peak " + ", ".join(f"{k} {v / 1e9:.0f} GFLOP/s" for k, v in peak.items()))
+    rows: list[dict[str, Any]] = []
+    layer_out = []
+    for depth in args.depths:
+        for cv in args.canvas:
+            h, w = (int(v) for v in cv.lower().split("x"))
+            for bsz in args.batch:
+                for dtype in args.dtype:
+                    log(f"ResNet-{depth} {h}x{w} batch {bsz} {dtype} (load {loadavg()})")
+                    if args.layers:
+                        lrows, tot = bench_layers(depth, (h, w), bsz, dtype, args, log)
+                        layer_out.append({"depth": depth, "canvas": cv, "batch": bsz,
+                                          "dtype": dtype, "layers": lrows, "totals_s": tot,
+                                          "load": loadavg()})
+                        log(f"  totals (s, x occurrences): {json.dumps(tot)}")
+                        continue
+                    rows.extend(bench_config(depth, (h, w), bsz, dtype, args.conv_impl,
+                                             args, log))
+                    log(markdown(rows[-len(args.conv_impl):], peak))
+    peak_end = measure_peak(args.peak_n)
+    meta.update(load_end=loadavg(), peak_gflop_s={k: v / 1e9 for k, v in peak.items()},
+                peak_end_float32_gflop_s=peak_end / 1e9)
+    if rows:
+        print(f"\n{meta['device']}, {meta['cpu']}, {meta['cpus']} CPUs, jax {meta['jax']}; "
+              f"{meta['date']}; float32 peak {peak['float32'] / 1e9:.0f} GFLOP/s at the start "
+              f"({peak_end / 1e9:.0f} at the end); load {meta['load_start']} -> "
+              f"{meta['load_end']}; median of {args.runs} steps; speed-up vs the first "
+              f"implementation listed\n")
+        print(markdown(rows, peak))
+    if layer_out:
+        for lo in layer_out:
+            print(f"\nResNet-{lo['depth']} {lo['canvas']} batch {lo['batch']} {lo['dtype']}: "
+                  "convolution time per step, s (each shape x its occurrences)")
+            print("| impl | forward | input grad | weight grad | total |\n|---|---|---|---|---|")
+            for impl, t in lo["totals_s"].items():
+                print(f"| {impl} | {t['fwd']:.3f} | {t['dx']:.3f} | {t['dw']:.3f} | "
+                      f"{sum(t.values()):.3f} |")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"meta": meta, "rows": rows, "layers": layer_out}, f, indent=1,
+                      default=str)
+        log(f"wrote {args.out}")
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+if __name__ == "__main__":
+    main()
