@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as dt
+import gc
 import json
 import os
 import platform
@@ -112,13 +113,14 @@ def _median_time(fn: Callable[[], Any], runs: int, warmup: int = 1) -> list[floa
 
 
 def measure_peak(n: int = 4096, runs: int = 5, dtype: Any = jnp.float32) -> float:
-    """FLOP/s of an n x n x n matmul (median of `runs`), float32 accumulation."""
+    """FLOP/s of an n x n x n matmul, float32 accumulation: the best of `runs` (a peak; on
+    a shared machine the median mostly measures the neighbours)."""
     k1, k2 = jax.random.split(jax.random.key(0))
     a = jax.random.normal(k1, (n, n), jnp.float32).astype(dtype)
     b = jax.random.normal(k2, (n, n), jnp.float32).astype(dtype)
     f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
     ts = _median_time(lambda: f(a, b), runs)
-    return 2.0 * n**3 / statistics.median(ts)
+    return 2.0 * n**3 / min(ts)
 
 
 def rss_mib() -> float:
@@ -140,6 +142,17 @@ def reset_peak_rss() -> bool:
 
 def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def parse_options(items: list[str]) -> dict[str, Any]:
+    """["key=value", ...] -> compiler options (true/false and numbers converted)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        k, v = item.split("=", 1)
+        low = v.lower()
+        out[k] = (low == "true") if low in ("true", "false") else (
+            int(v) if v.lstrip("-").isdigit() else v)
+    return out
 
 
 def loadavg() -> list[float]:
@@ -199,8 +212,10 @@ class Setup:
     """Everything one implementation needs for its timed calls."""
 
     def __init__(self, cfg: config_lib.Config, impl: str, batch: dict[str, jax.Array],
-                 operand_dtype: Any, infer: bool, candidates: int):
+                 operand_dtype: Any, infer: bool, candidates: int,
+                 compiler_options: dict[str, Any] | None = None):
         self.impl = impl
+        self.compiler_options = compiler_options or None
         self.rec: dict[str, Any] = {"conv_impl": impl}
         tx, schedule = make_optimizer(cfg.optim, 1000)
         anchors = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
@@ -212,7 +227,8 @@ class Setup:
             step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
                                    anchors.boxes, Matcher.from_config(cfg.anchors))
             t0 = time.perf_counter()
-            self.step = step.lower(state, batch).compile()
+            self.step = step.lower(state, batch).compile(
+                compiler_options=self.compiler_options)
             self.rec["compile_s"] = time.perf_counter() - t0
             self.rec["flops"] = cost_flops(self.step)
             self.rec["xla_memory"] = memory_stats(self.step)
@@ -233,7 +249,8 @@ class Setup:
         keys = jax.random.split(jax.random.key(1), len(leaves))
         variables = jax.tree.unflatten(treedef, [
             0.01 * jax.random.normal(k, x.shape, x.dtype) if x.ndim > 1 and not np.any(x)
-            else x for k, x in zip(keys, leaves, strict=True)])
+            else jnp.array(x, copy=True)  # the train step donates the state's buffers
+            for k, x in zip(keys, leaves, strict=True)])
         fwd = jax.jit(lambda v, x: model.apply(v, x, train=False))
         logits = np.asarray(fwd(variables, batch["image"])["cls_logits"])
         logits = logits.reshape(logits.shape[0], -1)
@@ -246,7 +263,8 @@ class Setup:
             return decode({**out, "cls_logits": out["cls_logits"] + shift})
 
         t0 = time.perf_counter()
-        self._infer = jax.jit(run).lower(variables, batch["image"]).compile()
+        self._infer = jax.jit(run).lower(variables, batch["image"]).compile(
+            compiler_options=self.compiler_options)
         self.rec["infer_compile_s"] = time.perf_counter() - t0
         self._variables = variables
         n = batch["image"].shape[0]
@@ -280,7 +298,7 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
     for impl in impls:
         log(f"  build {impl} ...")
         setups.append(Setup(cfg, impl, batch, operand_dtype, not args.no_infer,
-                            args.candidates))
+                            args.candidates, parse_options(args.xla_option)))
     # First step of each: the same loss from the same parameters (a cheap parity check).
     first = {s.impl: jax.device_get(s.train_once()) for s in setups}
     load0 = loadavg()
@@ -288,8 +306,9 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
     mem: dict[str, dict[str, float]] = {}
     # Warm-up and memory: each implementation alone, peak RSS reset before it.
     for s in setups:
-        before = rss_mib()
+        gc.collect()
         ok = reset_peak_rss()
+        before = rss_mib()  # the high-water mark starts here
         for _ in range(args.warmup):
             jax.block_until_ready(s.train_once())
         mem[s.impl] = {"rss_before_mib": round(before, 1),
@@ -444,6 +463,9 @@ def main() -> None:
     p.add_argument("--layers", action="store_true",
                    help="time each conv shape alone (fwd / dx / dw) instead of the model")
     p.add_argument("--layer-runs", type=int, default=5)
+    p.add_argument("--xla-option", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="XLA compiler options for the step and inference compiles, e.g. "
+                        "xla_cpu_enable_concurrency_optimized_scheduler=false")
     p.add_argument("--out", default="", help="JSON file for all records")
     p.add_argument("--platform", default="", help="jax platform (default: jax's default)")
     args = p.parse_args()
@@ -463,6 +485,7 @@ def main() -> None:
         "device": f"{dev.platform} ({dev.device_kind})",
         "jax": jax.__version__,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "compiler_options": parse_options(args.xla_option),
         "load_start": loadavg(),
     }
     log(f"{meta['device']}, load {meta['load_start']}: measuring peak ...")
@@ -488,15 +511,21 @@ def main() -> None:
                     rows.extend(bench_config(depth, (h, w), bsz, dtype, args.conv_impl,
                                              args, log))
                     log(markdown(rows[-len(args.conv_impl):], peak))
+    peak_start = peak["float32"]
     peak_end = measure_peak(args.peak_n)
+    peak["float32"] = max(peak_start, peak_end)  # the share of peak uses the better one
     meta.update(load_end=loadavg(), peak_gflop_s={k: v / 1e9 for k, v in peak.items()},
+                peak_start_float32_gflop_s=peak_start / 1e9,
                 peak_end_float32_gflop_s=peak_end / 1e9)
+    for r in rows:
+        if r.get("achieved_gflop_s"):
+            r["share_of_peak"] = r["achieved_gflop_s"] * 1e9 / peak["float32"]
     if rows:
         print(f"\n{meta['device']}, {meta['cpu']}, {meta['cpus']} CPUs, jax {meta['jax']}; "
-              f"{meta['date']}; float32 peak {peak['float32'] / 1e9:.0f} GFLOP/s at the start "
-              f"({peak_end / 1e9:.0f} at the end); load {meta['load_start']} -> "
-              f"{meta['load_end']}; median of {args.runs} steps; speed-up vs the first "
-              f"implementation listed\n")
+              f"{meta['date']}; float32 peak ({args.peak_n}^3 matmul, best of 5) "
+              f"{peak_start / 1e9:.0f} GFLOP/s at the start, {peak_end / 1e9:.0f} at the end; "
+              f"load {meta['load_start']} -> {meta['load_end']}; median of {args.runs} steps; "
+              f"speed-up vs the first implementation listed\n")
         print(markdown(rows, peak))
     if layer_out:
         for lo in layer_out:

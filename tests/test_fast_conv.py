@@ -27,6 +27,7 @@ MODEL_CASES = [
     (1, 1, 0, 20, 12),
     (1, 2, 0, 20, 12),
     (7, 1, 3, 2, 1),
+    (3, 2, 1, 128, 8),  # wide enough for wgrad="auto" to take the matmul path
 ]
 SIZES = [(12, 16), (11, 9)]  # even and odd
 
@@ -56,15 +57,17 @@ def _grads(fn, x, w, probe):
     return jax.jit(lambda x, w: (fn(x, w), *jax.grad(loss, (0, 1))(x, w)))(x, w)
 
 
+@pytest.mark.parametrize("wgrad", ["matmul", "auto"])
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
 @pytest.mark.parametrize("case", MODEL_CASES, ids=lambda c: "k{}s{}p{}c{}-{}".format(*c))
-def test_forward_and_gradients_match_lax(case, size):
+def test_forward_and_gradients_match_lax(case, size, wgrad):
     k, s, p, cin, cout = case
     x, w = _data(k * 100 + s * 10 + cin + size[1], 2, *size, k, cin, cout)
     pads = ((p, p), (p, p))
     y_ref = _ref(x, w, s, pads)
     probe = jnp.asarray(np.random.default_rng(1).normal(size=y_ref.shape), jnp.float32)
-    fast = _grads(lambda x, w: conv2d_matmul_wgrad(x, w, (s, s), pads), x, w, probe)
+    fast = _grads(lambda x, w: conv2d_matmul_wgrad(x, w, (s, s), pads, wgrad=wgrad), x, w,
+                  probe)
     ref = _grads(lambda x, w: _ref(x, w, s, pads), x, w, probe)
     for got, want in zip(fast, ref, strict=True):
         _close(got, want)
@@ -87,8 +90,8 @@ def test_other_geometries(kernel, strides, padding, dilation):
         pads = fast_conv.normalize_padding(padding, x.shape[1:3], kernel, strides, dilation)
         y_ref = _ref(x, w, strides, pads, dilation)
         probe = jnp.asarray(np.random.default_rng(2).normal(size=y_ref.shape), jnp.float32)
-        fast = _grads(lambda x, w: conv2d_matmul_wgrad(x, w, strides, padding, dilation),
-                      x, w, probe)
+        fast = _grads(lambda x, w: conv2d_matmul_wgrad(x, w, strides, padding, dilation,
+                                                        wgrad="matmul"), x, w, probe)
         ref = _grads(lambda x, w, pads=pads: _ref(x, w, strides, pads, dilation), x, w, probe)
         for got, want in zip(fast, ref, strict=True):
             _close(got, want)
@@ -103,7 +106,7 @@ def test_bfloat16_operands_close_to_float32():
         probe = jnp.asarray(np.random.default_rng(4).normal(size=_ref(x, w, s, pads).shape),
                             jnp.float32)
         fast = _grads(lambda x, w, s=s, pads=pads: conv2d_matmul_wgrad(
-            x, w, s, pads, operand_dtype=jnp.bfloat16), x, w, probe)
+            x, w, s, pads, operand_dtype=jnp.bfloat16, wgrad="matmul"), x, w, probe)
         ref = _grads(lambda x, w, s=s, pads=pads: _ref(x, w, s, pads), x, w, probe)
         for got, want in zip(fast, ref, strict=True):
             assert got.dtype == jnp.float32
@@ -111,20 +114,34 @@ def test_bfloat16_operands_close_to_float32():
         # bf16 activations (a bfloat16 model): output and input gradient stay bf16
         xb = x.astype(jnp.bfloat16)
         yb, vjp = jax.vjp(lambda a, b, s=s, pads=pads: conv2d_matmul_wgrad(
-            a, b, s, pads, operand_dtype=jnp.bfloat16, out_dtype=jnp.bfloat16), xb, w)
+            a, b, s, pads, operand_dtype=jnp.bfloat16, out_dtype=jnp.bfloat16,
+            wgrad="matmul"), xb, w)
         dxb, dwb = vjp(probe.astype(jnp.bfloat16))
         assert (yb.dtype, dxb.dtype, dwb.dtype) == (jnp.bfloat16, jnp.bfloat16, jnp.float32)
         _close(np.asarray(dwb), ref[2], rel=3e-2)
 
 
+def test_auto_rule():
+    assert fast_conv.use_matmul_wgrad((1, 1), 3, 8)  # every 1x1
+    assert fast_conv.use_matmul_wgrad((3, 3), 256, 9)  # head outputs
+    assert fast_conv.use_matmul_wgrad((3, 3), 64, 128)
+    assert not fast_conv.use_matmul_wgrad((7, 7), 3, 64)  # stem
+    assert not fast_conv.use_matmul_wgrad((3, 3), 64, 64)  # layer1
+    assert not fast_conv.use_matmul_wgrad((3, 3), 256, 256, "xla")
+    assert fast_conv.use_matmul_wgrad((7, 7), 3, 64, "matmul")
+    with pytest.raises(ValueError, match="wgrad"):
+        fast_conv.use_matmul_wgrad((3, 3), 8, 8, "fast")
+
+
 def test_second_call_jit_vmap_and_errors():
     x, w = _data(5, 2, 8, 8, 3, 4, 4)
-    f = jax.jit(jax.grad(lambda w: jnp.sum(conv2d_matmul_wgrad(x, w, 1, 1) ** 2)))
+    f = jax.jit(jax.grad(lambda w: jnp.sum(conv2d_matmul_wgrad(x, w, 1, 1, wgrad="matmul") ** 2)))
     g_ref = jax.grad(lambda w: jnp.sum(_ref(x, w, 1, ((1, 1), (1, 1))) ** 2))(w)
     _close(f(w), g_ref)
     # vmap over an outer axis (a stack of kernels)
     ws = jnp.stack([w, 2 * w])
-    gv = jax.vmap(jax.grad(lambda w: jnp.sum(conv2d_matmul_wgrad(x, w, 1, 1) ** 2)))(ws)
+    gv = jax.vmap(jax.grad(lambda w: jnp.sum(
+        conv2d_matmul_wgrad(x, w, 1, 1, wgrad="matmul") ** 2)))(ws)
     _close(gv[1], 2 * g_ref)  # the gradient is linear in w
     with pytest.raises(ValueError, match="channels"):
         conv2d_matmul_wgrad(x, jnp.zeros((3, 3, 5, 4)), 1, 1)
@@ -143,7 +160,7 @@ CONV_KW = [
 @pytest.mark.parametrize("kw", CONV_KW, ids=range(len(CONV_KW)))
 def test_fastconv_params_match_nn_conv(kw):
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 10, 13, 3)), jnp.float32)
-    ref_mod, fast_mod = nn.Conv(**kw), FastConv(**kw)
+    ref_mod, fast_mod = nn.Conv(**kw), FastConv(**kw, wgrad="matmul")
     key = jax.random.key(3)
     p_ref = ref_mod.init(key, x)
     p_fast = fast_mod.init(key, x)
@@ -178,3 +195,52 @@ def test_fastconv_dtypes_and_xla_impl():
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(g))
     with pytest.raises(ValueError, match="impl"):
         FastConv(**kw, impl="nope").init(jax.random.key(0), x)
+
+
+@pytest.mark.slow
+def test_distinanet_with_fastconv_same_params_and_gradients(monkeypatch):
+    """The whole model built with FastConv: the same parameter tree (names, shapes, dtypes)
+    and the same gradients as with nn.Conv (values from one rng: test_fastconv_params_*)."""
+    from distinajax.config import ModelConfig
+    from distinajax.models import build_model, fpn, heads, layers, resnet
+
+    def fast(features, kernel, stride=1, *, bias=True, name=None, dtype=jnp.float32,
+             kernel_init=layers.kaiming_fan_out, bias_init=nn.initializers.zeros,
+             padding=None):
+        pad = kernel // 2 if padding is None else padding
+        return FastConv(features, (kernel, kernel), strides=stride, padding=pad,
+                        use_bias=bias, kernel_init=kernel_init, bias_init=bias_init,
+                        dtype=dtype, name=name, wgrad="matmul")
+
+    # Every conv kind of the model (stem, both block strides, downsamples, FPN laterals,
+    # outputs and P6/P7, head trunks and outputs, CBAM's 7x7) at a small width and canvas.
+    cfg = ModelConfig(depth=18, norm="batch", distance_head="cbam", fpn_channels=16,
+                      head_channels=16, head_convs=1, levels=(3, 7))
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(1, 32, 64, 3)), jnp.float32)
+    fast_compile = {"xla_backend_optimization_level": 0}  # compile time is most of the test
+    model = build_model(cfg)
+    key = jax.random.key(0)
+    init = jax.jit(lambda k: model.init(k, x, train=False))
+    variables = init.lower(key).compile(compiler_options=fast_compile)(key)
+
+    def grads(expect_custom_vjp: bool):
+        def loss(params):
+            out, _ = model.apply({**variables, "params": params}, x, train=True,
+                                 mutable=["batch_stats"])
+            return sum(jnp.sum(jnp.sin(v)) for v in out.values())
+
+        lowered = jax.jit(jax.grad(loss)).lower(variables["params"])
+        assert ("custom_vjp" in str(jax.make_jaxpr(loss)(variables["params"]))) \
+            == expect_custom_vjp
+        return lowered.compile(compiler_options=fast_compile)(variables["params"])
+
+    g_ref = grads(False)
+    for m in (layers, resnet, fpn, heads):
+        monkeypatch.setattr(m, "conv", fast)
+    shapes = jax.eval_shape(lambda k: model.init(k, x, train=False), key)
+    assert jax.tree.structure(shapes) == jax.tree.structure(variables)
+    for a, b in zip(jax.tree.leaves(shapes), jax.tree.leaves(variables), strict=True):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
+    g_fast = grads(True)
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_fast), strict=True):
+        _close(b, a, rel=1e-4)  # round-off accumulated through the whole network

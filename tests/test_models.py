@@ -1,8 +1,10 @@
 """Model structure: shapes for every head / variant / depth, anchor consistency, parameter
 layout and counts, symmetric padding, output-layer init and the three norm kinds.
 
-Only the narrow ResNet-18 model is really initialised (once, module-scoped); everything
-else is traced with `jax.eval_shape`, which builds the graph without computing it.
+Whole models are only traced (`jax.eval_shape` builds the graph without computing it). Values
+come from small pieces: the narrow model's FPN and heads on a stubbed backbone (once,
+module-scoped), single heads, blocks and norm layers. tests/test_overfit.py initialises and
+trains the real narrow ResNet-18 model.
 """
 
 from __future__ import annotations
@@ -57,12 +59,10 @@ def resnet_shapes(depth: int):
 
 
 @pytest.fixture(scope="module")
-def tiny() -> dict:
-    """The one really initialised model: narrow ResNet-18, batch norm, bottleneck head."""
-    model = build_model(ModelConfig(**TINY, distance_bias_init=12.5))
-    # An RBG key: compiling init with threefry (one inlined hash per parameter) takes ~2.5x
-    # longer on CPU; the values only need to be generic.
-    return init_variables(model, jax.random.key(16, impl="unsafe_rbg"), CANVAS)
+def tiny_heads():
+    """(outputs, variables) at init of the narrow model with a stubbed backbone (see
+    `heads_at_init`): real FPN and heads, bottleneck distance head, batch norm."""
+    return heads_at_init(ModelConfig(**TINY, distance_bias_init=12.5), (70, 100))
 
 
 def stub_backbone(next_fun, args, kwargs, context):
@@ -88,7 +88,7 @@ def heads_at_init(config: ModelConfig, canvas: tuple[int, int]):
         with nn.intercept_methods(stub_backbone):
             return model.init_with_output(k, x, train=False)
 
-    return run(jax.random.key(16, impl="unsafe_rbg"))
+    return run(KEY)
 
 
 # ------------------------------------------------------------------------------ shapes
@@ -208,7 +208,7 @@ def test_zero_init_residual_blocks_start_as_identity(kind: str) -> None:
                 bottleneck.init_with_output(k, wide, train=False)[0],
                 bottleneck.init_with_output(k, x, train=False)[0])
 
-    same_basic, same_bottleneck, projected = run(jax.random.key(16, impl="unsafe_rbg"))
+    same_basic, same_bottleneck, projected = run(KEY)
     np.testing.assert_allclose(same_basic, x, rtol=1e-6)
     np.testing.assert_allclose(same_bottleneck, wide, rtol=1e-6)
     # With a downsample the shortcut is a projection, which is not zero-initialised.
@@ -277,8 +277,12 @@ def test_resnet50_parameter_layout() -> None:
     assert not any(k.endswith("/bias") and "/conv" in k for k in p)  # convs have no bias
 
 
-def test_initialised_parameter_tree_follows_torchvision(tiny) -> None:
-    variables = tiny
+def test_model_parameter_tree_follows_torchvision() -> None:
+    _, variables = shapes(ModelConfig(**TINY), batch=1)
+    # init_variables (what training calls) builds the same tree.
+    model = build_model(ModelConfig(**TINY))
+    same = jax.eval_shape(lambda k: init_variables(model, k, CANVAS), KEY)
+    assert jax.tree.map(lambda v: v.shape, same) == jax.tree.map(lambda v: v.shape, variables)
     p, s = flat(variables["params"]), flat(variables["batch_stats"])
     assert p["backbone/conv1/kernel"].shape == (7, 7, 3, 64)
     assert "backbone/conv1/bias" not in p
@@ -298,16 +302,13 @@ def test_initialised_parameter_tree_follows_torchvision(tiny) -> None:
     assert p["fpn/P5_1/kernel"].shape == (1, 1, 512, 32)
     assert p["fpn/P6/kernel"].shape == (3, 3, 512, 32)
     assert p["fpn/P7_2/kernel"].shape == (3, 3, 32, 32)
-    # Running averages start at mean 0, var 1.
-    np.testing.assert_array_equal(s["backbone/bn1/mean"], 0.0)
-    np.testing.assert_array_equal(s["backbone/bn1/var"], 1.0)
 
 
 # -------------------------------------------------------------------- output-layer init
 
 
-def test_output_layer_init(tiny) -> None:
-    variables = tiny
+def test_output_layer_init(tiny_heads) -> None:
+    _, variables = tiny_heads
     p = flat(variables["params"])
     # Focal-loss prior: sigmoid(bias) = 0.01, i.e. bias = -log((1 - 0.01) / 0.01) = -log 99.
     np.testing.assert_allclose(p["classification/output/bias"], -math.log(99), rtol=1e-6)
@@ -322,11 +323,10 @@ def test_output_layer_init(tiny) -> None:
     assert np.asarray(p["classification/trunk/conv1/kernel"]).std() > 0
 
 
-@pytest.mark.parametrize("canvas", [(70, 100)])
-def test_outputs_at_init(canvas: tuple[int, int]) -> None:
-    out, variables = heads_at_init(ModelConfig(**TINY, distance_bias_init=12.5), canvas)
+def test_outputs_at_init(tiny_heads) -> None:
+    out, variables = tiny_heads
     assert "backbone" not in variables["params"]  # stubbed
-    n = AnchorGenerator()(canvas).num
+    n = AnchorGenerator()((70, 100)).num
     # Zero output kernels: every anchor starts at the prior and at zero box deltas.
     assert out["cls_logits"].shape == (1, n, NUM_CLASSES)
     np.testing.assert_allclose(out["cls_logits"], -math.log(99), rtol=1e-5)
@@ -360,7 +360,7 @@ def test_head_outputs_at_init() -> None:
     def run(k, x):
         return cls.init_with_output(k, x)[0], reg.init_with_output(k, x)
 
-    logits, (out, variables) = run(jax.random.key(16, impl="unsafe_rbg"), x)
+    logits, (out, variables) = run(KEY, x)
     assert logits.shape == (1, 4 * 5 * 9, 3)
     np.testing.assert_allclose(logits, -math.log(99), rtol=1e-6)
     assert out.shape == (1, 4 * 5 * 9, 5)
@@ -378,7 +378,7 @@ def test_head_flatten_order_is_position_then_anchor() -> None:
 
     @jax.jit
     def run(x):
-        variables = cls.init(jax.random.key(16, impl="unsafe_rbg"), x)
+        variables = cls.init(KEY, x)
         # A non-zero output kernel, so that every output differs.
         variables = jax.tree_util.tree_map_with_path(
             lambda path, v: jax.random.normal(KEY, v.shape) if "output" in str(path) else v,
@@ -488,12 +488,17 @@ def norm_variables(kind: str) -> dict:
     return variables
 
 
-def test_norm_variable_layout() -> None:
+@pytest.mark.parametrize("kind", ["frozen", "batch", "group"])
+def test_norm_variable_layout_and_init(kind: str) -> None:
     a, _ = norm_batches()
-    for kind in ("frozen", "batch", "group"):
-        want = jax.tree.map(np.shape, norm_variables(kind))
-        got = jax.tree.map(np.shape, jax.eval_shape(NormNet(kind, False).init, KEY, a))
-        assert got == want, kind
+    variables = jax.jit(NormNet(kind, False).init)(KEY, a)
+    assert jax.tree.map(np.shape, variables) == jax.tree.map(np.shape, norm_variables(kind))
+    # torchvision's starting values: weight 1, bias 0, running mean 0, running var 1.
+    np.testing.assert_array_equal(variables["params"]["bn"]["scale"], 1.0)
+    np.testing.assert_array_equal(variables["params"]["bn"]["bias"], 0.0)
+    if kind != "group":
+        np.testing.assert_array_equal(variables["batch_stats"]["bn"]["mean"], 0.0)
+        np.testing.assert_array_equal(variables["batch_stats"]["bn"]["var"], 1.0)
 
 
 def test_frozen_bn_uses_running_averages_in_training() -> None:

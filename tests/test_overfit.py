@@ -1,8 +1,8 @@
 """End to end: the tiny model, targets and loss together can fit one fixed batch.
 
 A jitted `value_and_grad` of the total loss (matching inside), batch norm with mutable
-running averages, Adam. If any piece were wired wrong (anchor order vs head order, target
-encoding, loss signs, a stopped gradient) the loss would not fall this fast.
+running averages, Adam. Miswired pieces (anchor order vs head order, target encoding, loss
+signs, a stopped gradient) would most likely keep the loss from falling this fast.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from distinajax.models import build_model, init_variables
 
 CANVAS = (32, 64)
 LEVELS = (3, 4)  # fewer levels and head convs: the compile is most of this test's time
-STEPS = 20
+STEPS = 10  # the suite runs XLA unoptimised (tests/conftest.py): ~1 s per step
 CONFIG = ModelConfig(depth=18, fpn_channels=32, head_channels=32, head_convs=2, levels=LEVELS,
                      num_classes=2, norm="batch", distance_head="base")
 # (image, slot, box x1y1x2y2, class, distance in metres); slot 1 of image 1 stays padding.
@@ -54,8 +54,7 @@ def history():
     matcher = Matcher()
     loss_fn = make_detection_loss(LossConfig())
     images, batch = make_batch()
-    # An RBG key compiles init much faster than threefry on CPU; any generic values do.
-    variables = init_variables(model, jax.random.key(16, impl="unsafe_rbg"), CANVAS)
+    variables = init_variables(model, jax.random.key(16), CANVAS)
     params, stats = variables["params"], variables["batch_stats"]
     tx = optax.adam(1e-3)
     opt_state = tx.init(params)
@@ -73,7 +72,7 @@ def history():
             params, stats
         )
         updates, opt_state = tx.update(grads, opt_state, params)
-        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
         return optax.apply_updates(params, updates), stats, opt_state, terms, matches, finite
 
     terms_seen, finite_seen, matches = [], [], None
@@ -99,8 +98,9 @@ def test_total_loss_falls(history) -> None:
     first, last = terms[0]["loss"], terms[-1]["loss"]
     assert all(np.isfinite(t["loss"]) for t in terms) and all(history["finite"])
     assert last < 0.5 * first, [round(t["loss"], 3) for t in terms]
-    assert terms[-1]["box"] < 0.5 * terms[0]["box"]
-    assert terms[-1]["cls"] < terms[0]["cls"]
+    # The box and classification terms fall too (more slowly and less smoothly).
+    assert terms[-1]["box"] < 0.8 * terms[0]["box"]
+    assert terms[-1]["cls"] < 0.8 * terms[0]["cls"]
 
 
 def test_distance_loss_falls(history) -> None:

@@ -9,9 +9,12 @@ the weight gradient itself, with one matmul per kernel offset (i, j):
     dW[i, j] = X_ij^T @ G,   X_ij = x_padded[:, i*dh :: sh, j*dw :: sw, :]  [B*Ho*Wo, Cin]
                              G    = output gradient                        [B*Ho*Wo, Cout]
 
-For a 1x1 stride-1 convolution that is a single matmul; where Cin is small (the 7x7 stem on
-RGB input, CBAM's 2-channel 7x7), the k*k slices are concatenated into one [N, k*k*Cin]
-patch matrix first (im2col) so that one larger product replaces k*k thin ones.
+For a 1x1 convolution that is a single matmul. The k*k offsets run as a `lax.scan`, one
+slice and one matmul per step, which keeps XLA from holding all k*k slice copies at once.
+Where Cin is small (the 7x7 stem on RGB input, CBAM's 2-channel 7x7) the slices are instead
+concatenated into one [N, k*k*Cin] patch matrix (im2col): one larger product for k*k thin
+ones. `wgrad="auto"` (the default) uses the matmuls only where they were measured faster
+than XLA's weight gradient on this project's 2-core AVX-512 CPU (`use_matmul_wgrad`).
 
 Layout: NHWC input, HWIO kernel, NHWC output, as `flax.linen.Conv`. Padding: "SAME", "VALID",
 an int, or per-dimension ints / (low, high) pairs (negative values crop, as in lax). Strides
@@ -44,6 +47,22 @@ Pads = tuple[tuple[int, int], tuple[int, int]]
 _DIMS = ("NHWC", "HWIO", "NHWC")
 # Below this many input channels the weight gradient is one im2col matmul, not k*k thin ones.
 IM2COL_MAX_CIN = 16
+# wgrad="auto": the matmul weight gradient where it was measured faster than XLA's on the
+# 2-core AVX-512 Xeon (docs/performance.md): every 1x1 convolution (one matmul, no slicing),
+# and k x k ones with at least this many input or output channels. Below it (the 7x7 stem on
+# RGB, ResNet layer1's 64 -> 64 3x3, CBAM's 2 -> 1 7x7) the k*k long-K matmuls over
+# B*Ho*Wo rows lose to XLA's own weight-gradient convolution.
+MATMUL_WGRAD_MIN_CHANNELS = 128
+WGRAD_MODES = ("auto", "matmul", "xla")
+
+
+def use_matmul_wgrad(kernel_hw: Sequence[int], cin: int, cout: int, mode: str = "auto") -> bool:
+    """Whether the weight gradient of this convolution is formed as matmuls."""
+    if mode not in WGRAD_MODES:
+        raise ValueError(f"wgrad={mode!r}; valid: {list(WGRAD_MODES)}")
+    if mode != "auto":
+        return mode == "matmul"
+    return tuple(kernel_hw) == (1, 1) or max(cin, cout) >= MATMUL_WGRAD_MIN_CHANNELS
 
 
 def _pair(v: int | Sequence[int], what: str) -> tuple[int, int]:
@@ -129,27 +148,26 @@ def weight_grad(x, g, kernel_hw, strides, pads, dilation, operand_dtype=None):
     # lax.pad takes negative padding too (a crop), as the convolution does.
     xp = lax.pad(x, jnp.zeros((), cdt), ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
 
-    def tap(i: int, j: int):
-        r0, c0 = i * dh, j * dw
-        return lax.slice(
-            xp, (0, r0, c0, 0), (b, r0 + (ho - 1) * sh + 1, c0 + (wo - 1) * sw + 1, cin),
-            (1, sh, sw, 1),
-        ).reshape(n, cin)
+    win = (b, (ho - 1) * sh + 1, (wo - 1) * sw + 1, cin)
 
-    if cin <= IM2COL_MAX_CIN and kh * kw > 1:
+    def tap(i, j):  # [N, Cin]: the inputs that kernel offset (i, j) meets
+        return lax.dynamic_slice(xp, (0, i * dh, j * dw, 0), win)[:, ::sh, ::sw, :].reshape(
+            n, cin)
+
+    if kh * kw == 1:
+        return mm(tap(0, 0)).reshape(1, 1, cin, cout)
+    if cin <= IM2COL_MAX_CIN:
         patches = jnp.concatenate([tap(i, j) for i in range(kh) for j in range(kw)], axis=1)
         return mm(patches).reshape(kh, kw, cin, cout)
-    rows = [jnp.stack([mm(tap(i, j)) for j in range(kw)]) for i in range(kh)]
-    return jnp.stack(rows)
 
+    # One offset per scan step: XLA's CPU scheduler would otherwise start all k*k slice
+    # copies at once (for overlap) and hold them together, 4x XLA's own temporary memory in
+    # a 4-conv head; sequenced, the step is as fast and needs no more memory than XLA's.
+    def body(carry, t):
+        return carry, mm(tap(t // kw, t % kw))
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6))
-def _conv_core(x, w, strides, pads, dilation, operand_dtype, out_dtype):
-    return _plain_conv(x, w, strides, pads, dilation, operand_dtype, out_dtype)
-
-
-def _core_fwd(x, w, strides, pads, dilation, operand_dtype, out_dtype):
-    return _plain_conv(x, w, strides, pads, dilation, operand_dtype, out_dtype), (x, w)
+    _, out = lax.scan(body, None, jnp.arange(kh * kw))
+    return out.reshape(kh, kw, cin, cout)
 
 
 def input_grad(g, w, in_hw, strides, pads, dilation, operand_dtype):
@@ -173,7 +191,16 @@ def input_grad(g, w, in_hw, strides, pads, dilation, operand_dtype):
     )
 
 
-def _core_bwd(strides, pads, dilation, operand_dtype, out_dtype, res, g):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
+def _conv_core(x, w, strides, pads, dilation, operand_dtype, out_dtype, matmul_wgrad):
+    return _plain_conv(x, w, strides, pads, dilation, operand_dtype, out_dtype)
+
+
+def _core_fwd(x, w, strides, pads, dilation, operand_dtype, out_dtype, matmul_wgrad):
+    return _plain_conv(x, w, strides, pads, dilation, operand_dtype, out_dtype), (x, w)
+
+
+def _core_bwd(strides, pads, dilation, operand_dtype, out_dtype, matmul_wgrad, res, g):
     x, w = res
     if operand_dtype is not None:
         dx = input_grad(g, w, x.shape[1:3], strides, pads, dilation, operand_dtype)
@@ -181,7 +208,12 @@ def _core_bwd(strides, pads, dilation, operand_dtype, out_dtype, res, g):
         _, vjp = jax.vjp(
             lambda a: _plain_conv(a, w, strides, pads, dilation, None, out_dtype), x)
         (dx,) = vjp(g)
-    dw = weight_grad(x, g, w.shape[:2], strides, pads, dilation, operand_dtype)
+    if matmul_wgrad:
+        dw = weight_grad(x, g, w.shape[:2], strides, pads, dilation, operand_dtype)
+    else:  # XLA's weight-gradient convolution
+        _, vjp_w = jax.vjp(
+            lambda b: _plain_conv(x, b, strides, pads, dilation, operand_dtype, out_dtype), w)
+        (dw,) = vjp_w(g)
     return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
@@ -197,11 +229,14 @@ def conv2d_matmul_wgrad(
     *,
     operand_dtype: Dtype | None = None,
     out_dtype: Dtype | None = None,
+    wgrad: str = "auto",
 ) -> jax.Array:
     """NHWC x [B, H, W, Cin] (*) HWIO w [kh, kw, Cin, Cout] -> NHWC [B, Ho, Wo, Cout].
 
     Forward and input gradient are lax.conv_general_dilated's; the weight gradient is k*k
-    matmuls (see the module docstring). `out_dtype` defaults to result_type(x, w).
+    matmuls (see the module docstring) where `wgrad` says: "matmul" always, "xla" never
+    (XLA's own), "auto" where it was measured faster (`use_matmul_wgrad`). `out_dtype`
+    defaults to result_type(x, w).
     """
     if x.ndim != 4 or w.ndim != 4:
         raise ValueError(f"need NHWC x and HWIO w, got shapes {x.shape} and {w.shape}")
@@ -215,11 +250,12 @@ def conv2d_matmul_wgrad(
         raise ValueError(f"convolution output would be empty ({ho}x{wo})")
     od = None if operand_dtype is None else jnp.dtype(operand_dtype)
     out = jnp.dtype(out_dtype) if out_dtype is not None else jnp.result_type(x.dtype, w.dtype)
-    return _conv_core(x, w, strides, pads, dilation, od, out)
+    mm = use_matmul_wgrad(w.shape[:2], w.shape[2], w.shape[3], wgrad)
+    return _conv_core(x, w, strides, pads, dilation, od, out, mm)
 
 
 def conv2d_xla(x, w, strides=(1, 1), padding="SAME", dilation=(1, 1), *,
-               operand_dtype=None, out_dtype=None) -> jax.Array:
+               operand_dtype=None, out_dtype=None, wgrad: str = "xla") -> jax.Array:
     """The same convolution with XLA's own gradients (the reference for tests/benchmarks)."""
     strides = _pair(strides, "strides")
     dilation = _pair(dilation, "dilation")
@@ -241,7 +277,8 @@ class FastConv(nn.Module):
     in nn.Conv (None: promoted from input and parameters). `operand_dtype` (default: bfloat16
     when dtype is bfloat16, else none) is the dtype the products read, accumulated in float32;
     the kernel is cast inside the custom VJP, so its gradient stays in param_dtype.
-    `impl="xla"` runs the same module with XLA's gradients.
+    `impl="xla"` runs the same module with XLA's gradients; `wgrad` is passed on to
+    conv2d_matmul_wgrad ("auto" | "matmul" | "xla").
     """
 
     features: int
@@ -256,6 +293,7 @@ class FastConv(nn.Module):
     bias_init: Any = nn.initializers.zeros_init()
     operand_dtype: Dtype | None = None
     impl: str = "matmul_wgrad"
+    wgrad: str = "auto"
 
     @nn.compact
     def __call__(self, inputs: jax.Array) -> jax.Array:
@@ -286,7 +324,7 @@ class FastConv(nn.Module):
             if x.dtype not in (jnp.dtype(od), dtype):
                 x = x.astype(dtype)
         y = IMPLS[self.impl](x, k, self.strides, self.padding, self.kernel_dilation,
-                             operand_dtype=od, out_dtype=dtype)
+                             operand_dtype=od, out_dtype=dtype, wgrad=self.wgrad)
         if bias is not None:
             y = y + bias.astype(dtype).reshape(1, 1, 1, -1)
         return y[0] if squeeze else y
