@@ -245,6 +245,7 @@ def _side_by_side(results: dict[str, Any]) -> str:
                      f"{_fmt(m.get('delta1')):>7s} {_fmt(m.get('count'), '.0f'):>7s}")
     t = results.get("timing")
     if t:
+        dev = t["platform"] if t["device"] == t["platform"] else f"{t['platform']} {t['device']}"
         lines.append(f"inference {t['mean_seconds_per_image'] * 1000:.1f} ms/image "
-                     f"(batch {t['batch_size']}, {t['platform']} {t['device']}; {t['what']})")
+                     f"(batch {t['batch_size']}, {dev}; {t['what']})")
     return "\n".join(lines)
