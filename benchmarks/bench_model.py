@@ -14,9 +14,10 @@ build, so the parameter tree is the same), then measures:
             mark is reset before them through /proc/self/clear_refs) and its rise over the
             RSS before them; XLA's memory_analysis of the compiled step (arguments, outputs,
             temporaries)
-  flops     cost_analysis()['flops'] of the compiled step; achieved FLOP/s as a share of the
-            peak: the median time of a 4096x4096 float32 matmul (bfloat16 too with
-            --dtype bfloat16), measured in the same run
+  flops     cost_analysis()['flops'] of the compiled step (of the first --conv-impl for all:
+            a scan body counts once there); achieved FLOP/s as a share of the peak: the best
+            of 5 timings of a 4096x4096 float32 matmul (bfloat16 too with --dtype bfloat16),
+            at the start and the end of the run, the better one
 
 Synthetic batch: normal-noise images with 3 boxes per image. One config is cheap; a full
 sweep is --depths 18 50 101 --canvas 320x1024 160x512 --batch 1 8. `--layers` instead times
@@ -346,11 +347,15 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
         if infer_times[s.impl]:
             ti = statistics.median(infer_times[s.impl])
             rec.update(infer_s=ti, infer_runs=infer_times[s.impl], infer_img_s=bsz / ti)
-        if rec["flops"]:
-            rec["gflop_per_step"] = rec["flops"] / 1e9
-            rec["achieved_gflop_s"] = rec["flops"] / t / 1e9
         if base is None:
             base = rec
+        # The work is the same for every implementation, but cost_analysis counts a scan
+        # (fast_conv's per-offset loop) body once: the FLOPs of the first implementation
+        # listed (xla by default) are the step's FLOPs for all.
+        model_flops = base.get("flops") or rec.get("flops")
+        if model_flops:
+            rec["gflop_per_step"] = model_flops / 1e9
+            rec["achieved_gflop_s"] = model_flops / t / 1e9
         rec["train_speedup_vs_first"] = base["train_s"] / t
         rows.append(rec)
     del setups

@@ -10,7 +10,8 @@ train   one step: forward, IoU matching of the anchors to a few boxes, focal + s
 infer   eval-mode forward, top-1000 decode and class-wise batched NMS on the same tensors
 
 Median of --runs after --warmup, at torch.set_num_threads(--threads, default: all CPUs: what
-XLA's CPU client uses). torch is imported lazily; without it the script says how to get it.
+XLA's CPU client uses); --omp-wait-policy sets OpenMP's waiting (see its help). torch is
+imported lazily; without it the script says how to get it.
 It does not import jax or distinajax, so it runs in a separate venv:
 
     python3 -m venv /tmp/torchvenv && /tmp/torchvenv/bin/pip install torch torchvision
@@ -241,8 +242,15 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="0: os.cpu_count()")
     p.add_argument("--no-infer", action="store_true")
+    p.add_argument("--omp-wait-policy", default="", choices=["", "ACTIVE", "PASSIVE"],
+                   help="OMP_WAIT_POLICY for torch's OpenMP threads when not already set "
+                        "(default: OpenMP's own). On a busy shared machine spinning threads "
+                        "slow torch 2-3x and PASSIVE is the fair choice; on a quiet one ACTIVE "
+                        "is the fastest")
     p.add_argument("--out", default="")
     args = p.parse_args()
+    if args.omp_wait_policy:  # read when torch loads
+        os.environ.setdefault("OMP_WAIT_POLICY", args.omp_wait_policy)
     torch, torchvision = _import_torch()
     threads = args.threads or os.cpu_count()
     torch.set_num_threads(threads)
@@ -252,6 +260,7 @@ def main() -> None:
             "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
             "host": platform.node(), "torch": torch.__version__,
             "torchvision": torchvision.__version__, "threads": threads,
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
             "load_start": [round(x, 2) for x in os.getloadavg()]}
     for depth in args.depths:
         for cv in args.canvas:

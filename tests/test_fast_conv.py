@@ -244,3 +244,12 @@ def test_distinanet_with_fastconv_same_params_and_gradients(monkeypatch):
     g_fast = grads(True)
     for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_fast), strict=True):
         _close(b, a, rel=1e-4)  # round-off accumulated through the whole network
+
+
+def test_config_conv_impls_match():
+    """ModelConfig.conv_impl's choices (once config.py has them) are fast_conv's IMPLS."""
+    from distinajax import config
+
+    if not hasattr(config, "CONV_IMPLS"):
+        pytest.skip("config.CONV_IMPLS not added yet (see docs/performance.md)")
+    assert tuple(config.CONV_IMPLS) == tuple(fast_conv.IMPLS)
