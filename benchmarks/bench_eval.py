@@ -20,6 +20,8 @@ prints the candidates per image above the threshold and the detections kept.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
 
 import cv2
@@ -88,6 +90,7 @@ def main() -> None:
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--max-det", type=int, default=100)
     p.add_argument("--topk", type=int, default=1000, help="pre-NMS top-k of the device decode")
+    p.add_argument("--out", default="", help="JSON file for the results")
     args = p.parse_args()
 
     canvas = (args.canvas[0], args.canvas[1])
@@ -203,6 +206,15 @@ def main() -> None:
     print("\nms/image = forward (jitted, to completion) + post (outputs to the host, decode, "
           "NMS, mapping back);\ncand/img: (anchor, class) scores above the threshold (ours: "
           "among the top-k); kept/img: after NMS and max-det")
+    if args.out:
+        rec = {"depth": args.depth, "canvas": list(canvas), "batch": bsz, "images": n_img,
+               "width": args.width, "head_convs": args.head_convs, "compile_s": compile_s,
+               "device": f"{dev.platform} ({dev.device_kind})", "load_end": os.getloadavg(),
+               "paths": {name: {**r, "images_s": n_img / (r["forward"] + r["post"]),
+                                "ms_image": 1000 * (r["forward"] + r["post"]) / n_img}
+                         for name, r in best.items()}}
+        with open(args.out, "w") as f:
+            json.dump(rec, f, indent=1)
 
 if __name__ == "__main__":
     main()

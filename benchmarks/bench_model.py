@@ -209,6 +209,13 @@ def synthetic_batch(cfg: config_lib.Config, batch: int, seed: int = 0) -> dict[s
 
 
 # ----------------------------------------------------------------------------- one config
+def base_config(args) -> config_lib.Config:
+    """The model under test: a preset (default: the full DistinaNet) plus `--set` changes;
+    depth, canvas, batch and dtype then come from their own flags."""
+    cfg = config_lib.load_preset(args.preset) if args.preset else config_lib.Config()
+    return config_lib.apply_overrides(cfg, args.set)
+
+
 class Setup:
     """Everything one implementation needs for its timed calls."""
 
@@ -267,6 +274,13 @@ class Setup:
         self._infer = jax.jit(run).lower(variables, batch["image"]).compile(
             compiler_options=self.compiler_options)
         self.rec["infer_compile_s"] = time.perf_counter() - t0
+        # The same work in three timed parts (for the profile of where inference goes).
+        self._forward = jax.jit(lambda v, x: model.apply(v, x, train=False)).lower(
+            variables, batch["image"]).compile(compiler_options=self.compiler_options)
+        out = self._forward(variables, batch["image"])
+        self._decode = jax.jit(lambda out: decode(
+            {**out, "cls_logits": out["cls_logits"] + shift})).lower(out).compile(
+            compiler_options=self.compiler_options)
         self._variables = variables
         n = batch["image"].shape[0]
         scale = canvas[1] / 1242.0  # KITTI-size originals
@@ -280,6 +294,16 @@ class Setup:
         dec = jax.device_get(self._infer(self._variables, self.batch["image"]))
         return to_detections(dec, self._scales, self._sizes, **self._nms)
 
+    def infer_parts(self) -> tuple[float, float, float]:
+        """(forward, device decode + transfer, host NMS) seconds of one inference."""
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(self._forward(self._variables, self.batch["image"]))
+        t1 = time.perf_counter()
+        dec = jax.device_get(self._decode(out))
+        t2 = time.perf_counter()
+        to_detections(dec, self._scales, self._sizes, **self._nms)
+        return t1 - t0, t2 - t1, time.perf_counter() - t2
+
     def train_once(self):
         self.state, metrics = self.step(self.state, self.batch)
         return metrics
@@ -288,7 +312,7 @@ class Setup:
 def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impls, args,
                  log) -> list[dict[str, Any]]:
     cfg = config_lib.replace(
-        config_lib.Config(),
+        base_config(args),
         model={"depth": depth, "dtype": dtype},
         data={"canvas": canvas},
         train={"batch_size": bsz},
@@ -329,6 +353,11 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
                 t0 = time.perf_counter()
                 s.infer()
                 infer_times[s.impl].append(time.perf_counter() - t0)
+        for s in setups:
+            s.infer_parts()  # warm-up
+            parts = np.array([s.infer_parts() for _ in range(args.runs)])
+            s.rec.update(zip(("infer_forward_s", "infer_decode_s", "infer_nms_s"),
+                             np.median(parts, axis=0).tolist(), strict=True))
     load1 = loadavg()
     rows = []
     base = None
@@ -393,7 +422,7 @@ def collect_conv_shapes(cfg: config_lib.Config, bsz: int) -> list[dict[str, Any]
 
 
 def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args, log):
-    cfg = config_lib.replace(config_lib.Config(), model={"depth": depth},
+    cfg = config_lib.replace(base_config(args), model={"depth": depth},
                              data={"canvas": canvas})
     shapes = collect_conv_shapes(cfg, bsz)
     od = jnp.bfloat16 if dtype == "bfloat16" else None
@@ -471,6 +500,9 @@ def main() -> None:
     p.add_argument("--xla-option", nargs="*", default=[], metavar="KEY=VALUE",
                    help="XLA compiler options for the step and inference compiles, e.g. "
                         "xla_cpu_enable_concurrency_optimized_scheduler=false")
+    p.add_argument("--preset", default="", help="config preset or file (default: DistinaNet)")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
+                   help="config changes, e.g. model.head_channels=64 model.norm=group")
     p.add_argument("--out", default="", help="JSON file for all records")
     p.add_argument("--platform", default="", help="jax platform (default: jax's default)")
     args = p.parse_args()

@@ -11,6 +11,8 @@ for each worker count (worker start-up excluded, reported separately).
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -74,11 +76,15 @@ def _profile(frame: FrameAnnotation, params: P.PipelineParams, repeats: int = 20
     _, t_norm = timed(T.normalize_into, rgb, params.canvas)
     _, t_pho = timed(T.photometric_jitter, rgb, T.PhotometricFactors(1.1, 0.9, 1.1))
     _, t_all = timed(P.load_example, frame, params)
+    prof = {"decode_ms": t_dec, "resize_ms": t_res, "bgr_to_rgb_ms": t_cvt,
+            "normalise_ms": t_norm, "flip_normalise_ms": t_flip, "photometric_ms": t_pho,
+            "load_example_ms": t_all}
     print(
         f"per frame (ms, 1 thread={cv2.getNumThreads() == 1}): decode {t_dec:.2f}  "
         f"resize {t_res:.2f}  bgr->rgb {t_cvt:.2f}  normalise {t_norm:.2f}  "
         f"flip+normalise {t_flip:.2f}  photometric {t_pho:.2f}  load_example {t_all:.2f}"
     )
+    return prof
 
 
 def _throughput(frames, params, workers: int, batch_size: int, batches: int, threads: int):
@@ -105,15 +111,23 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--photometric", action="store_true")
+    parser.add_argument("--canvas", default="320x1024", help="HxW")
+    parser.add_argument("--out", default="", help="JSON file for the results")
     args = parser.parse_args()
-    params = P.PipelineParams(photometric=args.photometric, hflip_prob=0.5)
+    canvas = tuple(int(v) for v in args.canvas.lower().split("x"))
+    params = P.PipelineParams(photometric=args.photometric, hflip_prob=0.5, canvas=canvas,
+                              min_side=canvas[0], max_side=canvas[1])
     with tempfile.TemporaryDirectory() as tmp:
         frames, source = _frames(120, Path(tmp))
         print(
             f"source: {source}; canvas {params.canvas}; batch {args.batch_size}; "
             f"photometric={params.photometric}; read_threads={args.threads}"
         )
-        _profile(frames[0], params)
+        record = {"source": source, "canvas": list(params.canvas), "batch": args.batch_size,
+                  "photometric": params.photometric, "read_threads": args.threads,
+                  "load_start": list(os.getloadavg())}
+        record["per_frame"] = _profile(frames[0], params)
+        record["throughput"] = []
         for workers in args.workers:
             rate, startup = _throughput(
                 frames, params, workers, args.batch_size, args.batches, args.threads
@@ -121,6 +135,11 @@ def main() -> None:
             print(
                 f"workers={workers}: {rate:.1f} samples/s (start-up + first batch {startup:.1f} s)"
             )
+            record["throughput"].append(
+                {"workers": workers, "samples_s": rate, "startup_s": startup})
+        record["load_end"] = list(os.getloadavg())
+    if args.out:
+        Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
 
 
 if __name__ == "__main__":  # spawned grain workers re-import this module

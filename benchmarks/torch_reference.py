@@ -222,6 +222,29 @@ def synthetic(canvas, batch, torch):
     }
 
 
+def _status_mib(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def step_memory(fn) -> dict[str, float]:
+    """RSS before one call and the high-water mark during it (VmHWM, reset through
+    /proc/self/clear_refs just before): the step's transient memory is the difference."""
+    before = _status_mib("VmRSS")
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return {"rss_before_mib": round(before, 1)}
+    fn()
+    peak = _status_mib("VmHWM")
+    return {"rss_before_mib": round(before, 1), "peak_rss_mib": round(peak, 1),
+            "step_rss_rise_mib": round(peak - before, 1)}
+
+
 def timed(fn, runs, warmup):
     for _ in range(warmup):
         fn()
@@ -247,6 +270,9 @@ def main() -> None:
                         "(default: OpenMP's own). On a busy shared machine spinning threads "
                         "slow torch 2-3x and PASSIVE is the fair choice; on a quiet one ACTIVE "
                         "is the fastest")
+    p.add_argument("--parts", action="store_true",
+                   help="also time the inference stages as benchmarks/profile_inference.py")
+    p.add_argument("--parts-only", action="store_true", help="--parts, and nothing else")
     p.add_argument("--out", default="")
     args = p.parse_args()
     if args.omp_wait_policy:  # read when torch loads
@@ -306,16 +332,42 @@ def main() -> None:
                             out.append((bx[keep][kept], dist[i][a_idx][keep][kept]))
                     return out
 
+                parts = {}
+                if args.parts or args.parts_only:
+                    model.eval()
+                    x = batch["image"]
+                    with torch.inference_mode():
+                        stages = {
+                            "backbone": lambda m=model, x=x: m.backbone(x),
+                            "+ FPN": lambda m=model, x=x: m.fpn(*m.backbone(x)),
+                            "+ heads (forward)": lambda m=model, x=x: m(x),
+                            "+ decode + NMS": lambda: infer(),
+                        }
+                        prev = 0.0
+                        print(f"torch ResNet-{depth} {cv} batch {bsz}")
+                        for name, fn in stages.items():
+                            t = statistics.median(timed(fn, args.runs, args.warmup))
+                            parts[name] = t
+                            print(f"  {name:28s} {t * 1e3:8.1f} ms  (stage "
+                                  f"{1e3 * (t - prev):7.1f} ms)", flush=True)
+                            prev = t
+                if args.parts_only:
+                    rows.append({"depth": depth, "canvas": cv, "batch": bsz,
+                                 "infer_parts_cumulative_s": parts})
+                    continue
                 t_train = timed(train_step, args.runs, args.warmup)
+                mem = step_memory(train_step)  # after warm-up: Adam's state exists
                 rec = {"depth": depth, "canvas": cv, "batch": bsz, "framework": "torch",
                        "threads": threads, "train_s": statistics.median(t_train),
-                       "train_runs": t_train}
+                       "train_runs": t_train, **mem}
+                if parts:
+                    rec["infer_parts_cumulative_s"] = parts
                 if not args.no_infer:
                     t_inf = timed(infer, args.runs, args.warmup)
                     rec.update(infer_s=statistics.median(t_inf), infer_runs=t_inf)
                 rec.update(train_img_s=bsz / rec["train_s"],
-                           peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-                           / 1024.0, load_before=load0,
+                           process_peak_rss_mib=resource.getrusage(
+                               resource.RUSAGE_SELF).ru_maxrss / 1024.0, load_before=load0,
                            load_after=[round(x, 2) for x in os.getloadavg()])
                 rows.append(rec)
                 print(f"torch ResNet-{depth} {cv} batch {bsz}: train {rec['train_s']:.3f} s"

@@ -30,6 +30,7 @@ KITTI_CLASSES = (
 
 DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
+CONV_IMPLS = ("xla", "matmul_wgrad", "auto")  # fast_conv.IMPLS, and "auto"
 DISTANCE_HEADS = ("base", "deep", "bottleneck", "cbam", "dynamicbranching")
 VARIANTS = ("distinanet", "bboxext")
 DTYPES = ("float32", "bfloat16")
@@ -70,6 +71,10 @@ class ModelConfig:
     distance_bias_init: float = 0.0  # output bias of the distance head, metres
     backbone_weights: str = ""  # converted ImageNet weights (see distinajax.convert)
     dtype: str = "float32"  # compute dtype; parameters stay float32
+    # xla | matmul_wgrad (weight gradients as plain matmuls, models/fast_conv.py: the same
+    # parameters and numerics to round-off, 1.5-1.7x faster training on CPU at 320x1024,
+    # docs/performance.md) | auto (matmul_wgrad on CPU, xla elsewhere).
+    conv_impl: str = "xla"
 
     def __post_init__(self) -> None:
         _check_choice("model", "depth", self.depth, DEPTHS)
@@ -77,6 +82,7 @@ class ModelConfig:
         _check_choice("model", "distance_head", self.distance_head, DISTANCE_HEADS)
         _check_choice("model", "variant", self.variant, VARIANTS)
         _check_choice("model", "dtype", self.dtype, DTYPES)
+        _check_choice("model", "conv_impl", self.conv_impl, CONV_IMPLS)
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(
@@ -176,6 +182,9 @@ class OptimConfig:
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     seed: int = 16
+    # Seed of parameter init, training-data order and augmentation; None: `seed`. Set it to
+    # replicate a run on the same data, split and generated scenes (which follow `seed`).
+    init_seed: int | None = None
     batch_size: int = 2
     epochs: int = 10
     max_steps: int = 0  # 0: epochs decide
@@ -275,6 +284,11 @@ def _coerce(text: str, annotation: Any, where: str) -> Any:
             raise ConfigError(f"{where}={text!r}: expected {len(args)} comma-separated values")
         return tuple(_coerce(str(i), a, where) for i, a in zip(items, args, strict=True))
     if isinstance(annotation, types.UnionType):
+        members = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(members) == 1 and len(typing.get_args(annotation)) == 2:  # X | None
+            if text.strip().lower() in ("none", "null", ""):
+                return None
+            return _coerce(text, members[0], where)
         raise ConfigError(f"{where}: union-typed fields cannot be set from the command line")
     raise ConfigError(f"{where}: unsupported field type {annotation!r}")
 

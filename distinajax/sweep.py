@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import importlib.util
 import json
 import sys
@@ -29,13 +30,14 @@ COLUMNS = ("mAP", "MAE", "MRE", "RMSE", "RMSLE")
 # The one shrink applied to every row at --scale quick (on top of the row's own change).
 QUICK_SHRINK: dict[str, dict[str, Any]] = {
     "model": {"depth": 18, "norm": "group", "zero_init_residual": True, "fpn_channels": 64,
-              "head_channels": 64, "head_convs": 2, "distance_bias_init": 25.0},
+              "head_channels": 64, "head_convs": 2, "distance_bias_init": 25.0,
+              "conv_impl": "xla"},  # measured no faster with matmul_wgrad at this size
     "anchors": {"size_factor": 3.0},
     "data": {"dataset": "synthetic", "cache_dir": "cache/synthetic_sweep",
              "synthetic_frames": 300, "min_side": 128, "max_side": 416, "canvas": (128, 416),
              "max_boxes": 24, "workers": 0},
     "optim": {"learning_rate": 1e-3, "schedule": "cosine", "warmup_steps": 30},
-    "train": {"batch_size": 4, "epochs": 3, "patience": 3, "log_every": 10,
+    "train": {"batch_size": 4, "epochs": 6, "patience": 3, "log_every": 10,
               "progress": False},
     "eval": {"batch_size": 4},
 }
@@ -87,11 +89,29 @@ def _row_dir(out: Path, table: str, row: str) -> Path:
     return out / table / safe
 
 
+def config_key(cfg: Config) -> str:
+    """A row's identity: its whole config but the name (rows of different tables that train
+    the same thing, e.g. the ablation base, share a key)."""
+    data = config_lib.to_dict(cfg)
+    data.pop("name", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def find_same_config(out: Path, key: str) -> Path | None:
+    """A finished row anywhere under `out` with this config key."""
+    for f in sorted(out.glob("*/*/row_key.txt")):
+        if f.read_text().strip() == key and (f.parent / "eval_test" / "results.json").exists():
+            return f.parent
+    return None
+
+
 def run_row(cfg: Config, workdir: Path, log: Callable[[str], None]) -> dict:
     from distinajax.evaluation.runner import evaluate_run
     from distinajax.training.loop import train_and_evaluate
 
     results_file = workdir / "eval_test" / "results.json"
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "row_key.txt").write_text(config_key(cfg) + "\n")
     if results_file.exists():
         log(f"  {workdir.name}: done before, reusing {results_file}")
         return json.loads(results_file.read_text())
@@ -113,6 +133,12 @@ def _row_values(results: dict) -> dict[str, float | None]:
     t = results.get("timing") or {}
     vals["MIT"] = t.get("mean_seconds_per_image")
     vals["TPs"] = pooled.get("count")
+    # Ours only (not in the paper): the distance head alone, on every test object's best
+    # anchor (no detector in the way), and the pinhole prior on the same TPs as MAE.
+    vals["NMS-free MAE"] = (results.get("nms_free") or {}).get("MAE")
+    base = (results.get("pinhole_baseline") or {}).get("distance", {}).get("pooled", {})
+    vals["pinhole MAE"] = base.get("MAE")
+    vals["wall min"] = (results["wall_seconds"] / 60) if results.get("wall_seconds") else None
     return vals
 
 
@@ -129,17 +155,26 @@ def write_table(table: str, spec: dict, rows: list[tuple[str, dict, dict | None]
                            for s, d in QUICK_SHRINK.items())
         header += [f"**Shrunk setting, not the paper's**: {shrink}.", ""]
     header += [f"Total wall time: {wall / 60:.1f} min.", ""]
-    names = ["row"] + cols + ["TPs"] + [f"paper {c}" for c in cols]
+    extra = ["NMS-free MAE", "pinhole MAE"]
+    names = ["row"] + cols + ["TPs"] + [f"paper {c}" for c in cols] + extra + ["wall min",
+                                                                                "note"]
     lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
     csv_rows = [names]
     for name, vals, paper in rows:
         ours = [_fmt(vals.get(c)) for c in cols] + [
             "" if vals.get("TPs") is None else f"{vals['TPs']:.0f}"]
         theirs = [_fmt((paper or {}).get(c)) or "n/r" for c in cols]
-        lines.append("| " + " | ".join([name, *ours, *theirs]) + " |")
-        csv_rows.append([name, *ours, *theirs])
+        more = [_fmt(vals.get(c)) for c in extra]
+        wall_min = "" if vals.get("wall min") is None else f"{vals['wall min']:.1f}"
+        note = f"same config as {vals['same_as']}" if vals.get("same_as") else ""
+        cells = [name, *ours, *theirs, *more, wall_min, note]
+        lines.append("| " + " | ".join(cells) + " |")
+        csv_rows.append(cells)
     footer = ["", "n/r: the paper's value is not recorded here (only Table I's DistinaNet row "
-              "is); MIT in seconds per image."]
+              "is); MIT in seconds per image. mAP and the distance columns follow the paper's "
+              "protocol (test split, matched detections, TPs = their count). NMS-free MAE: "
+              "the distance head on each test object's best-matching anchor; pinhole MAE: "
+              "f * H_class / h_box on the same TPs. Both are ours, not the paper's."]
     md = out / table / f"{table}.md"
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text("\n".join(header + lines + footer) + "\n")
@@ -170,8 +205,15 @@ def run_sweep(table: str, *, scale: str = "quick", data_root: str | None = None,
         cfg = row_config(base, overrides, scale, data_root, epochs)
         cfg = config_lib.replace(cfg, name=f"{table}/{name}")
         log(f"[{table}] row {name}")
-        results = run_row(cfg, _row_dir(out, table, name), log)
-        done.append((name, _row_values(results), paper))
+        workdir = _row_dir(out, table, name)
+        same = find_same_config(out, config_key(cfg))
+        if same is not None and same != workdir:  # trained already under another table
+            log(f"  same config as {same.parent.name}/{same.name}: reusing its results")
+            results = json.loads((same / "eval_test" / "results.json").read_text())
+            vals = dict(_row_values(results), same_as=f"{same.parent.name}/{same.name}")
+        else:
+            vals = _row_values(run_row(cfg, workdir, log))
+        done.append((name, vals, paper))
         write_table(table, spec, done, scale, out, time.time() - t0)  # progress on disk
     md, _ = write_table(table, spec, done, scale, out, time.time() - t0)
     log(md.read_text())

@@ -69,3 +69,11 @@ def test_config_is_frozen():
     cfg = config_lib.Config()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.model.depth = 50  # type: ignore[misc]
+
+
+def test_optional_fields_from_the_command_line():
+    cfg = config_lib.apply_overrides(config_lib.Config(), ["train.init_seed=17"])
+    assert cfg.train.init_seed == 17 and cfg.train.seed == 16
+    assert config_lib.apply_overrides(cfg, ["train.init_seed=none"]).train.init_seed is None
+    with pytest.raises(config_lib.ConfigError, match="train.init_seed='x': expected int"):
+        config_lib.apply_overrides(cfg, ["train.init_seed=x"])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -223,7 +225,7 @@ def test_distinanet_with_fastconv_same_params_and_gradients(monkeypatch):
     init = jax.jit(lambda k: model.init(k, x, train=False))
     variables = init.lower(key).compile(compiler_options=fast_compile)(key)
 
-    def grads(expect_custom_vjp: bool):
+    def grads(model, expect_custom_vjp: bool):
         def loss(params):
             out, _ = model.apply({**variables, "params": params}, x, train=True,
                                  mutable=["batch_stats"])
@@ -234,22 +236,37 @@ def test_distinanet_with_fastconv_same_params_and_gradients(monkeypatch):
             == expect_custom_vjp
         return lowered.compile(compiler_options=fast_compile)(variables["params"])
 
-    g_ref = grads(False)
+    def same_tree(model):
+        shapes = jax.eval_shape(lambda k: model.init(k, x, train=False), key)
+        assert jax.tree.structure(shapes) == jax.tree.structure(variables)
+        for a, b in zip(jax.tree.leaves(shapes), jax.tree.leaves(variables), strict=True):
+            assert (a.shape, a.dtype) == (b.shape, b.dtype)
+
+    g_ref = grads(model, False)
+    # The user-facing switch: model.conv_impl (wgrad "auto").
+    configured = build_model(dataclasses.replace(cfg, conv_impl="matmul_wgrad"))
+    same_tree(configured)
+    g_cfg = grads(configured, True)
+    # Every conv forced onto the matmul weight gradient.
     for m in (layers, resnet, fpn, heads):
         monkeypatch.setattr(m, "conv", fast)
-    shapes = jax.eval_shape(lambda k: model.init(k, x, train=False), key)
-    assert jax.tree.structure(shapes) == jax.tree.structure(variables)
-    for a, b in zip(jax.tree.leaves(shapes), jax.tree.leaves(variables), strict=True):
-        assert (a.shape, a.dtype) == (b.shape, b.dtype)
-    g_fast = grads(True)
-    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_fast), strict=True):
-        _close(b, a, rel=1e-4)  # round-off accumulated through the whole network
+    same_tree(model)
+    g_fast = grads(model, True)
+    for g in (g_cfg, g_fast):
+        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
+            _close(b, a, rel=1e-4)  # round-off accumulated through the whole network
 
 
 def test_config_conv_impls_match():
-    """ModelConfig.conv_impl's choices (once config.py has them) are fast_conv's IMPLS."""
+    """ModelConfig.conv_impl's choices are fast_conv's IMPLS; `--set` and JSON round trip."""
     from distinajax import config
+    from distinajax.models.distinanet import resolve_conv_impl
 
-    if not hasattr(config, "CONV_IMPLS"):
-        pytest.skip("config.CONV_IMPLS not added yet (see docs/performance.md)")
-    assert tuple(config.CONV_IMPLS) == tuple(fast_conv.IMPLS)
+    assert set(config.CONV_IMPLS) == set(fast_conv.IMPLS) | {"auto"}
+    assert resolve_conv_impl("auto") == "matmul_wgrad"  # the suite runs on CPU
+    assert resolve_conv_impl("xla") == "xla"
+    cfg = config.apply_overrides(config.Config(), ["model.conv_impl=matmul_wgrad"])
+    assert cfg.model.conv_impl == "matmul_wgrad"
+    assert config.from_dict(config.to_dict(cfg)) == cfg
+    with pytest.raises(config.ConfigError, match="conv_impl"):
+        config.apply_overrides(config.Config(), ["model.conv_impl=cudnn"])

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
+from distinajax import config as config_lib
 from distinajax import sweep
 
 
@@ -72,3 +75,23 @@ def test_finished_rows_are_skipped_and_the_table_is_written(tmp_path, monkeypatc
     assert "| row | mAP | MAE | MRE | RMSE | RMSLE | TPs |" in text
     assert "| CBAM | 0.500 | 1.250 | 0.050 | 2.000 | 0.100 | 42 |" in text
     assert (tmp_path / "table4" / "table4.csv").read_text().count("\n") == 6
+
+    # Table V's L1 row is Table IV's BaseConv row (the ablation base): reused, not retrained;
+    # L2 is a different config and would train.
+    t5 = sweep.run_sweep("table5", scale="quick", out=tmp_path, only=["L1"],
+                         log=lambda s: None).read_text()
+    assert "same config as table4/BaseConv" in t5
+    assert "| L1 | 0.500 | 1.250 |" in t5
+    with pytest.raises(AssertionError, match="must not be trained"):
+        sweep.run_sweep("table5", scale="quick", out=tmp_path, only=["L2"], log=lambda s: None)
+
+
+def test_config_key_ignores_the_name_only():
+    tables = sweep.load_tables()
+    t4, t5 = tables["table4"], tables["table5"]
+    def key(spec, i, **kw):
+        cfg = sweep.row_config(spec["base"](), spec["rows"][i][1], "quick", None, **kw)
+        return sweep.config_key(config_lib.replace(cfg, name=spec["rows"][i][0]))
+    assert key(t4, 0) == key(t5, 0)  # BaseConv == L1
+    assert key(t4, 0) != key(t4, 1)  # DeepConv
+    assert key(t4, 0) != key(t4, 0, epochs=7)

@@ -9,9 +9,17 @@ import jax.numpy as jnp
 from distinajax.config import ModelConfig
 from distinajax.models.fpn import FPN
 from distinajax.models.heads import ClassificationHead, RegressionHead, make_distance_head
+from distinajax.models.layers import conv_impl
 from distinajax.models.resnet import ResNet
 
 COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def resolve_conv_impl(impl: str) -> str:
+    """"auto" -> the measured-faster implementation for the default backend."""
+    if impl == "auto":
+        return "matmul_wgrad" if jax.default_backend() == "cpu" else "xla"
+    return impl
 
 
 class DistinaNet(nn.Module):
@@ -26,8 +34,12 @@ class DistinaNet(nn.Module):
     config: ModelConfig
     num_anchors: int = 9
 
-    @nn.compact
     def __call__(self, images: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+        with conv_impl(resolve_conv_impl(self.config.conv_impl)):  # every `conv` below
+            return self.forward(images, train)
+
+    @nn.compact
+    def forward(self, images: jax.Array, train: bool = False) -> dict[str, jax.Array]:
         cfg = self.config
         dtype = COMPUTE_DTYPES[cfg.dtype]
         feats = ResNet(

@@ -186,7 +186,8 @@ def train_and_evaluate(
     matcher = Matcher.from_config(config.anchors)
     loss_fn = make_detection_loss(config.loss, distance_loss)
     tx, schedule = make_optimizer(config.optim, total_steps)
-    rng = jax.random.key(tc.seed)
+    run_seed = tc.seed if tc.init_seed is None else tc.init_seed
+    rng = jax.random.key(run_seed)
     t0 = time.time()
     model, state = create_train_state(config, tx, rng)
     if config.model.backbone_weights and not resume:
@@ -216,7 +217,7 @@ def train_and_evaluate(
                         mode=tc.early_stop_mode, keep_latest=max(tc.max_to_keep, 1) + 1)
     stopper = EarlyStopping(tc.patience, tc.early_stop_mode)
     dataset = pipeline.build_train_dataset(
-        train_frames, config.data, seed=tc.seed, batch_size=tc.batch_size // jax.process_count(),
+        train_frames, config.data, seed=run_seed, batch_size=tc.batch_size // jax.process_count(),
         shard_index=jax.process_index(), shard_count=jax.process_count(),
     )
     iterator = pipeline.make_iterator(dataset, workers=config.data.workers,

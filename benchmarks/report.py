@@ -1,0 +1,178 @@
+"""One speed report: model (train step, inference), PyTorch side by side, input pipeline and
+evaluation throughput, as Markdown and JSON.
+
+Each part is its own script, run here one after another in a fresh process (so that one
+part's memory and threads do not colour the next):
+
+  bench_model.py      JAX train step / inference / compile / init / memory / FLOP/s
+  torch_reference.py  the same architecture in PyTorch (optional: --torch-python PATH)
+  bench_pipeline.py   samples/s of the grain input pipeline
+  bench_eval.py       images/s of the evaluation path
+
+    .venv/bin/python benchmarks/report.py --depths 18 50 101 --canvas 320x1024 --batch 1 \\
+        --torch-python /tmp/torchvenv/bin/python --out-dir bench_report
+
+`--render-only` rebuilds report.md from the JSON files already in --out-dir. Compare only
+numbers from one report: the machine's load moves every timing (each part records it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    print("$ " + " ".join(cmd), flush=True)
+    with log.open("w") as f:
+        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=HERE.parent)
+    if proc.returncode != 0:
+        tail = log.read_text().splitlines()[-20:]
+        raise SystemExit(f"{cmd[1]} failed ({proc.returncode}); last lines of {log}:\n"
+                         + "\n".join(tail))
+
+
+def _load(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _f(x: Any, spec: str = ".3f") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def _ratio(a: float | None, b: float | None) -> str:
+    return "–" if not a or not b else f"{a / b:.2f}x"
+
+
+def render(out: Path) -> str:
+    model, torch = _load(out / "model.json"), _load(out / "torch.json")
+    pipe, ev = _load(out / "pipeline.json"), _load(out / "eval.json")
+    lines: list[str] = ["# distinajax speed report", ""]
+    if model:
+        m = model["meta"]
+        peak = m.get("peak_gflop_s", {})
+        lines += [f"- machine: {m['cpu']}, {m['cpus']} CPUs ({m['device']}); jax {m['jax']}",
+                  f"- date: {m['date']}; load (1/5/15 min) {m['load_start']} -> "
+                  f"{m.get('load_end')}",
+                  f"- float32 peak (4096^3 matmul, best of 5): "
+                  f"{_f(peak.get('float32'), '.0f')} GFLOP/s",
+                  f"- command: `{m['command']}`"]
+    if torch:
+        t = torch["meta"]
+        lines += [f"- PyTorch side: torch {t['torch']}, torchvision {t['torchvision']}, "
+                  f"{t['threads']} threads, OMP_WAIT_POLICY={t.get('omp_wait_policy')}; "
+                  f"`{t['command']}`"]
+    lines.append("")
+    trows = {(r["depth"], r["canvas"], r["batch"]): r for r in (torch or {}).get("rows", [])}
+    if model and model.get("rows"):
+        lines += ["## Train step and inference, against PyTorch", "",
+                  "Medians after warm-up. Ratios are JAX / PyTorch (below 1: JAX faster). "
+                  "Step memory is the RSS rise during one train step (the resident "
+                  "parameters and Adam state are the same size in both).", "",
+                  "| backbone | canvas | batch | conv impl | train s | torch train s | train "
+                  "ratio | infer s | torch infer s | infer ratio | step mem MiB | torch step "
+                  "mem MiB | mem ratio | img/s | compile s | init s | GFLOP/s | % peak |",
+                  "|" + "---|" * 18]
+        for r in model["rows"]:
+            tr = trows.get((r["depth"], r["canvas"], r["batch"]), {})
+            lines.append(
+                f"| ResNet-{r['depth']} | {r['canvas']} | {r['batch']} | {r['conv_impl']} | "
+                f"{_f(r['train_s'])} | {_f(tr.get('train_s'))} | "
+                f"{_ratio(r['train_s'], tr.get('train_s'))} | {_f(r.get('infer_s'))} | "
+                f"{_f(tr.get('infer_s'))} | {_ratio(r.get('infer_s'), tr.get('infer_s'))} | "
+                f"{_f(r.get('step_rss_rise_mib'), '.0f')} | "
+                f"{_f(tr.get('step_rss_rise_mib'), '.0f')} | "
+                f"{_ratio(r.get('step_rss_rise_mib'), tr.get('step_rss_rise_mib'))} | "
+                f"{_f(r['train_img_s'], '.2f')} | {_f(r['compile_s'], '.1f')} | "
+                f"{_f(r['init_s'], '.1f')} | {_f(r.get('achieved_gflop_s'), '.0f')} | "
+                f"{_f(100 * r['share_of_peak'] if r.get('share_of_peak') else None, '.0f')} |")
+        if any("infer_forward_s" in r for r in model["rows"]):
+            lines += ["", "### Where inference goes (s per batch)", "",
+                      "| backbone | canvas | batch | conv impl | forward | decode (device, "
+                      "to host) | NMS (host) | total (one jitted call) |", "|" + "---|" * 8]
+            for r in model["rows"]:
+                if "infer_forward_s" in r:
+                    lines.append(
+                        f"| ResNet-{r['depth']} | {r['canvas']} | {r['batch']} | "
+                        f"{r['conv_impl']} | {_f(r['infer_forward_s'])} | "
+                        f"{_f(r['infer_decode_s'])} | {_f(r['infer_nms_s'])} | "
+                        f"{_f(r.get('infer_s'))} |")
+        lines.append("")
+    if pipe:
+        need = max((r["train_img_s"] for r in (model or {}).get("rows", [])), default=None)
+        lines += ["## Input pipeline", "",
+                  f"Source: {pipe['source']}; canvas {pipe['canvas']}; batch {pipe['batch']}; "
+                  f"load {pipe['load_start']} -> {pipe['load_end']}.", "",
+                  "| workers | samples/s | start-up s | vs fastest train step above |",
+                  "|---|---|---|---|"]
+        for t in pipe["throughput"]:
+            lines.append(f"| {t['workers']} | {t['samples_s']:.1f} | {t['startup_s']:.1f} | "
+                         f"{_ratio(t['samples_s'], need)} |")
+        lines += ["", "Per frame (ms): " + ", ".join(
+            f"{k.removesuffix('_ms')} {v:.2f}" for k, v in pipe["per_frame"].items()), ""]
+    if ev:
+        lines += ["## Evaluation path", "",
+                  f"ResNet-{ev['depth']}, canvas {ev['canvas']}, {ev['images']} images per "
+                  f"path, {ev['device']}.", "",
+                  "| path | images/s | ms/image | forward ms/image | post ms/image |",
+                  "|---|---|---|---|---|"]
+        n = ev["images"]
+        for name, r in ev["paths"].items():
+            lines.append(f"| {name} | {r['images_s']:.2f} | {r['ms_image']:.1f} | "
+                         f"{1000 * r['forward'] / n:.1f} | {1000 * r['post'] / n:.1f} |")
+        lines.append("")
+    text = "\n".join(lines) + "\n"
+    (out / "report.md").write_text(text)
+    return text
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--depths", nargs="+", default=["18", "50", "101"])
+    p.add_argument("--canvas", nargs="+", default=["320x1024"])
+    p.add_argument("--batch", nargs="+", default=["1"])
+    p.add_argument("--conv-impl", nargs="+", default=["xla", "matmul_wgrad"])
+    p.add_argument("--runs", default="5")
+    p.add_argument("--torch-python", default="", help="a Python with torch + torchvision")
+    p.add_argument("--threads", default=str(os.cpu_count()), help="PyTorch threads")
+    p.add_argument("--omp-wait-policy", default="ACTIVE", choices=["ACTIVE", "PASSIVE"])
+    p.add_argument("--skip", nargs="*", default=[], choices=["model", "pipeline", "eval"])
+    p.add_argument("--eval-canvas", default="160x512")
+    p.add_argument("--out-dir", default="bench_report")
+    p.add_argument("--render-only", action="store_true")
+    args = p.parse_args()
+    out = Path(args.out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    if not args.render_only:
+        grid = ["--depths", *args.depths, "--canvas", *args.canvas, "--batch", *args.batch,
+                "--runs", args.runs]
+        if "model" not in args.skip:
+            _run([py, str(HERE / "bench_model.py"), *grid, "--conv-impl", *args.conv_impl,
+                  "--out", str(out / "model.json")], out / "model.log")
+        if args.torch_python:
+            _run([args.torch_python, str(HERE / "torch_reference.py"), *grid,
+                  "--threads", args.threads, "--omp-wait-policy", args.omp_wait_policy,
+                  "--out", str(out / "torch.json")], out / "torch.log")
+        if "pipeline" not in args.skip:
+            _run([py, str(HERE / "bench_pipeline.py"), "--workers", "0", "2",
+                  "--canvas", args.canvas[0], "--out", str(out / "pipeline.json")],
+                 out / "pipeline.log")
+        if "eval" not in args.skip:
+            h, w = args.eval_canvas.lower().split("x")
+            _run([py, str(HERE / "bench_eval.py"), "--depth", args.depths[0], "--canvas", h, w,
+                  "--out", str(out / "eval.json")], out / "eval.log")
+    print(render(out))
+
+
+if __name__ == "__main__":
+    main()

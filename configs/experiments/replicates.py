@@ -1,0 +1,18 @@
+"""Replicates of the ablation base row: the sweep's noise floor, and bfloat16 compute.
+
+Command:  python -m distinajax.sweep table4 --scale quick \\
+              --rows "BaseConv,BaseConv init_seed=17,BaseConv init_seed=18,BaseConv bfloat16" \\
+              --extra configs/experiments/replicates.py --out runs/sweeps_replicates
+Expected: the BaseConv row again with other init/data-order seeds (`train.init_seed`; the
+data, split and generated scenes stay those of seed 16): their spread is how far apart two
+rows of a table land by chance alone at this scale. The bfloat16 row (parameters float32)
+shows what the low-precision compute mode does to the metrics (docs/results.md).
+"""
+
+from __future__ import annotations
+
+
+def get_rows() -> list[tuple[str, dict, None]]:
+    rows = [(f"BaseConv init_seed={s}", {"train": {"init_seed": s}}, None) for s in (17, 18)]
+    rows.append(("BaseConv bfloat16", {"model": {"dtype": "bfloat16"}}, None))
+    return rows
