@@ -249,8 +249,24 @@ def replace(config: Config, **sections: Mapping[str, Any]) -> Config:
             raise ConfigError(
                 f"unknown key(s) {sorted(unknown)} in section {section!r}; valid: {sorted(valid)}"
             )
+        hints = typing.get_type_hints(type(current))
+        values = {k: _as_declared(v, hints[k]) for k, v in values.items()}
         updates[section] = dataclasses.replace(current, **values)
     return dataclasses.replace(config, **updates)
+
+
+def _as_declared(value: Any, annotation: Any) -> Any:
+    """An int given for a float field becomes a float (also inside tuples), so that equal
+    configs are equal everywhere, e.g. in config.json and the sweep's row keys."""
+    if annotation is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if typing.get_origin(annotation) is tuple and isinstance(value, (tuple, list)):
+        args = typing.get_args(annotation)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_as_declared(v, args[0]) for v in value)
+        if len(args) == len(value):
+            return tuple(_as_declared(v, a) for v, a in zip(value, args, strict=True))
+    return value
 
 
 def _coerce(text: str, annotation: Any, where: str) -> Any:

@@ -77,3 +77,11 @@ def test_optional_fields_from_the_command_line():
     assert config_lib.apply_overrides(cfg, ["train.init_seed=none"]).train.init_seed is None
     with pytest.raises(config_lib.ConfigError, match="train.init_seed='x': expected int"):
         config_lib.apply_overrides(cfg, ["train.init_seed=x"])
+
+
+def test_replace_stores_ints_given_for_floats_as_floats():
+    cfg = config_lib.replace(config_lib.Config(), loss={"distance_weight": 1},
+                             data={"canvas": [128, 416]})
+    assert type(cfg.loss.distance_weight) is float and cfg.data.canvas == (128, 416)
+    assert cfg == config_lib.replace(config_lib.Config(), loss={"distance_weight": 1.0},
+                                     data={"canvas": (128, 416)})

@@ -93,5 +93,7 @@ def test_config_key_ignores_the_name_only():
         cfg = sweep.row_config(spec["base"](), spec["rows"][i][1], "quick", None, **kw)
         return sweep.config_key(config_lib.replace(cfg, name=spec["rows"][i][0]))
     assert key(t4, 0) == key(t5, 0)  # BaseConv == L1
+    t2 = tables["table2"]
+    assert t2["rows"][2][0] == "gamma=1" and key(t4, 0) == key(t2, 2)  # an int for a float
     assert key(t4, 0) != key(t4, 1)  # DeepConv
     assert key(t4, 0) != key(t4, 0, epochs=7)
