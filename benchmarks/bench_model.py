@@ -241,10 +241,16 @@ class Setup:
             self.rec["flops"] = cost_flops(self.step)
             self.rec["xla_memory"] = memory_stats(self.step)
             self.infer = None
-            if infer:
-                self._build_infer(cfg, model, state, anchors, batch, candidates)
         self.state = state
         self.batch = batch
+        # Inference is compiled after the train timings (build_infer): with its executables
+        # already in the process, the same train step measured up to 30 % slower here.
+        self._infer_args = (cfg, model, anchors, batch, candidates, operand_dtype)
+
+    def build_infer(self) -> None:
+        cfg, model, anchors, batch, candidates, operand_dtype = self._infer_args
+        with conv_impl(self.impl, operand_dtype):
+            self._build_infer(cfg, model, self.state, anchors, batch, candidates)
 
     def _build_infer(self, cfg, model, state, anchors, batch, candidates):
         canvas = cfg.data.canvas
@@ -345,6 +351,8 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
             times[s.impl].append(time.perf_counter() - t0)
     infer_times: dict[str, list[float]] = {s.impl: [] for s in setups}
     if not args.no_infer:
+        for s in setups:
+            s.build_infer()
         for s in setups:
             for _ in range(args.warmup):
                 s.infer()

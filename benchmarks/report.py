@@ -71,28 +71,40 @@ def render(out: Path) -> str:
                   f"`{t['command']}`"]
     lines.append("")
     trows = {(r["depth"], r["canvas"], r["batch"]): r for r in (torch or {}).get("rows", [])}
+    # Peak memory: a process that trains one model with one implementation (mem_*.json,
+    # written by --memory) against the torch process's peak; bench_model's own rows hold
+    # both implementations in one process, so their RSS is not comparable.
+    mem = {}
+    for f in sorted(out.glob("mem_*.json")):
+        for r in json.loads(f.read_text())["rows"]:
+            mem[(r["depth"], r["canvas"], r["batch"], r["conv_impl"])] = r.get("peak_rss_mib")
     if model and model.get("rows"):
         lines += ["## Train step and inference, against PyTorch", "",
                   "Medians after warm-up. Ratios are JAX / PyTorch (below 1: JAX faster). "
-                  "Step memory is the RSS rise during one train step (the resident "
-                  "parameters and Adam state are the same size in both).", "",
+                  "Peak RSS: the whole process's high-water mark while it trains one model "
+                  "(framework runtime included), JAX from a process with one implementation "
+                  "(`--memory`), PyTorch from its benchmark process; XLA temp: the compiled "
+                  "step's temporary buffers.", "",
                   "| backbone | canvas | batch | conv impl | train s | torch train s | train "
-                  "ratio | infer s | torch infer s | infer ratio | step mem MiB | torch step "
-                  "mem MiB | mem ratio | img/s | compile s | init s | GFLOP/s | % peak |",
-                  "|" + "---|" * 18]
+                  "ratio | infer s | torch infer s | infer ratio | peak RSS MiB | torch peak "
+                  "RSS MiB | mem ratio | XLA temp MiB | img/s | compile s | init s | GFLOP/s "
+                  "| % peak | load |",
+                  "|" + "---|" * 20]
         for r in model["rows"]:
             tr = trows.get((r["depth"], r["canvas"], r["batch"]), {})
+            pk = mem.get((r["depth"], r["canvas"], r["batch"], r["conv_impl"]))
+            tpk = tr.get("process_peak_rss_mib")
+            xm = (r.get("xla_memory") or {}).get("temp_mib")
             lines.append(
                 f"| ResNet-{r['depth']} | {r['canvas']} | {r['batch']} | {r['conv_impl']} | "
                 f"{_f(r['train_s'])} | {_f(tr.get('train_s'))} | "
                 f"{_ratio(r['train_s'], tr.get('train_s'))} | {_f(r.get('infer_s'))} | "
                 f"{_f(tr.get('infer_s'))} | {_ratio(r.get('infer_s'), tr.get('infer_s'))} | "
-                f"{_f(r.get('step_rss_rise_mib'), '.0f')} | "
-                f"{_f(tr.get('step_rss_rise_mib'), '.0f')} | "
-                f"{_ratio(r.get('step_rss_rise_mib'), tr.get('step_rss_rise_mib'))} | "
+                f"{_f(pk, '.0f')} | {_f(tpk, '.0f')} | {_ratio(pk, tpk)} | {_f(xm, '.0f')} | "
                 f"{_f(r['train_img_s'], '.2f')} | {_f(r['compile_s'], '.1f')} | "
                 f"{_f(r['init_s'], '.1f')} | {_f(r.get('achieved_gflop_s'), '.0f')} | "
-                f"{_f(100 * r['share_of_peak'] if r.get('share_of_peak') else None, '.0f')} |")
+                f"{_f(100 * r['share_of_peak'] if r.get('share_of_peak') else None, '.0f')} | "
+                f"{r['load_before'][0]:.2f}/{r['load_after'][0]:.2f} |")
         if any("infer_forward_s" in r for r in model["rows"]):
             lines += ["", "### Where inference goes (s per batch)", "",
                       "| backbone | canvas | batch | conv impl | forward | decode (device, "
@@ -148,6 +160,8 @@ def main() -> None:
     p.add_argument("--skip", nargs="*", default=[], choices=["model", "pipeline", "eval"])
     p.add_argument("--eval-canvas", default="160x512")
     p.add_argument("--out-dir", default="bench_report")
+    p.add_argument("--memory", action="store_true",
+                   help="also one process per depth and implementation for peak memory")
     p.add_argument("--render-only", action="store_true")
     args = p.parse_args()
     out = Path(args.out_dir).resolve()
@@ -159,6 +173,13 @@ def main() -> None:
         if "model" not in args.skip:
             _run([py, str(HERE / "bench_model.py"), *grid, "--conv-impl", *args.conv_impl,
                   "--out", str(out / "model.json")], out / "model.log")
+        if args.memory:
+            for d in args.depths:
+                for impl in args.conv_impl:
+                    _run([py, str(HERE / "bench_model.py"), "--depths", d, "--canvas",
+                          *args.canvas, "--batch", *args.batch, "--runs", "1", "--no-infer",
+                          "--conv-impl", impl, "--out", str(out / f"mem_{d}_{impl}.json")],
+                         out / f"mem_{d}_{impl}.log")
         if args.torch_python:
             _run([args.torch_python, str(HERE / "torch_reference.py"), *grid,
                   "--threads", args.threads, "--omp-wait-policy", args.omp_wait_policy,
