@@ -35,7 +35,7 @@ def get_config() -> Config:
                         canvas=(320, 1024), max_boxes=32, max_ignore=16, hflip_prob=0.5,
                         workers=2),
         optim=OptimConfig(learning_rate=5e-5, clip_norm=0.1),
-        train=TrainConfig(batch_size=1, epochs=200, patience=20, early_stop_metric="val/mae",
+        train=TrainConfig(batch_size=1, epochs=200, patience=20,
                           log_every=50),
         eval=EvalConfig(batch_size=1),
     )

@@ -34,7 +34,6 @@ def get_config() -> Config:
                         max_ignore=16, hflip_prob=0.5, workers=0),
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=50,
                           clip_norm=0.1),
-        train=TrainConfig(seed=16, batch_size=4, epochs=5, patience=4, log_every=10,
-                          early_stop_metric="val/mae"),
+        train=TrainConfig(seed=16, batch_size=4, epochs=5, patience=4, log_every=10),
         eval=EvalConfig(batch_size=4),
     )

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from distinajax import config as config_lib
-from distinajax.config import ConfigError
+from distinajax.errors import cli_entry
 
 
 def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
-    cfg = config_lib.load_preset(args.config)
+    cfg = config_lib.load_preset(args.config or "quickstart")
     if getattr(args, "data", None):
         kind = cfg.data.dataset
         if kind == "synthetic":  # a real root given to a synthetic preset means KITTI
@@ -21,39 +20,45 @@ def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
     return config_lib.apply_overrides(cfg, args.set or [])
 
 
+@cli_entry("train.py")
 def train_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="train.py", description="Train DistinaNet.")
-    p.add_argument("--config", default="quickstart", help="preset in configs/ or a .py path")
+    p.add_argument("--config", default=None,
+                   help="preset in configs/ or a .py path (default quickstart; with --resume "
+                        "the run's own config)")
     p.add_argument("--workdir", default=None, help="run directory (default runs/<config>)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a config field (repeatable)")
     p.add_argument("--data", default=None, help="dataset root (KITTI layout or CSV file)")
-    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --workdir from its latest checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="--workdir holds a run: move it aside and start a new one")
     p.add_argument("--print-config", action="store_true", help="print the config and exit")
     p.add_argument("--no-eval", action="store_true",
                    help="skip the final test-split evaluation")
     args = p.parse_args(argv)
-    try:
-        cfg = _resolve_config(args)
-    except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
-        return 2
+    if args.resume and args.overwrite:
+        p.error("--resume and --overwrite exclude each other")
+    # --resume alone continues the run as it was; anything given is checked against it.
+    given = not args.resume or args.config or args.set or args.data
+    cfg = _resolve_config(args) if given else None
     if args.print_config:
-        print(json.dumps(config_lib.to_dict(cfg), indent=2))
+        shown = cfg or config_lib.load(Path(args.workdir or "runs/quickstart") / "config.json")
+        print(json.dumps(config_lib.to_dict(shown), indent=2))
         return 0
+    if args.resume and not args.workdir and cfg is None:
+        p.error("--resume needs --workdir (the run to continue)")
     workdir = Path(args.workdir or f"runs/{cfg.name}")
     enable_compilation_cache()
-    from distinajax.interop.torch_import import MissingTorchError, WeightImportError
     from distinajax.training.loop import train_and_evaluate
 
-    try:
-        summary = train_and_evaluate(cfg, workdir, resume=args.resume)
-    except (ConfigError, FileNotFoundError, WeightImportError, MissingTorchError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    summary = train_and_evaluate(cfg, workdir, resume=args.resume, overwrite=args.overwrite)
     v = summary.get("last_validation", {})
-    print(f"done: {summary['steps']} steps; last validation MAE {v.get('val/mae')} m, "
-          f"RMSE {v.get('val/rmse')}; best {summary['best']}")
+    best = summary["best"]
+    print(f"done: {summary['steps']} steps; last validation mAP {v.get('val/mAP')}, "
+          f"MAE {v.get('val/protocol_mae')} m (matched detections); best "
+          f"{best.get('best')} at step {best.get('best_step')}")
     if not args.no_eval:
         from distinajax.evaluation.runner import evaluate_run
 
@@ -61,6 +66,7 @@ def train_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+@cli_entry("evaluate.py")
 def evaluate_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="evaluate.py", description="Evaluate a trained run.")
     p.add_argument("--workdir", required=True, help="the run directory of train.py")
@@ -74,12 +80,8 @@ def evaluate_main(argv: list[str] | None = None) -> int:
     enable_compilation_cache()
     from distinajax.evaluation.runner import evaluate_run
 
-    try:
-        evaluate_run(args.workdir, checkpoint=args.checkpoint, split=args.split,
-                     data_root=args.data, overrides=args.set or [], out_dir=args.out)
-    except (ConfigError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    evaluate_run(args.workdir, checkpoint=args.checkpoint, split=args.split,
+                 data_root=args.data, overrides=args.set or [], out_dir=args.out)
     return 0
 
 

@@ -17,6 +17,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from distinajax.errors import UsageError
+
 KITTI_CLASSES = (
     "Car",
     "Van",
@@ -32,7 +34,7 @@ DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
 CONV_IMPLS = ("xla", "matmul_wgrad", "auto")  # fast_conv.IMPLS, and "auto"
 DISTANCE_HEADS = ("base", "deep", "bottleneck", "cbam", "dynamicbranching")
-VARIANTS = ("distinanet", "bboxext")
+VARIANTS = ("distinanet", "bboxext", "retinanet")
 DTYPES = ("float32", "bfloat16")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
@@ -42,7 +44,7 @@ SCHEDULES = ("constant", "cosine")
 DISTANCE_LOSS_NAMES = ("huber", "l1", "l2", "logcosh", "smoothl1")
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError, ValueError):
     """A configuration value is unknown or invalid; the message lists valid choices."""
 
 
@@ -51,6 +53,42 @@ def _check_choice(section: str, name: str, value: Any, choices: Sequence[Any]) -
         raise ConfigError(
             f"{section}.{name}={value!r} is not valid; choose one of {list(choices)}"
         )
+
+
+def _check_range(section: str, obj: Any, rules: Mapping[str, str]) -> None:
+    """rules: field -> one of '>0', '>=0', '>=1', '[0,1]', '(0,1]', '(0,1)', applied to a
+    number or to every element of a tuple. The message names the field and the range."""
+    tests: dict[str, Callable[[float], bool]] = {
+        ">0": lambda v: v > 0, ">=0": lambda v: v >= 0, ">=1": lambda v: v >= 1,
+        "[0,1]": lambda v: 0 <= v <= 1, "(0,1]": lambda v: 0 < v <= 1,
+        "(0,1)": lambda v: 0 < v < 1,
+    }
+    for name, rule in rules.items():
+        value = getattr(obj, name)
+        values = value if isinstance(value, tuple) else (value,)
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v \
+                    or not tests[rule](v):
+                raise ConfigError(f"{section}.{name}={value!r} is out of range: must be {rule}"
+                                  + (" (each value)" if isinstance(value, tuple) else ""))
+
+
+# Keys that validation writes (training/loop.validate); early stopping and the best
+# checkpoint must name one of them, or patience would run out on a metric never seen.
+VAL_METRICS = (
+    "val/mAP", "val/loss", "val/cls", "val/box", "val/distance",
+    "val/protocol_mae", "val/protocol_rmse", "val/protocol_mre", "val/protocol_rmsle",
+    "val/mae", "val/rmse", "val/mre", "val/rmsle", "val/anchor_recall",
+)
+_HIGHER_IS_BETTER = ("val/mAP", "val/anchor_recall")
+
+
+def metric_mode(metric: str, mode: str = "auto") -> str:
+    """'min' or 'max' for a validation metric; 'auto' picks the one that means better
+    (max for mAP and anchor recall, min for losses and errors)."""
+    if mode != "auto":
+        return mode
+    return "max" if metric in _HIGHER_IS_BETTER else "min"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,8 +128,9 @@ class ModelConfig:
             )
         if len(set(levels)) != len(levels) or tuple(sorted(levels)) != levels:
             raise ConfigError(f"model.levels={levels!r} must be strictly increasing")
-        if self.num_classes < 1:
-            raise ConfigError(f"model.num_classes={self.num_classes} must be >= 1")
+        _check_range("model", self, {
+            "num_classes": ">=1", "fpn_channels": ">=1", "head_channels": ">=1",
+            "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +143,9 @@ class AnchorConfig:
     allow_low_quality: bool = False
 
     def __post_init__(self) -> None:
+        if not self.ratios or not self.scales:
+            raise ConfigError("anchors.ratios and anchors.scales need at least one value each")
+        _check_range("anchors", self, {"ratios": ">0", "scales": ">0", "size_factor": ">0"})
         if not 0.0 < self.bg_iou <= self.fg_iou <= 1.0:
             raise ConfigError(
                 f"anchors: need 0 < bg_iou <= fg_iou <= 1, got {self.bg_iou}, {self.fg_iou}"
@@ -127,8 +169,9 @@ class LossConfig:
     def __post_init__(self) -> None:
         if ":" not in self.distance_loss:
             _check_choice("loss", "distance_loss", self.distance_loss, DISTANCE_LOSS_NAMES)
-        if self.distance_weight < 0:
-            raise ConfigError(f"loss.distance_weight={self.distance_weight} must be >= 0")
+        _check_range("loss", self, {
+            "distance_weight": ">=0", "huber_delta": ">0", "smoothl1_beta": ">0",
+            "focal_alpha": "[0,1]", "focal_gamma": ">=0", "box_beta": ">0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,8 +204,17 @@ class DataConfig:
         _check_choice("data", "dataset", self.dataset, DATASETS)
         _check_choice("data", "distance_target", self.distance_target, DISTANCE_TARGETS)
         h, w = self.canvas
-        if h % 32 or w % 32:
-            raise ConfigError(f"data.canvas={self.canvas!r}: both sides must be multiples of 32")
+        if h < 32 or w < 32 or h % 32 or w % 32:
+            raise ConfigError(f"data.canvas={self.canvas!r}: both sides must be positive "
+                              "multiples of 32 (the P5 stride), so every level has anchors")
+        _check_range("data", self, {
+            "synthetic_frames": ">=1", "min_side": ">=1", "max_side": ">=1", "max_boxes": ">=1",
+            "max_ignore": ">=0", "hflip_prob": "[0,1]", "scale_jitter": ">0", "workers": ">=0",
+            "worker_buffer": ">=1"})
+        if self.scale_jitter[0] > self.scale_jitter[1]:
+            raise ConfigError(f"data.scale_jitter={self.scale_jitter!r}: need low <= high")
+        if self.min_side > self.max_side:
+            raise ConfigError(f"data.min_side={self.min_side} > data.max_side={self.max_side}")
         if not self.classes:
             raise ConfigError("data.classes must name at least one class")
 
@@ -177,6 +229,9 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         _check_choice("optim", "schedule", self.schedule, SCHEDULES)
+        # clip_norm 0 turns clipping off (training/optim.py); negative values are errors.
+        _check_range("optim", self, {"learning_rate": ">0", "warmup_steps": ">=0",
+                                     "clip_norm": ">=0", "weight_decay": ">=0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,18 +247,27 @@ class TrainConfig:
     eval_every_epochs: int = 1
     eval_every_steps: int = 0  # > 0: validate every N steps instead of every N epochs
     checkpoint_every_steps: int = 0  # > 0: also checkpoint every N steps (for resume)
-    patience: int = 20
-    early_stop_metric: str = "val/mae"
-    early_stop_mode: str = "min"  # min | max
+    patience: int = 20  # validations without improvement; 0: never stop early
+    # Picks the best checkpoint and drives early stopping. The default uses no ground truth
+    # to choose predictions; "val/mae" (NMS-free: the best anchor per labelled object) and
+    # "val/protocol_mae" (matched detections) stay available by name (config.VAL_METRICS).
+    early_stop_metric: str = "val/mAP"
+    early_stop_mode: str = "auto"  # auto (max for mAP/recall, min otherwise) | min | max
     log_every: int = 10
     skip_nonfinite: bool = False
     max_to_keep: int = 1  # latest checkpoints kept besides the best one
     progress: bool = True
 
     def __post_init__(self) -> None:
-        _check_choice("train", "early_stop_mode", self.early_stop_mode, ("min", "max"))
-        if self.batch_size < 1:
-            raise ConfigError(f"train.batch_size={self.batch_size} must be >= 1")
+        _check_choice("train", "early_stop_mode", self.early_stop_mode, ("auto", "min", "max"))
+        _check_choice("train", "early_stop_metric", self.early_stop_metric, VAL_METRICS)
+        _check_range("train", self, {
+            "seed": ">=0", "batch_size": ">=1", "epochs": ">=1", "max_steps": ">=0",
+            "steps_per_epoch": ">=0", "eval_every_epochs": ">=1", "eval_every_steps": ">=0",
+            "checkpoint_every_steps": ">=0", "patience": ">=0", "log_every": ">=1",
+            "max_to_keep": ">=0"})
+        if self.init_seed is not None:
+            _check_range("train", self, {"init_seed": ">=0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,6 +280,12 @@ class EvalConfig:
     distance_bin: float = 5.0
     batch_size: int = 4
     max_frames: int = 0  # 0: the whole split
+
+    def __post_init__(self) -> None:
+        _check_range("eval", self, {
+            "score_threshold": "[0,1]", "nms_iou": "[0,1]", "max_detections": ">=1",
+            "pre_nms_topk": ">=1", "match_iou": "(0,1]", "distance_bin": ">0",
+            "batch_size": ">=1", "max_frames": ">=0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,6 +301,24 @@ class Config:
 
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "name")
+
+
+def validate_for_training(config: Config) -> None:
+    """Checks that only matter when a config is trained (a converted detector's config with
+    a frozen BN and no `backbone_weights` is fine to evaluate, its weights are in the run).
+    Raises ConfigError naming the fields and the fix."""
+    m = config.model
+    if m.norm == "frozen" and not m.backbone_weights:
+        raise ConfigError(
+            "model.norm=frozen needs pretrained backbone weights: a frozen BatchNorm without "
+            "them is an identity and the backbone trains without normalisation. Set "
+            "model.backbone_weights=imagenet (or a weights file / run folder), or "
+            "model.norm=group to train from scratch")
+    if m.num_classes != len(config.data.classes):
+        raise ConfigError(
+            f"model.num_classes={m.num_classes} but data.classes has "
+            f"{len(config.data.classes)} names {list(config.data.classes)}; set data.classes "
+            "(model.num_classes follows it) or fix model.num_classes")
 
 
 def replace(config: Config, **sections: Mapping[str, Any]) -> Config:
@@ -369,11 +457,31 @@ def from_dict(data: Mapping[str, Any]) -> Config:
 
 
 def save(config: Config, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
+    """Writes config.json atomically (a kill never leaves half a file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
 
 
 def load(path: str | Path) -> Config:
-    return from_dict(json.loads(Path(path).read_text()))
+    """Reads a config.json; a missing, unreadable or invalid file is a ConfigError naming it."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path} not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path} is not a readable config JSON ({e}); restore it from "
+                          "the run's copy or rerun with a preset (--config)") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a JSON object of config sections")
+    try:
+        return from_dict(data)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: invalid config ({e})") from None
 
 
 def load_preset(name_or_path: str) -> Config:

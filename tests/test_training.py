@@ -3,7 +3,6 @@ resumes exactly after SIGKILL, and shards over 2 simulated devices identically."
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -57,8 +56,14 @@ def test_run_directory_has_everything(reference_run):
         assert key in val[-1]
     assert (workdir / "training_curves.png").stat().st_size > 1000
     assert list((workdir / "tensorboard").iterdir())
-    best = json.loads((workdir / "checkpoints" / "best.json").read_text())
-    assert best["step"] in (4, 8)
+    from distinajax.training.checkpoint import Checkpointer
+
+    ck = Checkpointer(workdir / "checkpoints", metric=cfg.train.early_stop_metric)
+    best = ck.best()
+    ck.close()
+    vals = {r["step"]: r[cfg.train.early_stop_metric] for r in val}
+    assert best["metric"] == "val/mAP" and best["step"] == max(vals, key=lambda k: (vals[k], -k))
+    assert not (workdir / "checkpoints" / "best.json").exists()  # one record: orbax's
     # latest and best are both kept, whatever the best is
     steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
     assert 8 in steps and best["step"] in steps
@@ -236,3 +241,170 @@ def test_sharded_step_equals_single_device_step():
     maxdiff = float(next(ln for ln in out.stdout.splitlines()
                          if ln.startswith("MAXDIFF")).split()[1])
     assert maxdiff < 1e-5
+
+
+def _preset_for(cfg, folder: Path) -> Path:
+    """A preset file that returns `cfg`, so train.py can run it in a subprocess."""
+    config_lib.save(cfg, folder / "resolved.json")
+    path = folder / "preset.py"
+    path.write_text(textwrap.dedent(f"""
+        from distinajax import config as config_lib
+        def get_config():
+            return config_lib.load({str(folder / 'resolved.json')!r})
+    """))
+    return path
+
+
+def test_sigint_stops_cleanly_saves_and_resumes_exactly(reference_run, tmp_path):
+    cfg, ref_dir, _ = reference_run
+    preset = _preset_for(cfg, tmp_path)
+    run = tmp_path / "run"
+    env = dict(os.environ, DISTINAJAX_STEP_DELAY="0.5", JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--workdir",
+         str(run), "--no-eval"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if (run / "checkpoints" / "2").exists():
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (out[-2000:], err[-2000:])
+    assert "Traceback" not in err and "Traceback" not in out
+    line = [ln for ln in err.splitlines() if "interrupted" in ln]
+    assert len(line) == 1 and "--resume" in line[0], err[-2000:]
+    stopped = int(line[0].split("step ")[1].split()[0])
+    assert 2 <= stopped < 8
+    from distinajax.training.checkpoint import Checkpointer
+
+    ck = Checkpointer(run / "checkpoints", metric=cfg.train.early_stop_metric)
+    assert ck.steps()[-1] == stopped  # the step it stopped at is saved
+    ck.close()
+    summary = train_and_evaluate(None, run, resume=True, log=lambda s: None)
+    assert summary["steps"] == 8
+    _, _, resumed, _ = restore_run(run, "latest")
+    _, _, reference, _ = restore_run(ref_dir, "latest")
+    for a, b in zip(_leaves(resumed), _leaves(reference), strict=True):
+        np.testing.assert_array_equal(a, b)
+    steps = [r["step"] for r in read_metrics(run / "metrics.jsonl") if "train/loss" in r]
+    assert steps == sorted(set(steps))  # each logged step once, across the interruption
+
+
+def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, monkeypatch):
+    """Copies of the run folder taken every few ms while validated checkpoints are written
+    stand for a SIGKILL at that instant: in each, the best checkpoint is the one known
+    before the save or the new one, and it restores and verifies. Resuming from a copy
+    taken in the middle of the last save ends with the uninterrupted run's best."""
+    import shutil
+    import threading
+
+    from distinajax.training import checkpoint as ckpt_lib
+
+    cfg = _cfg(tiny_config, max_steps=6, eval_every_steps=2, early_stop_metric="val/loss")
+    run = tmp_path / "run"
+    snaps: list[tuple[int, Path]] = []  # (step being saved, copy)
+    real_save = ckpt_lib.Checkpointer.save
+
+    def save(self, step, *args, **kw):
+        if kw.get("metrics") is None:
+            return real_save(self, step, *args, **kw)
+        done = threading.Event()
+        errors: list[BaseException] = []
+
+        def work():
+            try:
+                real_save(self, step, *args, **kw)
+            except BaseException as e:  # noqa: BLE001
+                errors.append(e)
+            finally:
+                done.set()
+
+        t = threading.Thread(target=work)
+        t.start()
+        while True:
+            finished = done.is_set()
+            dst = tmp_path / f"snap_{step}_{len(snaps)}"
+            try:
+                shutil.copytree(run, dst, ignore_dangling_symlinks=True,
+                                copy_function=_copy_if_present, dirs_exist_ok=True)
+            except shutil.Error:  # a folder renamed or removed while copying: keep the rest
+                pass
+            snaps.append((step, dst))
+            if finished:
+                break
+            time.sleep(0.01)
+        t.join()
+        if errors:
+            raise errors[0]
+
+    monkeypatch.setattr(ckpt_lib.Checkpointer, "save", save)
+    train_and_evaluate(cfg, run, log=lambda s: None)
+    monkeypatch.setattr(ckpt_lib.Checkpointer, "save", real_save)
+    vals = {r["step"]: r["val/loss"] for r in read_metrics(run / "metrics.jsonl")
+            if "val/loss" in r}
+    assert sorted(vals) == [2, 4, 6] and len(snaps) >= 6
+
+    _, _, abstract, _ = restore_run(run, "best")
+    checked = 0
+    by_step = {st: [sn for s2, sn in snaps if s2 == st] for st in vals}
+    sample = [(st, sns[i]) for st, sns in by_step.items()
+              for i in sorted({round(j * (len(sns) - 1) / 7) for j in range(8)})]
+    for step, snap in sample:
+        known_before = [s for s in vals if s < step]
+        ck = ckpt_lib.Checkpointer(snap / "checkpoints", metric="val/loss")
+        try:
+            best = ck.best()
+            if not known_before:
+                continue
+            assert best is not None, f"best lost in {snap}"
+            prev = min(known_before, key=lambda s: vals[s])
+            assert best["step"] in (prev, step), (best, prev, step)
+            ck.restore(best["step"], abstract)  # restores and matches its digest
+            checked += 1
+        finally:
+            ck.close()
+    assert checked >= 2
+    mid = [snap for step, snap in snaps if step == 6]
+    resumed = mid[len(mid) // 2]
+    train_and_evaluate(None, resumed, resume=True, log=lambda s: None)
+    _, _, a, step_a = restore_run(resumed, "best")
+    _, _, b, step_b = restore_run(run, "best")
+    assert step_a == step_b == min(vals, key=lambda s: vals[s])
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def _copy_if_present(src, dst):
+    import shutil
+
+    try:
+        shutil.copy2(src, dst)
+    except FileNotFoundError:  # removed while copying: as if the kill came just after
+        pass
+
+
+def test_damaged_checkpoint_bytes_are_detected(reference_run, tmp_path, capsys):
+    import shutil
+
+    from distinajax.cli import evaluate_main
+    from distinajax.training.checkpoint import CheckpointError
+
+    _, ref_dir, _ = reference_run
+    run = tmp_path / "run"
+    shutil.copytree(ref_dir, run)
+    files = [f for f in (run / "checkpoints" / "8" / "state").rglob("*") if f.is_file()]
+    big = max(files, key=lambda f: f.stat().st_size)
+    data = bytearray(big.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 4096] = bytes(b ^ 0xFF for b in data[mid:mid + 4096])
+    big.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"checkpoints/8"):
+        restore_run(run, "latest")
+    capsys.readouterr()
+    code = evaluate_main(["--workdir", str(run), "--checkpoint", "latest"])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err
+    assert err.count("\n") == 1 and "checkpoints/8" in err and "damaged" in err

@@ -1,12 +1,21 @@
 """Orbax checkpoints: train state, data-iterator state and loop bookkeeping, latest + best.
 
+The best checkpoint is orbax's own record: each validated step stores its metrics inside
+the step folder, which orbax finalises atomically with the state, and the best step is
+recomputed from those metrics (`best_fn`). There is no second "best" file that a kill
+between two writes could leave pointing at nothing.
+
 `max_to_keep` with `best_fn` alone can delete the newest checkpoint when it is not among
 the best; a preservation policy that is the union of LatestN and BestN keeps both.
+
+Every checkpoint's meta carries a SHA-256 digest of the state's bytes, computed before the
+write and verified after each restore: damaged bytes that still decode (a flipped block
+of a float array loads as NaNs or noise) are detected, not trained or evaluated on.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
 import logging
 import shutil
 import time
@@ -14,21 +23,41 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
+from distinajax.config import metric_mode
+from distinajax.errors import UserError
+
 log = logging.getLogger(__name__)
+
+DIGEST_KEY = "state_sha256"
+
+
+class CheckpointError(UserError, RuntimeError):
+    """A checkpoint is missing, damaged or unreadable; the message names it and what to do."""
+
+
+def state_digest(state: Any) -> str:
+    """SHA-256 over every leaf's path, dtype, shape and bytes (host copies)."""
+    h = hashlib.sha256()
+    leaves = jax.tree_util.tree_leaves_with_path(jax.device_get(state))
+    for path, leaf in leaves:
+        arr = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}|{arr.dtype.str}|{arr.shape}".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
 
 
 class Checkpointer:
-    """Saves {state, data, meta} under `directory/<step>`; remembers the best step in
-    `directory/best.json`."""
+    """Saves {state, data, meta} (+ orbax metrics) under `directory/<step>`."""
 
-    def __init__(self, directory: str | Path, *, metric: str, mode: str = "min",
+    def __init__(self, directory: str | Path, *, metric: str, mode: str = "auto",
                  keep_latest: int = 2, async_save: bool = False):
         self.directory = Path(directory).absolute()
-        self.metric, self.mode = metric, mode
-        sign = -1.0 if mode == "min" else 1.0
+        self.metric, self.mode = metric, metric_mode(metric, mode)
+        sign = -1.0 if self.mode == "min" else 1.0
         policy = pp.AnyPreservationPolicy([
             pp.LatestN(n=max(keep_latest, 1)),
             pp.BestN(
@@ -39,6 +68,10 @@ class Checkpointer:
         ])
         options = ocp.CheckpointManagerOptions(
             preservation_policy=policy,
+            # best_fn makes orbax track the best step from the metrics it stores with each
+            # checkpoint (best_step()); the policy above decides what is kept.
+            best_fn=lambda m: float(m[metric]) if m.get(metric) is not None else None,
+            best_mode=self.mode,
             enable_async_checkpointing=async_save,
             create=True,
         )
@@ -46,12 +79,9 @@ class Checkpointer:
             self.directory, options=options, item_names=("state", "data", "meta")
         )
 
-    @property
-    def best_file(self) -> Path:
-        return self.directory / "best.json"
-
     def save(self, step: int, state: Any, data_state: dict, meta: dict,
              metrics: dict | None = None) -> None:
+        meta = {**meta, DIGEST_KEY: state_digest(state)}
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(state),
             data=ocp.args.JsonSave(data_state),
@@ -62,22 +92,23 @@ class Checkpointer:
             clean = {self.metric: float(metrics[self.metric])}
         self.manager.save(step, args=args, metrics=clean, force=True)
         self.manager.wait_until_finished()
-        if clean is not None:
-            best = self.best()
-            better = best is None or (
-                clean[self.metric] < best["value"] if self.mode == "min"
-                else clean[self.metric] > best["value"]
-            )
-            if better:
-                tmp = self.best_file.with_suffix(".tmp")
-                tmp.write_text(json.dumps({"step": step, "metric": self.metric,
-                                           "value": clean[self.metric]}))
-                tmp.replace(self.best_file)  # atomic: a crash never leaves half a file
 
     def best(self) -> dict | None:
-        if not self.best_file.exists():
+        """{'step', 'metric', 'value'} of the best validated checkpoint on disk, or None."""
+        self.manager.reload()
+        scored = []
+        for step in self.manager.all_steps():
+            m = self.manager.metrics(step) or {}
+            if m.get(self.metric) is not None:
+                scored.append((float(m[self.metric]), step))
+        if not scored:
             return None
-        return json.loads(self.best_file.read_text())
+        # ties keep the earliest step, like EarlyStopping (which needs a strict improvement)
+        if self.mode == "min":
+            value, step = min(scored)
+        else:
+            value, step = max(scored, key=lambda vs: (vs[0], -vs[1]))
+        return {"step": int(step), "metric": self.metric, "value": value}
 
     def steps(self) -> list[int]:
         self.manager.reload()
@@ -87,43 +118,63 @@ class Checkpointer:
         """'latest', 'best' or a step number -> an existing step."""
         steps = self.steps()
         if not steps:
-            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+            raise CheckpointError(f"no checkpoint in {self.directory}: the run saved none yet")
         if which == "latest":
             return steps[-1]
         if which == "best":
             best = self.best()
-            if best is None or best["step"] not in steps:
-                raise FileNotFoundError(
-                    f"no best checkpoint recorded in {self.directory} (steps: {steps})"
-                )
-            return int(best["step"])
-        step = int(which)
+            if best is None:
+                raise CheckpointError(
+                    f"no validated checkpoint in {self.directory} (steps: {steps}); use "
+                    "--checkpoint latest or a step number")
+            return best["step"]
+        try:
+            step = int(which)
+        except (TypeError, ValueError):
+            raise CheckpointError(f"unknown checkpoint {which!r}: use best, latest or a step "
+                                  f"number ({steps})") from None
         if step not in steps:
-            raise FileNotFoundError(f"checkpoint step {step} not in {self.directory}: {steps}")
+            raise CheckpointError(f"checkpoint step {step} not in {self.directory}: {steps}")
         return step
 
     def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict, dict]:
+        """-> (state, data state, meta); CheckpointError when the step is damaged."""
+        where = self.directory / str(step)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract),
-            data=ocp.args.JsonRestore(),
-            meta=ocp.args.JsonRestore(),
-        ))
-        return out["state"], out["data"], out["meta"]
+        try:
+            out = self.manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract),
+                data=ocp.args.JsonRestore(),
+                meta=ocp.args.JsonRestore(),
+            ))
+        except Exception as e:  # noqa: BLE001 - the storage layers raise many types
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+            raise CheckpointError(
+                f"checkpoint {where} cannot be read ({type(e).__name__}: {first}); it is "
+                "damaged or incomplete: use another step (--checkpoint latest|best|STEP)"
+            ) from e
+        state, meta = out["state"], out["meta"] or {}
+        expected = meta.get(DIGEST_KEY)
+        if expected is None:
+            log.warning("checkpoint %s has no state digest (written by an older version); "
+                        "not verified", where)
+        elif state_digest(state) != expected:
+            raise CheckpointError(
+                f"checkpoint {where} is damaged: its state does not match the SHA-256 "
+                "written with it; use another step (--checkpoint latest|best|STEP)")
+        return state, out["data"], meta
 
     def restore_latest_good(self, abstract_state: Any) -> tuple[int, Any, dict, dict] | None:
-        """Newest checkpoint that restores; a corrupt or partial one is reported and skipped."""
+        """Newest checkpoint that restores and verifies; a damaged one is reported, moved
+        aside (kept for inspection) and the previous one tried."""
         for step in reversed(self.steps()):
             try:
                 state, data, meta = self.restore(step, abstract_state)
                 return step, state, data, meta
-            except Exception as e:  # noqa: BLE001 - any failure means: try the previous one
-                log.warning("checkpoint %s/%d cannot be restored (%s: %s); trying the "
-                            "previous one", self.directory, step, type(e).__name__, e)
+            except CheckpointError as e:
                 aside = self._move_aside(step)
-                print(f"WARNING: checkpoint step {step} in {self.directory} is corrupt or "
-                      f"partial ({type(e).__name__}: {e}); moved to {aside}; using the "
-                      "previous one")
+                print(f"WARNING: checkpoint step {step} is corrupt or partial ({e}); moved to "
+                      f"{aside}; using the previous one")
         return None
 
     def _move_aside(self, step: int) -> Path:

@@ -52,7 +52,13 @@ def read_metrics(path: str | Path) -> list[dict]:
     p = Path(path)
     if not p.exists():
         return []
-    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    out = []
+    for line in p.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:  # a line cut by a kill mid-write
+            continue
+    return out
 
 
 def plot_training_curves(metrics_path: str | Path, out_path: str | Path) -> Path | None:

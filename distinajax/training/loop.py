@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,6 +28,7 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config, ConfigError
 from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
+from distinajax.errors import UsageError, UserError
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.training.checkpoint import Checkpointer
@@ -37,8 +41,136 @@ DEVICE_KEYS = ("image", "boxes", "labels", "distances", "box_valid", "ignore_box
                "ignore_valid", "valid")
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(UserError, FloatingPointError):
     """A loss term or the gradient norm went NaN/inf; names the step and the term."""
+
+
+class RunExistsError(UsageError, RuntimeError):
+    """The workdir already holds a run and neither resume nor overwrite was asked for."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT: the loop stopped after a step, saved a checkpoint there and ends cleanly."""
+
+    def __init__(self, step: int, workdir: Path, saved: bool):
+        self.step, self.workdir, self.saved = step, workdir, saved
+        where = f"checkpoint saved at step {step}" if saved else f"stopped at step {step}"
+        super().__init__(f"interrupted: {where} in {workdir}; continue with: "
+                         f"python train.py --workdir {workdir} --resume")
+
+
+# Fields that may differ between a run's config.json and the config given with --resume:
+# they change how long or how verbosely the run goes on, not what it trains. Changing the
+# length recomputes the learning-rate schedule for the new total (logged).
+SAFE_ON_RESUME = (
+    "train.epochs", "train.max_steps", "train.patience", "train.progress", "train.log_every",
+    "data.workers", "data.worker_buffer", "eval.batch_size",
+)
+
+
+def config_differences(saved: Config, given: Config) -> list[str]:
+    """'section.key' of every field that differs (and 'name')."""
+    a, b = config_lib.to_dict(saved), config_lib.to_dict(given)
+    out = ["name"] if a.get("name") != b.get("name") else []
+    for section in config_lib.SECTIONS:
+        for key in sorted(set(a[section]) | set(b[section])):
+            if a[section].get(key) != b[section].get(key):
+                out.append(f"{section}.{key}")
+    return out
+
+
+def run_exists(workdir: Path) -> bool:
+    """A train.py run lives here: its config, its metrics or any checkpoint step."""
+    ckpt = workdir / "checkpoints"
+    return ((workdir / "config.json").exists() or (workdir / "metrics.jsonl").exists()
+            or (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())))
+
+
+def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overwrite: bool,
+                    log: Callable[[str], None]) -> Config:
+    """Guards a run folder and returns the config to train with.
+
+    - a new run never writes into a folder holding another run (RunExistsError), unless
+      `overwrite`, which moves the old run aside to `<workdir>.replaced-<time>`;
+    - `resume` needs a run (ConfigError otherwise: a mistyped path must not start afresh)
+      and trains the run's own config; a given config may differ only in SAFE_ON_RESUME.
+    """
+    cfg_path = workdir / "config.json"
+    if resume:
+        if not cfg_path.exists():
+            raise ConfigError(f"--resume: {workdir} holds no run (no config.json); check the "
+                              "path, or drop --resume to start a new run there")
+        saved = config_lib.load(cfg_path)
+        if config is None:
+            return saved
+        diff = config_differences(saved, config)
+        unsafe = [k for k in diff if k not in SAFE_ON_RESUME]
+        if unsafe:
+            raise ConfigError(
+                f"--resume: the given config differs from the run's ({cfg_path}) in "
+                f"{', '.join(unsafe)}; resume without --config/--set to continue the run as it "
+                f"was, or start a new --workdir. Changeable on resume: {', '.join(SAFE_ON_RESUME)}")
+        if diff:
+            log(f"resuming with changed {', '.join(diff)} (the learning-rate schedule follows "
+                "the new length)")
+        return config
+    if config is None:
+        raise ConfigError("no config given for a new run")
+    if run_exists(workdir):
+        if not overwrite:
+            raise RunExistsError(
+                f"{workdir} already holds a run; continue it with --resume, train into another "
+                "--workdir, or pass --overwrite to move the old run aside (nothing is deleted)")
+        aside = workdir.with_name(f"{workdir.name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}")
+        n = 1
+        while aside.exists():
+            aside = aside.with_name(f"{aside.name}-{n}")
+            n += 1
+        shutil.move(str(workdir), str(aside))
+        log(f"--overwrite: moved the previous run to {aside}")
+    return config
+
+
+def _truncate_metrics(path: Path, last_step: int) -> None:
+    """After a resume at `last_step`, drop the records of steps that will be trained again
+    (and a line cut by a kill), so metrics.jsonl holds each step once."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if int(rec.get("step", 0)) <= last_step:
+            keep.append(line)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(k + "\n" for k in keep))
+    tmp.replace(path)
+
+
+class _SigintFlag:
+    """First Ctrl-C asks the loop to stop after the current step (and save); a second one
+    interrupts at once. Only in the main thread, where Python delivers signals."""
+
+    def __init__(self, log: Callable[[str], None]):
+        self.set, self._log, self._old = False, log, None
+
+    def __enter__(self) -> _SigintFlag:
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.set:
+            raise KeyboardInterrupt
+        self.set = True
+        self._log("\ninterrupt: stopping after this step and saving a checkpoint "
+                  "(Ctrl-C again to stop at once)")
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
 
 
 class EarlyStopping:
@@ -138,30 +270,30 @@ def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable
 
 
 def train_and_evaluate(
-    config: Config,
+    config: Config | None,
     workdir: str | Path,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     distance_loss: str | Callable | None = None,
     log: Callable[[str], None] = print,
     stop_after_steps: int | None = None,
 ) -> dict[str, Any]:
     """Trains `config` in `workdir`; returns the final summary (also in summary.json).
 
-    distance_loss: overrides config.loss.distance_loss with any callable
-    `(pred, target) -> elementwise loss`. stop_after_steps: end the process-local loop
-    early (tests use it to simulate an interruption without killing the process).
+    resume: continue the run in `workdir` (config None: the run's own config). overwrite:
+    move a run already in `workdir` aside instead of refusing. distance_loss: overrides
+    config.loss.distance_loss with any callable `(pred, target) -> elementwise loss`.
+    stop_after_steps: end the process-local loop early (tests simulate an interruption).
+    SIGINT stops after the current step with a checkpoint (TrainingInterrupted).
     """
     maybe_initialize_distributed()
     workdir = Path(workdir)
+    config = prepare_workdir(workdir, config, resume=resume, overwrite=overwrite, log=log)
+    if not resume:
+        config_lib.validate_for_training(config)
     workdir.mkdir(parents=True, exist_ok=True)
-    cfg_path = workdir / "config.json"
-    if resume and cfg_path.exists():
-        saved = config_lib.load(cfg_path)
-        if saved != config:
-            log(f"resuming with the run's own config from {cfg_path}")
-        config = saved
-    config_lib.save(config, cfg_path)
+    config_lib.save(config, workdir / "config.json")
     tc = config.train
 
     mesh = make_mesh()
@@ -213,9 +345,10 @@ def train_and_evaluate(
     from distinajax.evaluation.runner import make_evaluation_steps
 
     eval_steps = make_evaluation_steps(config, model, loss_fn)
+    mode = config_lib.metric_mode(tc.early_stop_metric, tc.early_stop_mode)
     ckpt = Checkpointer(workdir / "checkpoints", metric=tc.early_stop_metric,
-                        mode=tc.early_stop_mode, keep_latest=max(tc.max_to_keep, 1) + 1)
-    stopper = EarlyStopping(tc.patience, tc.early_stop_mode)
+                        mode=mode, keep_latest=max(tc.max_to_keep, 1) + 1)
+    stopper = EarlyStopping(tc.patience, mode)
     dataset = pipeline.build_train_dataset(
         train_frames, config.data, seed=run_seed, batch_size=tc.batch_size // jax.process_count(),
         shard_index=jax.process_index(), shard_count=jax.process_count(),
@@ -235,6 +368,7 @@ def train_and_evaluate(
             stopper.load(meta["early_stopping"])
             skipped = meta.get("skipped_steps", 0)
             log(f"resumed from step {start_step} ({ckpt.directory})")
+    _truncate_metrics(workdir / "metrics.jsonl", start_step)
 
     logger = MetricsLogger(workdir)
     log(f"training {config.name}: ResNet-{config.model.depth} {config.model.variant} "
@@ -287,7 +421,9 @@ def train_and_evaluate(
 
     # Seconds to sleep after each step: throttles a run for interruption tests and demos.
     step_delay = float(os.environ.get("DISTINAJAX_STEP_DELAY", "0") or 0)
+    sigint = _SigintFlag(log)
     try:
+        sigint.__enter__()
         while step < total_steps:
             batch = next(iterator)
             tb = time.time()
@@ -318,6 +454,10 @@ def train_and_evaluate(
                 tv = time.time()
                 last_val = validate(state, model, val_frames, config, loss_fn, eval_steps)
                 last_val["val/seconds"] = time.time() - tv
+                if tc.early_stop_metric not in last_val:
+                    raise ConfigError(
+                        f"train.early_stop_metric={tc.early_stop_metric!r} is not produced by "
+                        f"validation; choose one of {sorted(set(last_val) - {'val/seconds'})}")
                 logger.write(step, last_val, epoch=step / steps_per_epoch)
                 should_stop = stopper.update(last_val.get(tc.early_stop_metric), step)
                 log(_val_line(step, step / steps_per_epoch, last_val, stopper))
@@ -335,8 +475,14 @@ def train_and_evaluate(
             if stop_after_steps is not None and step >= stop_after_steps:
                 flush()
                 break
+            if sigint.set:
+                flush()
+                if step not in ckpt.steps():  # not already saved at this step just above
+                    ckpt.save(step, state, _encode_state(iterator.get_state()), meta())
+                raise TrainingInterrupted(step, workdir, True)
         flush()
     finally:
+        sigint.__exit__()
         if bar is not None:
             bar.close()
         logger.close()
@@ -357,7 +503,9 @@ def train_and_evaluate(
         "last_validation": last_val,
         "devices": [str(d) for d in jax.devices()],
     }
-    (workdir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    tmp = workdir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    tmp.replace(workdir / "summary.json")
     return summary
 
 

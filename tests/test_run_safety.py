@@ -1,0 +1,167 @@
+"""Run folders are never mixed or lost, configs that would train a wrong model stop at once,
+and every expected failure of the front ends is one line with a non-zero exit code."""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import pytest
+
+from distinajax import config as config_lib
+from distinajax.cli import evaluate_main, train_main
+from distinajax.config import ConfigError
+from distinajax.errors import cli_entry
+from distinajax.training.loop import RunExistsError, prepare_workdir
+
+
+def _fake_run(folder: Path, cfg) -> Path:
+    folder.mkdir(parents=True)
+    config_lib.save(cfg, folder / "config.json")
+    (folder / "metrics.jsonl").write_text('{"step": 4, "train/loss": 1.0}\n')
+    (folder / "checkpoints").mkdir()
+    return folder
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.fixture
+def tiny_preset(tiny_config, tmp_path) -> Path:
+    config_lib.save(tiny_config, tmp_path / "tiny.json")
+    path = tmp_path / "tiny_preset.py"
+    path.write_text("from distinajax import config as c\n"
+                    f"def get_config():\n    return c.load({str(tmp_path / 'tiny.json')!r})\n")
+    return path
+
+
+def test_new_run_into_a_run_folder_is_refused_and_nothing_changes(tiny_config, tiny_preset,
+                                                                   tmp_path, capsys):
+    run = _fake_run(tmp_path / "run", tiny_config)
+    before = _snapshot(run)
+    code = train_main(["--config", str(tiny_preset), "--workdir", str(run), "--no-eval"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "--resume" in line and "--overwrite" in line and str(run) in line
+    assert _snapshot(run) == before
+
+
+def test_overwrite_moves_the_old_run_aside_intact(tiny_config, tmp_path):
+    run = _fake_run(tmp_path / "run", tiny_config)
+    before = _snapshot(run)
+    with pytest.raises(RunExistsError):
+        prepare_workdir(run, tiny_config, resume=False, overwrite=False, log=lambda s: None)
+    prepare_workdir(run, tiny_config, resume=False, overwrite=True, log=lambda s: None)
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.replaced-")]
+    assert len(aside) == 1 and _snapshot(aside[0]) == before and not run.exists()
+
+
+def test_resume_of_a_folder_without_a_run_fails_and_creates_nothing(tmp_path, capsys):
+    typo = tmp_path / "runs" / "quickstrat"
+    code = train_main(["--workdir", str(typo), "--resume"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "holds no run" in line and not typo.exists()
+
+
+def test_resume_with_a_different_config_names_the_fields(tiny_config, tiny_preset, tmp_path,
+                                                          capsys):
+    run = _fake_run(tmp_path / "run", tiny_config)
+    code = train_main(["--workdir", str(run), "--resume", "--config", str(tiny_preset),
+                       "--set", "optim.learning_rate=0.5", "--set", "model.depth=34"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "optim.learning_rate" in line and "model.depth" in line
+    code = train_main(["--workdir", str(run), "--resume", "--config", "quickstart"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "name" in line
+    # fields documented as safe are applied
+    longer = config_lib.replace(tiny_config, train={"epochs": 7})
+    got = prepare_workdir(run, longer, resume=True, overwrite=False, log=lambda s: None)
+    assert got.train.epochs == 7
+    assert prepare_workdir(run, None, resume=True, overwrite=False,
+                           log=lambda s: None) == tiny_config
+
+
+def test_frozen_norm_without_weights_stops_before_any_work(tmp_path, capsys):
+    run = tmp_path / "run"
+    code = train_main(["--config", "distinanet", "--data", str(tmp_path / "kitti"),
+                       "--set", "model.backbone_weights=", "--workdir", str(run)])
+    line = _one_error_line(capsys)
+    assert code == 2 and "model.backbone_weights=imagenet" in line and "model.norm=group" in line
+    assert not run.exists()
+
+
+def test_class_count_must_match_the_class_list(tiny_config):
+    cfg = config_lib.replace(tiny_config, model={"num_classes": 3})
+    with pytest.raises(ConfigError, match="data.classes"):
+        config_lib.validate_for_training(cfg)
+
+
+@pytest.mark.parametrize("override", [
+    "optim.learning_rate=0", "optim.learning_rate=-1e-4", "train.batch_size=0",
+    "train.epochs=0", "train.patience=-1", "optim.clip_norm=-0.1", "eval.nms_iou=1.5",
+    "eval.score_threshold=-0.1", "eval.batch_size=0", "data.canvas=16,512",
+    "data.hflip_prob=2", "anchors.size_factor=0", "loss.huber_delta=0",
+    "loss.focal_alpha=1.5", "train.early_stop_metric=val/maee", "train.log_every=0",
+])
+def test_out_of_range_values_fail_at_config_time(override):
+    field = override.split("=")[0]
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        config_lib.apply_overrides(config_lib.load_preset("tiny"), [override])
+
+
+def test_early_stop_mode_follows_the_metric():
+    assert config_lib.metric_mode("val/mAP") == "max"
+    assert config_lib.metric_mode("val/protocol_mae") == "min"
+    assert config_lib.metric_mode("val/mAP", "min") == "min"
+    assert config_lib.TrainConfig().early_stop_metric == "val/mAP"  # uses no ground truth
+
+
+def test_damaged_or_missing_run_files_are_one_line(tiny_config, tmp_path, capsys):
+    run = _fake_run(tmp_path / "run", tiny_config)
+    assert evaluate_main(["--workdir", str(run)]) == 1
+    assert "no checkpoint" in _one_error_line(capsys)
+    (run / "config.json").write_text('{"model": {"depth": 18,')
+    assert evaluate_main(["--workdir", str(run)]) == 2
+    line = _one_error_line(capsys)
+    assert "config.json" in line and "not a readable config" in line
+    assert train_main(["--workdir", str(run), "--resume"]) == 2
+    assert "config.json" in _one_error_line(capsys)
+    assert evaluate_main(["--workdir", str(tmp_path / "nope")]) == 2
+    assert "nope" in _one_error_line(capsys)
+
+
+def test_disk_full_and_read_only_are_one_line_and_bugs_keep_their_traceback(capsys):
+    @cli_entry("tool")
+    def full(argv):
+        raise OSError(errno.ENOSPC, "No space left on device", "/runs/x/checkpoints")
+
+    @cli_entry("tool")
+    def readonly(argv):
+        raise OSError(errno.EROFS, "Read-only file system", "/runs/x/config.json")
+
+    @cli_entry("tool")
+    def bug(argv):
+        raise KeyError("a bug")
+
+    assert full([]) == 1
+    line = _one_error_line(capsys)
+    assert "/runs/x/checkpoints" in line and "free space" in line
+    assert readonly([]) == 1
+    assert "writable" in _one_error_line(capsys)
+    with pytest.raises(KeyError):
+        bug([])
+
+
+def test_print_config_of_a_run(tiny_config, tmp_path, capsys):
+    run = _fake_run(tmp_path / "run", tiny_config)
+    assert train_main(["--workdir", str(run), "--resume", "--print-config"]) == 0
+    assert config_lib.from_dict(json.loads(capsys.readouterr().out)) == tiny_config
