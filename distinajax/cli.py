@@ -17,7 +17,10 @@ def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
         if kind == "synthetic":  # a real root given to a synthetic preset means KITTI
             kind = "kitti"
         cfg = config_lib.replace(cfg, data={"root": args.data, "dataset": kind})
-    return config_lib.apply_overrides(cfg, args.set or [])
+    cfg = config_lib.apply_overrides(cfg, args.set or [])
+    from distinajax.data.datasets import classes_from_data
+
+    return classes_from_data(cfg)  # a CSV class list sets data.classes and num_classes
 
 
 @cli_entry("train.py")

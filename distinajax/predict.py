@@ -44,6 +44,7 @@ from distinajax.data.pipeline import preprocess_image
 from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
 from distinajax.evaluation.postprocess import make_decode_fn, to_detections
+from distinajax.errors import cli_entry
 from distinajax.evaluation.runner import restore_run
 from distinajax.training.step import make_predict_fn
 
@@ -273,7 +274,8 @@ def frame_record(
 
 
 class _Names:
-    """Unique output names in one folder: `<stem>_pred<suffix>`, then `_pred_1`, ..."""
+    """Unique output names in one folder: `<stem>_pred<suffix>`, then `_pred_1`, ...; a
+    name already on disk (an earlier run's output) is skipped, never overwritten."""
 
     def __init__(self, out_dir: Path):
         self.out_dir = out_dir
@@ -282,7 +284,7 @@ class _Names:
     def __call__(self, source: Path, suffix: str) -> Path:
         base, k = f"{source.stem}_pred", 0
         name = f"{base}{suffix}"
-        while name in self.used:
+        while name in self.used or (self.out_dir / name).exists():
             k += 1
             name = f"{base}_{k}{suffix}"
         self.used.add(name)
@@ -392,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@cli_entry("predict")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -413,13 +416,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = _Names(out_dir)
+    jsonl_path = names(Path(args.jsonl), Path(args.jsonl).suffix or ".jsonl")
+    jsonl_path = jsonl_path.with_name(jsonl_path.name.replace("_pred", "", 1))
+    if jsonl_path.exists() or jsonl_path.name != args.jsonl:
+        k = 1
+        stem, suffix = Path(args.jsonl).stem, Path(args.jsonl).suffix or ".jsonl"
+        while (out_dir / f"{stem}_{k}{suffix}").exists():
+            k += 1
+        jsonl_path = out_dir / f"{stem}_{k}{suffix}"
+        print(f"note: {out_dir / args.jsonl} exists (an earlier run); writing {jsonl_path}",
+              file=sys.stderr)
     images = [p for p in paths if is_image(p)]
     videos = [p for p in paths if is_video(p)]
     t0 = time.perf_counter()
     n_frames = n_det = 0
     errors: list[str] = []
     warn = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
-    with (out_dir / args.jsonl).open("w", encoding="utf-8") as jsonl:
+    with jsonl_path.open("x", encoding="utf-8") as jsonl:
         if images:
             done, det, errs = predict_images(predictor, images, jsonl, names,
                                              show_gt=args.show_gt, log=warn)
@@ -437,7 +450,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{predictor.config.name} @ step {predictor.step}: {n_frames} frames "
           f"({len(images)} images, {len(videos)} videos), {n_det} detections with score > "
           f"{args.score}, {dt:.1f} s ({n_frames / max(dt, 1e-9):.1f} frames/s incl. compile "
-          f"and I/O); wrote {out_dir / args.jsonl}")
+          f"and I/O); wrote {jsonl_path}")
     if errors:
         print(f"{len(errors)} input(s) failed:\n  " + "\n  ".join(errors), file=sys.stderr)
         return 1

@@ -84,6 +84,51 @@ def test_labels_follow_class_ids_not_file_order(tmp_path):
     assert frames[0].labels.tolist() == [1, 2]
 
 
+def test_sparse_ids_keep_the_reference_meaning(tmp_path):
+    ann, cls = dataset(
+        tmp_path,
+        ["images/a.png,1,1,5,5,Car,4", "images/a.png,1,1,5,5,Bus,4", "images/b.png,,,,,,"],
+        classes="Car,0\nBus,3\n",
+    )
+    # max(id) + 1 classes; an id without a name gets a placeholder no row can use.
+    assert read_class_list(cls) == ("Car", "class_1", "class_2", "Bus")
+    frames, _ = read_csv_dataset(ann, cls)
+    assert frames[0].labels.tolist() == [0, 3]  # label = id, never a rank
+    ann.write_text("images/a.png,1,1,5,5,class_1,4\n")
+    with pytest.raises(DataFormatError) as info:
+        read_csv_dataset(ann, cls)
+    assert (info.value.path, info.value.line, info.value.field) == (str(ann), 1, "class_name")
+    assert "unknown class 'class_1'" in str(info.value)
+
+
+def test_truncated_image_is_skipped_and_counted(tmp_path):
+    ann, cls = dataset(tmp_path, [GOOD, "images/b.png,1,1,5,5,Pedestrian,3"])
+    image = tmp_path / "images" / "b.png"
+    image.write_bytes(image.read_bytes()[:-20])  # header intact, end cut off
+    frames, summary = read_csv_dataset(ann, cls, on_error="collect")
+    assert [f.frame_id for f in frames] == ["images/a.png"]
+    assert summary.rejected_frames == 1 and summary.problems[0][0] == str(image)
+    with pytest.raises(DataFormatError) as info:
+        read_csv_dataset(ann, cls)
+    assert info.value.path == str(image)
+    assert len(read_csv_dataset(ann, cls, verify_images=False)[0]) == 2  # header only
+
+
+def test_truncated_jpeg_is_an_error(tmp_path):
+    path = tmp_path / "images" / "a.jpg"
+    path.parent.mkdir()
+    noise = np.random.default_rng(0).integers(0, 255, (40, 100, 3), dtype=np.uint8)
+    assert cv2.imwrite(str(path), noise)
+    (tmp_path / "classes.csv").write_text("Car,0\n")
+    (tmp_path / "ann.csv").write_text("images/a.jpg,1,1,5,5,Car,4\n")
+    assert read_csv_dataset(tmp_path / "ann.csv", tmp_path / "classes.csv")[0][0].image_size == (
+        40, 100)
+    path.write_bytes(path.read_bytes()[:-2])  # only the end-of-image marker missing
+    with pytest.raises(DataFormatError, match="end-of-image marker") as info:
+        read_csv_dataset(tmp_path / "ann.csv", tmp_path / "classes.csv")
+    assert info.value.path == str(path)
+
+
 def test_round_trip_synthetic_with_empty_image_and_ignore(tmp_path):
     write_image(tmp_path / "img" / "x.png")
     write_image(tmp_path / "img" / "y, with comma.png")
@@ -190,6 +235,9 @@ def test_clipping_and_undecodable_image(tmp_path):
         ("Car,0,extra\n", 1, "id"),
         ("\n", 0, "class_name"),
         ("DontCare,0\n", 1, "class_name"),
+        ("class_name,id\nCar,0\n", 1, "id"),  # a header row
+        ("Car,0\nVan,10000\n", 2, "id"),  # 10001 classes: a typo, not a class list
+        ("Car,0\nclass_1,2\n", 2, "class_name"),  # the placeholder of the unnamed id 1
     ],
 )
 def test_bad_class_list(tmp_path, classes, line, field):

@@ -1,19 +1,30 @@
-"""The dataset factory: clear errors for a missing root or an empty split; splits reused."""
+"""The dataset factory: clear errors for unusable roots and splits, damaged images skipped,
+real data never overwritten by the generator, splits reused, classes from the data."""
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.config import ConfigError, DataConfig
-from distinajax.data.datasets import DatasetError, load_splits
+from distinajax.config import KITTI_CLASSES, ConfigError, DataConfig
+from distinajax.data.datasets import (
+    DatasetError,
+    classes_from_data,
+    ensure_synthetic,
+    load_splits,
+)
 from distinajax.data.records import DataFormatError
 
 
 def test_missing_kitti_root_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="data.root is empty"):
         load_splits(DataConfig(dataset="kitti", root=""))
-    with pytest.raises(DatasetError, match="no label_2/ and image_2/"):
+    with pytest.raises(DatasetError, match=r"nowhere does not exist: give the folder"):
         load_splits(DataConfig(dataset="kitti", root=str(tmp_path / "nowhere")))
 
 
@@ -44,3 +55,202 @@ def test_split_is_made_once_and_reused(tiny_synthetic_root, tmp_path):
     ids = {s: {f.frame_id for f in first[s]} for s in first}
     assert not (ids["train"] & ids["val"]) and not (ids["train"] & ids["test"])
     assert sum(len(v) for v in ids.values()) == 24
+
+
+# ---------------------------------------------------------------------------------------------
+# Clear errors for roots that cannot be used
+
+
+CAR = "Car 0.00 0 -0.20 10 5 50 30 1.50 1.60 3.90 1.0 1.5 20.0 0.01\n"
+
+
+def small_kitti(root: Path, frames: int, size: tuple[int, int] = (40, 100)) -> Path:
+    """A KITTI-layout folder of `frames` noise PNGs with one Car each (no split files)."""
+    for sub in ("image_2", "label_2"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for i in range(frames):
+        (root / "label_2" / f"{i:06d}.txt").write_text(CAR)
+        image = rng.integers(0, 255, (*size, 3), dtype=np.uint8)
+        assert cv2.imwrite(str(root / "image_2" / f"{i:06d}.png"), image)
+    return root
+
+
+def truncate(path: Path) -> None:
+    """Cuts a PNG after its header and part of its pixel data: the header still reads."""
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_unusable_kitti_roots_name_the_path_and_what_to_do(tmp_path):
+    kitti = tmp_path / "kitti"
+    (kitti / "image_2").mkdir(parents=True)
+    with pytest.raises(DatasetError, match=r"kitti has no label_2/ folder.*training layout"):
+        load_splits(DataConfig(dataset="kitti", root=str(kitti)), log=lambda s: None)
+    (kitti / "label_2").mkdir()
+    with pytest.raises(DatasetError, match=r"label_2 holds no label files"):
+        load_splits(DataConfig(dataset="kitti", root=str(kitti)), log=lambda s: None)
+    assert sorted(p.name for p in kitti.iterdir()) == ["image_2", "label_2"]  # no split files
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DatasetError, match="is a file, not a folder"):
+        load_splits(DataConfig(dataset="kitti", root=str(tmp_path / "file")))
+
+
+def test_too_few_frames_for_a_split_is_an_error_before_any_split_file(tmp_path):
+    root = small_kitti(tmp_path / "kitti", 4)
+    with pytest.raises(DatasetError, match=r"only 4 frames.*leaves val/test empty.*split_dir"):
+        load_splits(DataConfig(dataset="kitti", root=str(root)), log=lambda s: None)
+    assert not list(root.glob("*.txt"))
+
+
+def test_truncated_image_is_skipped_and_counted_in_any_split(tmp_path):
+    root = small_kitti(tmp_path / "kitti", 12)
+    split = {"train": [0, 1, 2, 3, 4, 5, 6, 7], "val": [8, 9], "test": [10, 11]}
+    for name, ids in split.items():
+        (root / f"{name}.txt").write_text("".join(f"{i:06d}\n" for i in ids))
+    bad = [root / "image_2" / f"{i:06d}.png" for i in (3, 9, 11)]  # one in each split
+    for path in bad:
+        truncate(path)
+    cfg = DataConfig(dataset="kitti", root=str(root))
+    frames, info = load_splits(cfg, on_error="collect")
+    for name, path in zip(("train", "val", "test"), bad, strict=True):
+        summary = info["summaries"][name]
+        assert summary.rejected_frames == 1 and not summary.ok
+        assert [p[0] for p in summary.problems] == [str(path)]
+        assert "truncated" in summary.problems[0][3]
+        assert path.stem not in {f.frame_id for f in frames[name]}
+        assert len(frames[name]) == len(split[name]) - 1
+    with pytest.raises(DataFormatError) as raised:  # strict mode: the file is named
+        load_splits(cfg, on_error="raise")
+    assert raised.value.path == str(bad[0]) and raised.value.field == "image"
+    # A split whose every frame is damaged: one line naming the split and the first file.
+    truncate(root / "image_2" / "000008.png")
+    with pytest.raises(DatasetError, match=r"split 'val' .* all 2 of its frames were rejected "
+                                           r"\(first: .*000008\.png"):
+        load_splits(cfg, on_error="collect")
+
+
+@pytest.mark.real_data
+def test_truncated_real_png_is_skipped(shared_data, tmp_path):
+    sample = shared_data / "kitti_sample"
+    root = tmp_path / "kitti"
+    ids = sorted(p.stem for p in (sample / "label_2").glob("*.txt"))[:3]
+    for sub, ext in (("image_2", ".png"), ("label_2", ".txt"), ("calib", ".txt")):
+        (root / sub).mkdir(parents=True)
+        for i in ids:
+            shutil.copyfile(sample / sub / f"{i}{ext}", root / sub / f"{i}{ext}")
+    path = root / "image_2" / f"{ids[1]}.png"
+    path.write_bytes(path.read_bytes()[:-4096])  # the last 4 KB of pixel data missing
+    from distinajax.data.kitti import read_image_size, read_kitti
+
+    assert read_image_size(path) == (375, 1242)  # the header alone looks fine
+    frames, summary = read_kitti(root, on_error="collect")
+    assert [f.frame_id for f in frames] == [ids[0], ids[2]]
+    assert summary.rejected_frames == 1 and summary.problems[0][0] == str(path)
+
+
+def test_synthetic_preset_refuses_real_data_as_its_folder(tmp_path):
+    kitti = small_kitti(tmp_path / "kitti", 3)
+    (kitti / "train.txt").write_text("000000\n")
+    before = {p.relative_to(kitti): p.read_bytes() for p in kitti.rglob("*") if p.is_file()}
+    for field in ("root", "cache_dir"):
+        cfg = DataConfig(dataset="synthetic", synthetic_frames=3, **{field: str(kitti)})
+        with pytest.raises(DatasetError) as info:
+            load_splits(cfg, log=lambda s: None)
+        message = str(info.value)
+        assert f"data.{field}={kitti}" in message and "nothing was written" in message
+        assert "--data" in message  # it looks like KITTI: says how to train on it
+        with pytest.raises(DatasetError):
+            ensure_synthetic(cfg, seed=16, log=lambda s: None)
+    after = {p.relative_to(kitti): p.read_bytes() for p in kitti.rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_synthetic_preset_regenerates_its_own_folder(tmp_path):
+    cache = tmp_path / "cache"
+    messages: list[str] = []
+    cfg = DataConfig(dataset="synthetic", cache_dir=str(cache), synthetic_frames=10)
+    ensure_synthetic(cfg, seed=16, log=messages.append)
+    cfg = DataConfig(dataset="synthetic", cache_dir=str(cache), synthetic_frames=11)
+    frames, _ = load_splits(cfg, log=messages.append)  # other size: regenerated in place
+    assert sum(len(v) for v in frames.values()) == 11 and len(messages) == 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Classes from the data
+
+
+def csv_dataset(tmp_path: Path, classes: str, rows: list[str]) -> tuple[Path, Path]:
+    assert cv2.imwrite(str(tmp_path / "a.png"), np.zeros((40, 100, 3), np.uint8))
+    (tmp_path / "ann.csv").write_text("".join(f"{r}\n" for r in rows))
+    (tmp_path / "classes.csv").write_text(classes)
+    return tmp_path / "ann.csv", tmp_path / "classes.csv"
+
+
+def test_classes_from_csv_keep_the_reference_ids(tmp_path):
+    ann, cls = csv_dataset(tmp_path, "Car,0\nCyclist,4\nPedestrian,2\n",
+                           [f"a.png,1,1,{5 + i},5,{c},4" for i, c in
+                            enumerate(["Car", "Pedestrian", "Cyclist"] * 4)])  # fmt: skip
+    cfg = config_lib.replace(config_lib.Config(), data={
+        "dataset": "csv", "root": str(ann), "csv_classes": str(cls)})
+    with pytest.raises(ConfigError, match="differs from the class list"):  # unresolved
+        load_splits(cfg.data, log=lambda s: None)
+    resolved = classes_from_data(cfg)
+    assert resolved.data.classes == ("Car", "class_1", "Pedestrian", "class_3", "Cyclist")
+    assert resolved.model.num_classes == 5  # max(id) + 1, as the reference
+    config_lib.validate_for_training(resolved)
+    assert classes_from_data(resolved) == resolved
+    (tmp_path / "ann.csv").write_text("a.png,1,1,5,5,Car,4\na.png,1,1,5,5,Cyclist,4\n")
+    (tmp_path / "split").mkdir()
+    for name in ("train", "val", "test"):
+        (tmp_path / "split" / f"{name}.txt").write_text("a.png\n")
+    data = config_lib.replace(resolved, data={"split_dir": str(tmp_path / "split")}).data
+    frames, _ = load_splits(data, log=lambda s: None)
+    assert frames["train"][0].labels.tolist() == [0, 4]  # label = id
+    # A class list that disagrees with an explicit data.classes is an error, not a guess.
+    other = config_lib.replace(cfg, data={"classes": ("Car", "Truck")})
+    with pytest.raises(ConfigError, match="disagrees with the class list"):
+        classes_from_data(other)
+
+
+def test_classes_from_data_for_kitti_follow_data_classes():
+    cfg = config_lib.replace(config_lib.Config(), data={"classes": ("Car", "Pedestrian")})
+    assert cfg.model.num_classes == 8
+    resolved = classes_from_data(cfg)
+    assert resolved.model.num_classes == 2 and resolved.data.classes == ("Car", "Pedestrian")
+    assert classes_from_data(config_lib.Config()).model.num_classes == len(KITTI_CLASSES)
+
+
+def test_bad_class_list_names_file_and_line(tmp_path):
+    ann, cls = csv_dataset(tmp_path, "Car,0\nPedestrian,one\n", ["a.png,1,1,5,5,Car,4"])
+    cfg = config_lib.replace(config_lib.Config(), data={
+        "dataset": "csv", "root": str(ann), "csv_classes": str(cls)})
+    with pytest.raises(DataFormatError) as info:
+        classes_from_data(cfg)
+    assert (info.value.path, info.value.line, info.value.field) == (str(cls), 2, "id")
+    missing = config_lib.replace(cfg, data={"csv_classes": str(tmp_path / "nope.csv")})
+    with pytest.raises(DatasetError, match="nope.csv does not exist"):
+        classes_from_data(missing)
+    with pytest.raises(DatasetError, match="nope.csv does not exist"):
+        load_splits(missing.data)
+
+
+def test_bad_class_map_is_a_config_error(tmp_path):
+    root = small_kitti(tmp_path / "kitti", 10)
+    cfg = DataConfig(dataset="kitti", root=str(root), class_map=(("Van", "Lorry"),))
+    with pytest.raises(ConfigError, match=r"class_map target 'Lorry' \(for 'Van'\) is not a "
+                                          r"class; choose one of"):
+        load_splits(cfg, log=lambda s: None)
+
+
+def test_a_partial_set_of_split_files_is_never_overwritten(tmp_path):
+    root = small_kitti(tmp_path / "kitti", 10)
+    (root / "train.txt").write_text("000001\n")
+    with pytest.raises(DatasetError, match=r"holds train\.txt but not val\.txt, test\.txt"):
+        load_splits(DataConfig(dataset="kitti", root=str(root)), log=lambda s: None)
+    assert (root / "train.txt").read_text() == "000001\n"
+    assert not (root / "val.txt").exists()
+    with pytest.raises(DatasetError, match="holds train.txt"):  # nor silently ignored
+        load_splits(DataConfig(dataset="kitti", root=str(root)), split_out=tmp_path / "run",
+                    log=lambda s: None)
+    assert not (tmp_path / "run").exists()

@@ -226,14 +226,15 @@ def test_image_that_does_not_decode(tmp_path):
     with pytest.raises(DataFormatError) as info:
         read_kitti(root, frame_ids=["000000"])
     assert (info.value.path, info.value.field) == (str(garbage), "image")
-    # The header is enough to size the truncated one; only verification decodes it.
-    frames, _ = read_kitti(root, frame_ids=["000001"])
+    # The header is enough to size the truncated one; verification (the default) decodes it.
+    frames, _ = read_kitti(root, frame_ids=["000001"], verify_images=False)
     assert frames[0].image_size == (H, W)
     with pytest.raises(DataFormatError) as info:
-        read_kitti(root, frame_ids=["000001"], verify_images=True)
+        read_kitti(root, frame_ids=["000001"])
     assert (info.value.path, info.value.field) == (str(truncated), "image")
+    assert "truncated" in info.value.message
 
-    frames, summary = read_kitti(root, on_error="collect", verify_images=True)
+    frames, summary = read_kitti(root, on_error="collect")
     assert frames == [] and summary.rejected_frames == 2
     assert {p[0] for p in summary.problems} == {str(garbage), str(truncated)}
     assert "status: ERRORS" in summary.format()
@@ -279,6 +280,30 @@ def test_calib_p2(tmp_path):
         read_calib_p2(calib)
     calib.unlink()  # calib is optional
     assert read_kitti(root)[0][0].calib_p2 is None
+
+
+@pytest.mark.parametrize("garbled", [
+    "P2: 1 2 3\n", "P2: 1 2 3 4 5 6 7 8 9 10 11 x\n", "P0: 1\n", b"P2: \xff\xfe\n",
+    "P2: " + "nan " * 12,
+])  # fmt: skip
+def test_garbled_calib_drops_only_the_calibration(tmp_path, garbled):
+    root = make_root(tmp_path, {"000000": line(), "000001": f"{line()}\n{line('Van')}\n"})
+    (root / "calib").mkdir()
+    calib = root / "calib" / "000001.txt"
+    calib.write_bytes(garbled if isinstance(garbled, bytes) else garbled.encode())
+    frames, summary = read_kitti(root, on_error="collect")
+    assert [f.frame_id for f in frames] == ["000000", "000001"]  # the frame stays
+    assert frames[1].num_objects == 2 and frames[1].calib_p2 is None
+    assert summary.calib_problems == 1 and summary.rejected_frames == 0
+    assert [p[0] for p in summary.problems] == [str(calib)] and not summary.ok
+    assert "no pinhole comparison" in summary.problems[0][3]
+    assert "unusable calib files (frames kept, without the pinhole comparison): 1" in (
+        summary.format())
+    merged = ReadSummary().merge(summary)
+    assert merged.calib_problems == 1
+    with pytest.raises(DataFormatError) as info:  # strict mode still names the file
+        read_kitti(root)
+    assert info.value.path == str(calib)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -407,6 +432,22 @@ def test_summary_merge_format_and_ok():
     assert "b.txt:1: field 'z'" in report and "Person_sitting" in report
     assert "10-20 m" in report and "status: ERRORS" in report
     assert ReadSummary().histogram() == []
+
+
+def test_check_command_fails_on_an_empty_label_folder(tmp_path, capsys):
+    root = make_root(tmp_path, {})
+    write_image(root / "image_2" / "000000.png")
+    assert main(["check", str(root)]) == 1
+    captured = capsys.readouterr()
+    assert f"{root / 'label_2'} holds no frames to check" in captured.err
+    assert "status: EMPTY (no frames read)" in captured.out and "status: OK" not in captured.out
+    (root / "label_2").rmdir()
+    assert main(["check", str(root)]) == 1
+    assert "label_2" in capsys.readouterr().err
+    assert main(["check", str(tmp_path / "nowhere")]) == 1
+    assert main(["split", str(make_root(tmp_path / "b", {}))]) == 1
+    assert "no split written" in capsys.readouterr().err
+    assert not list((tmp_path / "b" / "kitti").glob("*.txt"))
 
 
 def test_check_command_in_process(tmp_path, capsys):

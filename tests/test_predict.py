@@ -144,6 +144,27 @@ def test_predict_video_records_and_output(predicted):
     assert frames[0].shape == (120, 320, 3)
 
 
+def test_predict_again_into_the_same_folder_overwrites_nothing(predicted, capsys):
+    images, _, out, _, records = predicted
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    run = Path(records[0]["output"]).parents[1] / "run"
+    rc = main(["--workdir", str(run), str(images[0]), "--out", str(out), "--score", "0",
+               "--max-detections", "1"])
+    assert rc == 0 and "predictions_1.jsonl" in capsys.readouterr().err
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {k: after[k] for k in before} == before  # every earlier output byte-identical
+    new = json.loads((out / "predictions_1.jsonl").read_text().splitlines()[0])
+    assert new["output"] not in before and Path(new["output"]).exists()
+
+
+def test_predict_with_a_damaged_or_missing_run_is_one_line(tmp_path, capsys):
+    img = make_images(tmp_path / "data")[0]
+    assert main(["--workdir", str(tmp_path / "norun"), str(img), "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and "norun" in err
+
+
 def test_collect_inputs(tmp_path):
     for name in ("b.png", "a.jpg", "c.mp4", "notes.txt"):
         (tmp_path / name).write_bytes(b"x")

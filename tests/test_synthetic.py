@@ -10,11 +10,12 @@ import re
 from pathlib import Path
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 import pytest
 
 from distinajax.config import KITTI_CLASSES
-from distinajax.data import read_calib_p2, read_kitti, read_split
+from distinajax.data import DataFormatError, read_calib_p2, read_kitti, read_split
 from distinajax.data import synthetic as syn
 
 FRAMES = 12
@@ -302,7 +303,7 @@ def test_deterministic_and_parallel_identical(dataset, tmp_path):
         root / "image_2" / "000000.png").read_bytes()  # fmt: skip
 
 
-def test_cache_is_reused_and_half_written_sets_are_redone(dataset, tmp_path):
+def test_cache_is_reused_and_half_written_sets_are_redone(dataset, tmp_path, monkeypatch):
     root, stats = dataset
     assert syn.is_complete(root, FRAMES, seed=SEED)
     assert not syn.is_complete(root, FRAMES + 1, seed=SEED)
@@ -315,14 +316,28 @@ def test_cache_is_reused_and_half_written_sets_are_redone(dataset, tmp_path):
     assert manifest["key"]["seed"] == SEED and manifest["stats"]["frames"] == FRAMES
 
     small = tmp_path / "small"
-    syn.generate(small, 3, seed=SEED)
-    (small / syn.MANIFEST).unlink()  # as if interrupted before the end
+    syn.generate(small, 2, seed=SEED)
+    write_frame = syn._write_frame
+
+    def killed_at_frame_3(out, seed, index, layout):
+        if index == 3:
+            raise KeyboardInterrupt  # as if killed while writing a larger set
+        return write_frame(out, seed, index, layout)
+
+    monkeypatch.setattr(syn, "_write_frame", killed_at_frame_3)
+    with pytest.raises(KeyboardInterrupt):
+        syn.generate(small, 5, seed=SEED)
+    monkeypatch.setattr(syn, "_write_frame", write_frame)
     (small / "label_2" / "000002.txt").write_text("garbage")
-    assert not syn.is_complete(small, 3, seed=SEED)
+    assert not syn.is_complete(small, 5, seed=SEED) and not syn.is_complete(small, 2, seed=SEED)
+    # The interrupted run's manifest still claims its files: the folder is the generator's.
     redone = syn.generate(small, 2, seed=SEED)  # regenerates, and drops the stale frame
     assert not redone["cached"] and syn.is_complete(small, 2, seed=SEED)
     assert sorted(p.name for p in (small / "label_2").iterdir()) == ["000000.txt", "000001.txt"]
     assert digests(small) == digests(root, range(2))
+    manifest = json.loads((small / syn.MANIFEST).read_text())
+    assert manifest["complete"] is True and sorted(manifest["files"]) == sorted(
+        syn.frame_files(2))
 
 
 def test_cli_prints_frames_per_second(tmp_path, capsys):
@@ -330,6 +345,107 @@ def test_cli_prints_frames_per_second(tmp_path, capsys):
     out = capsys.readouterr().out
     assert re.search(r"2 frames in [\d.]+ s: [\d.]+ frames/s", out), out
     assert syn.is_complete(tmp_path / "cli", 2, seed=3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Never overwrites data
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under root (relative path -> content), and every folder (-> b"<dir>")."""
+    return {p.relative_to(root).as_posix(): (b"<dir>" if p.is_dir() else p.read_bytes())
+            for p in sorted(root.rglob("*"))}  # fmt: skip
+
+
+def fake_kitti(root: Path) -> Path:
+    """A small real-looking KITTI folder: one label file, one PNG, one calib file."""
+    (root / "label_2").mkdir(parents=True)
+    (root / "image_2").mkdir()
+    (root / "calib").mkdir()
+    (root / "label_2" / "000000.txt").write_text(
+        "Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59\n")
+    image = np.random.default_rng(0).integers(0, 255, (30, 90, 3), dtype=np.uint8)
+    assert cv2.imwrite(str(root / "image_2" / "000000.png"), image)
+    (root / "calib" / "000000.txt").write_text(syn.calib_text())
+    return root
+
+
+def test_cli_refuses_a_folder_it_did_not_make_and_changes_no_byte(tmp_path, capsys):
+    kitti = fake_kitti(tmp_path / "kitti")
+    before = tree_bytes(kitti)
+    assert syn.main(["--out", str(kitti), "--frames", "3"]) == 1
+    err = capsys.readouterr().err
+    assert str(kitti) in err and "calib/000000.txt" in err and "empty or new folder" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert tree_bytes(kitti) == before
+    # --overwrite does not change that, and neither does the Python API.
+    assert syn.main(["--out", str(kitti), "--frames", "3", "--overwrite"]) == 1
+    with pytest.raises(syn.ForeignFolderError) as info:
+        syn.generate(kitti, 3, seed=SEED)
+    assert info.value.folder == kitti and info.value.first == "calib/000000.txt"
+    assert tree_bytes(kitti) == before
+    # A lone file is refused too, and a file given as --out.
+    lone = tmp_path / "notes"
+    lone.mkdir()
+    (lone / "todo.txt").write_text("mine")
+    assert syn.main(["--out", str(lone), "--frames", "1"]) == 1
+    assert tree_bytes(lone) == {"todo.txt": b"mine"}
+    assert syn.main(["--out", str(lone / "todo.txt"), "--frames", "1"]) == 1
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert (lone / "todo.txt").read_text() == "mine"
+
+
+def test_regenerating_its_own_folder_touches_only_its_files(tmp_path):
+    own = tmp_path / "own"
+    (own / "image_2").mkdir(parents=True)  # empty folders count as empty
+    syn.generate(own, 3, seed=SEED)
+    syn.generate(own, 2, seed=SEED + 1)  # other settings: regenerates, drops frame 2
+    assert syn.is_complete(own, 2, seed=SEED + 1)
+    assert sorted(p.name for p in (own / "image_2").iterdir()) == ["000000.png", "000001.png"]
+    # A file the generator did not write, anywhere inside: refused, nothing changed.
+    (own / "label_2" / "000007.txt").write_text("a real label")
+    before = tree_bytes(own)
+    with pytest.raises(syn.ForeignFolderError, match="label_2/000007.txt"):
+        syn.generate(own, 4, seed=SEED)
+    assert tree_bytes(own) == before
+    (own / "label_2" / "000007.txt").unlink()
+    # A damaged manifest makes the folder foreign as well: it no longer says what is ours.
+    manifest = (own / syn.MANIFEST).read_text()
+    (own / syn.MANIFEST).write_text("{not json")
+    with pytest.raises(syn.ForeignFolderError, match=syn.MANIFEST):
+        syn.generate(own, 2, seed=SEED)
+    (own / syn.MANIFEST).write_text(manifest)
+    assert syn.generate(own, 2, seed=SEED + 1)["cached"]
+
+
+def test_manifest_without_file_list_still_marks_the_folder_as_its_own(tmp_path):
+    own = tmp_path / "old"
+    syn.generate(own, 2, seed=SEED)
+    manifest = json.loads((own / syn.MANIFEST).read_text())
+    for key in ("files", "complete", "generator"):  # as written by the first version
+        del manifest[key]
+    (own / syn.MANIFEST).write_text(json.dumps(manifest))
+    assert syn.is_complete(own, 2, seed=SEED)
+    assert syn.check_output_folder(own) == set(syn.frame_files(2))
+    assert not syn.generate(own, 1, seed=SEED)["cached"]
+    assert sorted(p.name for p in (own / "calib").iterdir()) == ["000000.txt"]
+
+
+def test_bad_layouts_csv_names_file_and_line(tmp_path, capsys):
+    layouts = tmp_path / "layouts.csv"
+    layouts.write_text("filename,label,dim_height,dim_width,dim_length,loc_x,loc_y,loc_z,"
+                       "rotation_y\n000000,Car,1.5,1.6,3.9,0,1.65,20,0\n"
+                       "000001,Car,tall,1.6,3.9,0,1.65,20,0\n")
+    with pytest.raises(DataFormatError) as info:
+        syn.load_kitti_layouts(layouts)
+    assert (info.value.path, info.value.line, info.value.field) == (str(layouts), 3,
+                                                                    "dim_height")
+    out = tmp_path / "out"
+    assert syn.main(["--out", str(out), "--frames", "1", "--layouts", str(layouts)]) == 2
+    assert f"{layouts}:3" in capsys.readouterr().err and not out.exists()
+    layouts.write_text("filename,label\n000000,Car\n")
+    with pytest.raises(DataFormatError, match="lacks the columns"):
+        syn.load_kitti_layouts(layouts)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -6,16 +6,19 @@ annotations file, one object a row (no header):
 class list file, one class a row (no header):
     class_name,id
 
-Labels index into the class list ordered by id. Relative image paths are resolved against
-`base_dir`, by default the annotation file's folder. A `DontCare` row (distance may be empty)
-becomes an ignore region unless DontCare is in the class list. Errors name file:line:field,
-as in the KITTI reader; rows of the same image need not be adjacent.
+Ids keep the reference's meaning: a label is its class id and there are max(id) + 1 classes,
+so sparse ids are allowed (an id without a name is the class `class_<id>`, which no row can
+name). Relative image paths are resolved against `base_dir`, by default the annotation
+file's folder. A `DontCare` row (distance may be empty) becomes an ignore region (DontCare
+cannot be a class). Errors name file:line:field, as in the KITTI reader; rows of the same
+image need not be adjacent. Every image is decoded once unless verify_images=False.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import re
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -26,14 +29,17 @@ from distinajax.data.kitti import (
     check_box,
     check_distance,
     check_on_error,
+    checked_image_size,
+    map_images,
     parse_number,
-    read_image_size,
-    verify_image,
 )
 from distinajax.data.records import DataFormatError, FrameAnnotation
 from distinajax.data.summary import ReadSummary
 
 CSV_FIELDS = ("img_path", "x1", "y1", "x2", "y2", "class_name", "distance")
+# Class ids make max(id) + 1 classes: a typo such as 10000 for 1 would build a head of 10001
+# classes without a word, so ids are bounded.
+MAX_CLASS_ID = 9999
 
 
 def _rows(path: Path) -> Iterator[tuple[int, list[str]]]:
@@ -55,11 +61,12 @@ def _rows(path: Path) -> Iterator[tuple[int, list[str]]]:
         raise DataFormatError(str(path), reader.line_num, "row", str(e)) from e
 
 
-def read_class_list(path: str | Path) -> tuple[str, ...]:
-    """Class names of a `class_name,id` file, ordered by id (ids: unique integers >= 0)."""
+def read_class_ids(path: str | Path) -> dict[str, int]:
+    """{class_name: id} of a `class_name,id` file, in file order (ids: unique integers in
+    0..MAX_CLASS_ID; names unique, not DontCare). Errors name file:line:field."""
     path = Path(path)
     name = str(path)
-    entries: list[tuple[int, str]] = []
+    ids: dict[str, int] = {}
     seen_names: dict[str, int] = {}
     seen_ids: dict[int, int] = {}
     for line, row in _rows(path):
@@ -74,6 +81,12 @@ def read_class_list(path: str | Path) -> tuple[str, ...]:
             raise DataFormatError(name, line, "class_name", f"{DONTCARE!r} cannot be a class")
         if not ident.isascii() or not ident.isdigit():
             raise DataFormatError(name, line, "id", f"{ident!r} is not an integer >= 0")
+        if int(ident) > MAX_CLASS_ID:
+            raise DataFormatError(
+                name, line, "id",
+                f"id {int(ident)} would make {int(ident) + 1} classes (there are max(id) + 1); "
+                f"number the classes from 0 (at most {MAX_CLASS_ID})",
+            )  # fmt: skip
         if cls in seen_names:
             raise DataFormatError(
                 name, line, "class_name", f"{cls!r} already listed on line {seen_names[cls]}"
@@ -83,10 +96,36 @@ def read_class_list(path: str | Path) -> tuple[str, ...]:
                 name, line, "id", f"id {ident} already used on line {seen_ids[int(ident)]}"
             )
         seen_names[cls], seen_ids[int(ident)] = line, line
-        entries.append((int(ident), cls))
-    if not entries:
+        ids[cls] = int(ident)
+    if not ids:
         raise DataFormatError(name, 0, "class_name", "class list is empty")
-    return tuple(cls for _, cls in sorted(entries))
+    for cls, ident in ids.items():
+        match = _PLACEHOLDER.fullmatch(cls)
+        if match and int(match.group(1)) != ident and int(match.group(1)) not in seen_ids \
+                and int(match.group(1)) <= max(seen_ids):
+            raise DataFormatError(
+                name, seen_names[cls], "class_name",
+                f"{cls!r} is the name given to the unnamed id {match.group(1)}; rename it or "
+                f"give id {match.group(1)} a name",
+            )  # fmt: skip
+    return ids
+
+
+_PLACEHOLDER = re.compile(r"class_([0-9]+)")
+
+
+def class_names(ids: dict[str, int]) -> tuple[str, ...]:
+    """The class list of {name: id}: max(id) + 1 names, index = id, `class_<id>` for gaps."""
+    names = [f"class_{i}" for i in range(max(ids.values()) + 1)]
+    for cls, ident in ids.items():
+        names[ident] = cls
+    return tuple(names)
+
+
+def read_class_list(path: str | Path) -> tuple[str, ...]:
+    """Class names of a `class_name,id` file, index = id: max(id) + 1 names, the reference's
+    meaning (sparse ids allowed; an unnamed id is `class_<id>`)."""
+    return class_names(read_class_ids(path))
 
 
 class _Frame:
@@ -103,18 +142,19 @@ def read_csv_dataset(
     classes_csv: str | Path,
     on_error: str = "raise",
     base_dir: str | Path | None = None,
-    verify_images: bool = False,
+    verify_images: bool = True,
 ) -> tuple[list[FrameAnnotation], ReadSummary]:
     """Reads the reference CSV format; frames in order of first appearance.
 
-    frame_id is the image path as written in the CSV (unique within the file);
-    calib_p2 is None (the format has no calibration).
+    frame_id is the image path as written in the CSV (unique within the file); labels are
+    class ids (index into `read_class_list(classes_csv)`); calib_p2 is None (the format has
+    no calibration). verify_images: decode every image once (else only PNG headers).
     """
     check_on_error(on_error)
     annotations_csv = Path(annotations_csv)
     name = str(annotations_csv)
-    classes = read_class_list(classes_csv)
-    index = {cls: i for i, cls in enumerate(classes)}
+    index = read_class_ids(classes_csv)  # name -> id: only listed names can be labels
+    classes = class_names(index)
     base = (Path(base_dir) if base_dir is not None else annotations_csv.parent).absolute()
     summary = ReadSummary(classes=classes)
 
@@ -149,15 +189,21 @@ def read_csv_dataset(
         summary.add_problem(e)
 
     frames: list[FrameAnnotation] = []
+    paths = {}
     for frame in frames_by_path.values():
         path = Path(frame.img_path)
-        path = path if path.is_absolute() else base / path
+        paths[frame.img_path] = path if path.is_absolute() else base / path
+    present = [p for p in paths.values() if p.is_file()]
+    sizes = dict(zip(present, map_images(lambda p: checked_image_size(p, verify_images),
+                                         present), strict=True))  # fmt: skip
+    for frame in frames_by_path.values():
+        path = paths[frame.img_path]
         try:
-            if not path.is_file():
+            if path not in sizes:
                 raise DataFormatError(name, frame.line, "img_path", f"no image at {path}")
-            image_size = read_image_size(path)
-            if verify_images:
-                verify_image(path, image_size)
+            image_size = sizes[path]
+            if isinstance(image_size, DataFormatError):
+                raise image_size
         except DataFormatError as e:
             if on_error == "raise":
                 raise
@@ -214,8 +260,10 @@ def _parse_row(
         kind = None
     else:
         raise DataFormatError(
-            path, line, "class_name", f"unknown class {cls!r}; the class list has {list(index)}"
-        )
+            path, line, "class_name",
+            f"unknown class {cls!r}; the class list has {list(index)}: add it there or fix "
+            "the row",
+        )  # fmt: skip
     values = [
         parse_number(c, path, line, f) for c, f in zip(cells[1:5], CSV_FIELDS[1:5], strict=True)
     ]

@@ -1,9 +1,18 @@
 """From a DataConfig to the frames of each split: the one place that knows dataset kinds.
 
-- `synthetic`: generated KITTI-format scenes, written once into `cache_dir` (or `root`).
+- `synthetic`: generated KITTI-format scenes, written once into `cache_dir` (or `root`); the
+  generator refuses a folder holding files it did not write (real data is never replaced).
 - `kitti`: the official layout under `root`; split files from `split_dir` (or `root`), or
   made with the seed and written to `split_out` when absent.
 - `csv`: the PyTorch reference's CSV annotations (`root`) and class list (`csv_classes`).
+
+Images are decoded when a split is read: in collect mode an unreadable image is reported
+in the split's ReadSummary and its frame skipped, so a damaged file cannot stop training
+in the middle of an epoch. A root, split or class list that cannot be used raises
+`DatasetError` (or `DataFormatError`, naming file and line) with what to do, in one line.
+
+`classes_from_data(config)` sets `data.classes` and `model.num_classes` from the data (the
+CSV class list, or `data.classes`); call it before building a model.
 """
 
 from __future__ import annotations
@@ -11,24 +20,46 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from distinajax.config import ConfigError, DataConfig
+from distinajax import config as config_lib
+from distinajax.config import KITTI_CLASSES, Config, ConfigError, DataConfig
 from distinajax.data.records import FrameAnnotation
 from distinajax.data.splits import make_split, read_split, split_path, write_split
+from distinajax.data.summary import ReadSummary
+from distinajax.errors import UserError
 
 SPLITS = ("train", "val", "test")
+_KITTI_LAYOUT = "KITTI's training layout (image_2/, label_2/, calib/)"
 
 
-class DatasetError(RuntimeError):
+class DatasetError(UserError, RuntimeError):
     """A dataset root or split that cannot be used; the message says what to change."""
 
 
 def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None] = print) -> Path:
-    """Generates the synthetic set into its cache folder unless a complete one is there."""
+    """Generates the synthetic set into its cache folder unless a complete one is there.
+
+    The folder must be new, empty or made by the generator; any other raises DatasetError
+    before a file is written (e.g. `--set data.root=KITTI` with a synthetic preset).
+    """
     from distinajax.data import synthetic
 
+    field = "data.root" if data_cfg.root else "data.cache_dir"
     root = Path(data_cfg.root or data_cfg.cache_dir)
     if synthetic.is_complete(root, frames=data_cfg.synthetic_frames, seed=seed):
         return root
+    try:
+        synthetic.check_output_folder(root)
+    except synthetic.ForeignFolderError as e:
+        hint = ""
+        if (root / "label_2").is_dir():
+            hint = f"; to train on the data in {root}, use --data {root} (data.dataset=kitti)"
+        what = f"first foreign file: {e.first}" if e.first else "it is not a folder"
+        raise DatasetError(
+            f"{field}={root} of a synthetic preset holds files the scene generator did not "
+            f"write ({what}); generated scenes go only into a new or empty folder, or one "
+            f"the generator made: set {field} to one (e.g. --set {field}=cache/synthetic_new)"
+            f"{hint}; nothing was written"
+        ) from e
     log(f"generating {data_cfg.synthetic_frames} synthetic KITTI-format frames into {root} "
         f"(seed {seed}; done once, then reused)")
     stats = synthetic.generate(root, frames=data_cfg.synthetic_frames, seed=seed)
@@ -39,16 +70,75 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
 
 
 def _split_ids(all_ids: Sequence[str], split_dir: Path, split_out: Path | None, seed: int,
-               log: Callable[[str], None]) -> tuple[dict[str, list[str]], Path]:
+               log: Callable[[str], None], source: str) -> tuple[dict[str, list[str]], Path]:
     for candidate in (split_dir, split_out):
         if candidate is not None and all(split_path(candidate, s).exists() for s in SPLITS):
             return {s: read_split(candidate, s) for s in SPLITS}, candidate
     split = make_split(list(all_ids), seed=seed)
+    empty = [s for s in SPLITS if not split[s]]
+    if empty:  # checked before writing: an empty split file would fail every later run
+        raise DatasetError(
+            f"{source} has only {len(all_ids)} frames: the 70/10/20 split leaves "
+            f"{'/'.join(empty)} empty; add frames, or write train.txt/val.txt/test.txt "
+            f"(one frame id a line) and give their folder with --set data.split_dir=DIR"
+        )
     target = split_out or split_dir
+    for folder in dict.fromkeys((split_dir, target)):
+        present = [s for s in SPLITS if split_path(folder, s).exists()]
+        if present:  # a partial set is someone's: neither ignore nor overwrite it
+            missing = [f"{s}.txt" for s in SPLITS if s not in present]
+            raise DatasetError(
+                f"{folder} holds {', '.join(s + '.txt' for s in present)} but not "
+                f"{', '.join(missing)}: add the missing split files (one frame id a line), "
+                "or move the present ones away to have a 70/10/20 split made")
     write_split(target, split)
     log(f"no split files in {split_dir}: made a 70/10/20 split with seed {seed} "
         f"({len(split['train'])}/{len(split['val'])}/{len(split['test'])}), written to {target}")
     return split, target
+
+
+def _kitti_root(data_cfg: DataConfig) -> Path:
+    """The root of a KITTI-layout dataset, checked: exists, has label_2/ and image_2/."""
+    if not data_cfg.root:
+        raise ConfigError("data.root is empty: give the KITTI root with "
+                          "--set data.root=/path/to/kitti/training")
+    root = Path(data_cfg.root).expanduser()
+    if not root.exists():
+        raise DatasetError(f"data root {root} does not exist: give the folder that holds "
+                           f"{_KITTI_LAYOUT} with --data or --set data.root=PATH")
+    if not root.is_dir():
+        raise DatasetError(f"data root {root} is a file, not a folder: give the folder that "
+                           f"holds {_KITTI_LAYOUT} (a CSV file needs data.dataset=csv)")
+    missing = [d for d in ("label_2", "image_2") if not (root / d).is_dir()]
+    if missing:
+        raise DatasetError(f"data root {root} has no {' and no '.join(m + '/' for m in missing)}"
+                           f" folder: expected {_KITTI_LAYOUT}; point data.root at the folder "
+                           "that holds them (for the official set: .../training)")
+    return root
+
+
+def _first_problem(summary: ReadSummary) -> str:
+    path, line, field, message = summary.problems[0]
+    where = f"{path}:{line}" if line else path
+    return f"{where}: field {field!r}: {message}"
+
+
+def _empty_split(split: str, source: str, listed: int, summary: ReadSummary) -> str:
+    """The message for a split that holds no usable frame."""
+    text = f"split {split!r} of {source} is empty"
+    if listed and summary.problems:
+        return (f"{text}: all {listed} of its frames were rejected (first: "
+                f"{_first_problem(summary)}); fix or remove them, and list every problem "
+                f"with `python -m distinajax.data check {source}`")
+    return f"{text}; list its frame ids in the split file, or add frames to the dataset"
+
+
+def _no_frames(source: str, summary: ReadSummary) -> str:
+    if summary.problems:
+        return (f"{source} holds no usable frames (first problem: {_first_problem(summary)}); "
+                f"list every problem with `python -m distinajax.data check {source} "
+                "--csv-classes CLASSES.csv`")
+    return f"{source} holds no frames: add img_path,x1,y1,x2,y2,class_name,distance rows"
 
 
 def load_splits(
@@ -60,7 +150,12 @@ def load_splits(
     on_error: str = "raise",
     log: Callable[[str], None] = print,
 ) -> tuple[dict[str, list[FrameAnnotation]], dict]:
-    """-> ({split: frames}, info) where info records root, split folder and read summary."""
+    """-> ({split: frames}, info) where info records root, split folder and read summary.
+
+    Every image is decoded once (`verify_images=True`): with on_error="collect" a damaged
+    one is counted in the split's summary and its frame skipped; with "raise" it is an error
+    naming the file. An empty root or split raises DatasetError.
+    """
     from distinajax.data.kitti import list_frame_ids, read_kitti
 
     names = {"train": data_cfg.train_split, "val": data_cfg.val_split,
@@ -69,52 +164,115 @@ def load_splits(
         if data_cfg.dataset == "synthetic":
             root = ensure_synthetic(data_cfg, seed, log)
         else:
-            if not data_cfg.root:
-                raise ConfigError("data.root is empty: give the KITTI root with "
-                                  "--set data.root=/path/to/kitti/training")
-            root = Path(data_cfg.root)
-            if not (root / "label_2").is_dir() or not (root / "image_2").is_dir():
-                raise DatasetError(f"KITTI root {root} has no label_2/ and image_2/ folders "
-                                   "(expected the official training layout)")
+            root = _kitti_root(data_cfg)
+        all_ids = list_frame_ids(root)
+        if not all_ids:
+            raise DatasetError(f"{root / 'label_2'} holds no label files (XXXXXX.txt): "
+                               f"expected {_KITTI_LAYOUT}; point data.root at a folder with "
+                               "labelled frames")
         split_dir = Path(data_cfg.split_dir) if data_cfg.split_dir else root
-        ids, used_dir = _split_ids(list_frame_ids(root), split_dir,
-                                   Path(split_out) if split_out else None, seed, log)
+        ids, used_dir = _split_ids(all_ids, split_dir, Path(split_out) if split_out else None,
+                                   seed, log, str(root))
         out: dict[str, list[FrameAnnotation]] = {}
         summaries = {}
         for s in splits:
             name = names.get(s, s)
-            wanted = ids[name] if name in ids else read_split(used_dir, name)
+            wanted = ids[name] if name in ids else _read_named_split(used_dir, name)
             frames, summary = read_kitti(
                 root, classes=data_cfg.classes, class_map=data_cfg.class_map,
                 distance_target=data_cfg.distance_target, frame_ids=wanted,
-                on_error=on_error,
+                on_error=on_error, verify_images=True,
             )
             if not frames:
-                raise DatasetError(f"split {name!r} of {root} is empty")
+                raise DatasetError(_empty_split(name, str(root), len(wanted), summary))
             out[s] = frames
             summaries[s] = summary
         return out, {"root": str(root), "split_dir": str(used_dir), "summaries": summaries}
     if data_cfg.dataset == "csv":
-        from distinajax.data.csv_format import read_csv_dataset
+        from distinajax.data.csv_format import read_class_list, read_csv_dataset
 
-        if not data_cfg.root or not data_cfg.csv_classes:
-            raise ConfigError("the csv dataset needs data.root=<annotations.csv> and "
-                              "data.csv_classes=<classes.csv>")
+        _check_csv_files(data_cfg)
+        classes = read_class_list(data_cfg.csv_classes)
+        if tuple(data_cfg.classes) != classes:
+            raise ConfigError(
+                f"data.classes={list(data_cfg.classes)} differs from the class list "
+                f"{list(classes)} of {data_cfg.csv_classes}: labels would index the wrong "
+                "classes; resolve the config with datasets.classes_from_data(config)")
         frames, summary = read_csv_dataset(data_cfg.root, data_cfg.csv_classes,
-                                           on_error=on_error)
+                                           on_error=on_error, verify_images=True)
         if not frames:
-            raise DatasetError(f"{data_cfg.root} holds no frames")
+            raise DatasetError(_no_frames(str(data_cfg.root), summary))
         by_id = {f.frame_id: f for f in frames}
         split_dir = Path(data_cfg.split_dir) if data_cfg.split_dir else Path(
             split_out or Path(data_cfg.root).parent)
         ids, used_dir = _split_ids(sorted(by_id), split_dir,
-                                   Path(split_out) if split_out else None, seed, log)
+                                   Path(split_out) if split_out else None, seed, log,
+                                   str(data_cfg.root))
         out = {}
         for s in splits:
-            chosen = [by_id[i] for i in ids[names.get(s, s)] if i in by_id]
+            name = names.get(s, s)
+            wanted = ids[name] if name in ids else _read_named_split(used_dir, name)
+            chosen = [by_id[i] for i in wanted if i in by_id]
             if not chosen:
-                raise DatasetError(f"split {s!r} of {data_cfg.root} is empty")
+                raise DatasetError(
+                    f"split {name!r} of {data_cfg.root} is empty: none of its "
+                    f"{len(wanted)} ids (from {split_path(used_dir, name)}) is a usable image "
+                    "path of the CSV; list img_path values as written in the CSV")
             out[s] = chosen
         return out, {"root": str(data_cfg.root), "split_dir": str(used_dir),
                      "summaries": {"all": summary}}
     raise ConfigError(f"unknown dataset {data_cfg.dataset!r}")
+
+
+def _read_named_split(directory: Path, name: str) -> list[str]:
+    """A split file other than train/val/test (e.g. data.test_split=night), as a clear error
+    when it is missing."""
+    try:
+        return read_split(directory, name)
+    except FileNotFoundError as e:
+        raise DatasetError(str(e)) from e
+
+
+def _check_csv_files(data_cfg: DataConfig) -> None:
+    if not data_cfg.root or not data_cfg.csv_classes:
+        raise ConfigError("the csv dataset needs data.root=<annotations.csv> and "
+                          "data.csv_classes=<classes.csv>")
+    files = (("data.root", data_cfg.root, "annotations (img_path,x1,y1,x2,y2,class_name,"
+              "distance rows)"), ("data.csv_classes", data_cfg.csv_classes,
+                                  "class list (class_name,id rows)"))  # fmt: skip
+    for field, value, what in files:
+        path = Path(value).expanduser()
+        if not path.is_file():
+            state = "is a folder" if path.is_dir() else "does not exist"
+            raise DatasetError(f"{field}={path} {state}: give the CSV dataset's {what} file")
+
+
+def classes_from_data(config: Config) -> Config:
+    """`config` with `data.classes` and `model.num_classes` taken from the data.
+
+    dataset=csv with data.csv_classes: the class list file decides, with the reference's
+    meaning of ids: max(id) + 1 classes, label = id, an id without a name gets the name
+    `class_<id>` (`csv_format.read_class_list`). data.classes must be the default (KITTI's,
+    i.e. unset) or equal that list, else ConfigError. Other datasets (and csv without a
+    class list): model.num_classes = len(data.classes).
+    Raises DataFormatError (file:line) for a malformed class list, DatasetError when the
+    file is missing.
+    """
+    data = config.data
+    classes = tuple(data.classes)
+    if data.dataset == "csv" and data.csv_classes:
+        from distinajax.data.csv_format import read_class_list
+
+        path = Path(data.csv_classes).expanduser()
+        if not path.is_file():
+            raise DatasetError(f"data.csv_classes={path} does not exist: give the class list "
+                               "file of the CSV dataset (class_name,id rows)")
+        listed = read_class_list(path)
+        if classes not in (KITTI_CLASSES, listed):
+            raise ConfigError(
+                f"data.classes={list(classes)} disagrees with the class list {list(listed)} "
+                f"of {path}: for a CSV dataset the class list file defines the classes; leave "
+                "data.classes unset (or fix the file)")
+        classes = listed
+    return config_lib.replace(config, data={"classes": classes},
+                              model={"num_classes": len(classes)})

@@ -1,26 +1,31 @@
 """Strict reader for the official KITTI object layout.
 
-    ROOT/image_2/XXXXXX.png   the image (any size; only its header is read unless verifying)
+    ROOT/image_2/XXXXXX.png   the image (any size; decoded once to verify it, on a thread
+                              pool, unless verify_images=False: then only its header is read)
     ROOT/label_2/XXXXXX.txt   one object a line, 15 fields (16 with a score):
                               type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y
     ROOT/calib/XXXXXX.txt     optional; the P2 line becomes a [3, 4] matrix
 
 Every problem is a `DataFormatError` naming file, 1-based line and field. With
 `on_error="collect"` the bad object (or frame) is rejected, counted and recorded in the
-`ReadSummary`, and reading goes on.
+`ReadSummary`, and reading goes on; a bad calib file costs only the frame's calibration
+(`calib_p2` None, counted in `calib_problems`), not the frame.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import re
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from distinajax.config import DISTANCE_TARGETS, KITTI_CLASSES
+from distinajax.config import DISTANCE_TARGETS, KITTI_CLASSES, ConfigError
 from distinajax.data.records import DataFormatError, FrameAnnotation
 from distinajax.data.summary import ReadSummary
 
@@ -40,6 +45,8 @@ _NUMBER = re.compile(
     re.IGNORECASE,
 )
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOI, _JPEG_SOS, _JPEG_EOI = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
+_DAMAGED = "replace the file, or leave its frame out of the split"
 
 
 def _show(token: str, limit: int = 40) -> str:
@@ -71,33 +78,34 @@ def resolve_classes(
     Names not in the result are unknown (an error when met). `class_map` entries override
     the identity mapping of `classes`, so ("Van", "Car") merges vans into cars. DontCare is an
     ignore region unless mapped to "drop"; it can never become a positive.
-    Raises ValueError for a mapping that is itself wrong (a configuration error, not bad data).
+    Raises ConfigError (a ValueError) for a mapping that is itself wrong: a
+    configuration error (data.classes / data.class_map), not bad data.
     """
     classes = tuple(classes)
     if not classes:
-        raise ValueError("classes must name at least one class")
+        raise ConfigError("classes must name at least one class")
     if len(set(classes)) != len(classes):
-        raise ValueError(f"classes {list(classes)} contain duplicates")
+        raise ConfigError(f"classes {list(classes)} contain duplicates")
     if DONTCARE in classes:
-        raise ValueError(f"{DONTCARE!r} marks ignore regions and cannot be a class")
+        raise ConfigError(f"{DONTCARE!r} marks ignore regions and cannot be a class")
     table: dict[str, int | str] = {name: i for i, name in enumerate(classes)}
     table[DONTCARE] = DONTCARE
     seen: set[str] = set()
     for pair in class_map:
         if len(pair) != 2:
-            raise ValueError(f"class_map entry {pair!r} must be a (source, target) pair")
+            raise ConfigError(f"class_map entry {pair!r} must be a (source, target) pair")
         source, target = pair
         if source in seen:
-            raise ValueError(f"class_map maps {source!r} more than once")
+            raise ConfigError(f"class_map maps {source!r} more than once")
         seen.add(source)
         if target in (IGNORE, DROP):
             table[source] = DONTCARE if (source == DONTCARE and target == IGNORE) else target
         elif target in classes:
             if source == DONTCARE:
-                raise ValueError(f"class_map: {DONTCARE!r} regions cannot become {target!r}")
+                raise ConfigError(f"class_map: {DONTCARE!r} regions cannot become {target!r}")
             table[source] = classes.index(target)
         else:
-            raise ValueError(
+            raise ConfigError(
                 f"class_map target {target!r} (for {source!r}) is not a class; "
                 f"choose one of {list(classes)} or {IGNORE!r} / {DROP!r}"
             )
@@ -179,7 +187,7 @@ class LabelParser:
         distance_target: str = "z",
     ):
         if distance_target not in DISTANCE_TARGETS:
-            raise ValueError(
+            raise ConfigError(
                 f"distance_target={distance_target!r}; choose one of {list(DISTANCE_TARGETS)}"
             )
         self.classes = tuple(classes)
@@ -345,37 +353,58 @@ def read_calib_p2(path: str | Path) -> np.ndarray:
     raise DataFormatError(name, 0, "P2", "no 'P2:' line")
 
 
+def _png_header_size(path: Path, head: bytes) -> tuple[int, int]:
+    if len(head) < 24 or head[12:16] != b"IHDR":
+        raise DataFormatError(str(path), 0, "image", "PNG without an IHDR header")
+    width, height = struct.unpack(">II", head[16:24])
+    if width == 0 or height == 0:
+        raise DataFormatError(str(path), 0, "image", f"PNG header says {width}x{height}")
+    return int(height), int(width)
+
+
+def _read_head(path: Path) -> bytes:
+    try:
+        with path.open("rb") as f:
+            return f.read(24)
+    except OSError as e:
+        raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
+
+
 def read_image_size(path: str | Path) -> tuple[int, int]:
     """(height, width) of an image: from the PNG IHDR header, else by decoding with cv2."""
     path = Path(path)
-    try:
-        with path.open("rb") as f:
-            head = f.read(24)
-    except OSError as e:
-        raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
+    head = _read_head(path)
     if head.startswith(_PNG_SIGNATURE):
-        if len(head) < 24 or head[12:16] != b"IHDR":
-            raise DataFormatError(str(path), 0, "image", "PNG without an IHDR header")
-        width, height = struct.unpack(">II", head[16:24])
-        if width == 0 or height == 0:
-            raise DataFormatError(str(path), 0, "image", f"PNG header says {width}x{height}")
-        return int(height), int(width)
+        return _png_header_size(path, head)
     image = decode_image(path)
     return int(image.shape[0]), int(image.shape[1])
 
 
 def decode_image(path: str | Path) -> np.ndarray:
-    """Fully decodes an image with cv2: [H, W, C] or [H, W] uint8; DataFormatError if it fails."""
+    """Fully decodes an image with cv2: [H, W, C] or [H, W] uint8; DataFormatError if it fails.
+
+    A truncated or damaged PNG fails in libpng (CRC or missing data); a JPEG must also end
+    with its end-of-image marker, since some libjpeg builds fill a cut-off JPEG with grey.
+    """
     import cv2  # lazy: cv2 is slow to import and most reads never decode
 
     path = Path(path)
     try:
-        data = np.fromfile(path, np.uint8)  # via numpy: cv2.imread mishandles non-ASCII paths
+        raw = path.read_bytes()  # not cv2.imread: it mishandles non-ASCII paths
     except OSError as e:
         raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
+    if raw.startswith(_JPEG_SOI) and raw.rfind(_JPEG_EOI) < raw.rfind(_JPEG_SOS):
+        # In entropy-coded data 0xFF is always followed by 0x00 or a restart marker, so no
+        # end-of-image marker after the last start-of-scan means the file was cut.
+        raise DataFormatError(str(path), 0, "image",
+                              f"JPEG data ends before its end-of-image marker (truncated "
+                              f"file): {_DAMAGED}")  # fmt: skip
+    data = np.frombuffer(raw, np.uint8)
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None or image.ndim < 2 or 0 in image.shape[:2]:
-        raise DataFormatError(str(path), 0, "image", "image cannot be decoded")
+        raise DataFormatError(str(path), 0, "image",
+                              f"image cannot be decoded (empty, truncated or damaged file): "
+                              f"{_DAMAGED}")  # fmt: skip
     return image
 
 
@@ -386,8 +415,55 @@ def verify_image(path: str | Path, image_size: tuple[int, int]) -> None:
         raise DataFormatError(
             str(path), 0, "image",
             f"decoded size {image.shape[1]}x{image.shape[0]} differs from header "
-            f"{image_size[1]}x{image_size[0]}",
+            f"{image_size[1]}x{image_size[0]}: {_DAMAGED}",
         )  # fmt: skip
+
+
+def checked_image_size(path: str | Path, verify: bool = True) -> tuple[int, int]:
+    """(height, width) of an image; with `verify` the whole image is decoded once (a PNG's
+    header size must match the decoded one), so a truncated file is caught here."""
+    path = Path(path)
+    head = _read_head(path)
+    if not head.startswith(_PNG_SIGNATURE):
+        image = decode_image(path)  # the size needs a decode anyway: that is the check
+        return int(image.shape[0]), int(image.shape[1])
+    size = _png_header_size(path, head)
+    if verify:
+        verify_image(path, size)
+    return size
+
+
+def _io_threads() -> int:
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(8, cores))
+
+
+def map_images(
+    fn: Callable[[Path], tuple[int, int]], paths: Sequence[Path]
+) -> Iterator[tuple[int, int] | DataFormatError]:
+    """fn over paths on a thread pool (cv2 and file reads release the GIL), in order; a
+    DataFormatError is yielded in place of its result, so the caller decides per frame."""
+
+    def safe(path: Path) -> tuple[int, int] | DataFormatError:
+        try:
+            return fn(path)
+        except DataFormatError as e:
+            return e
+
+    threads = _io_threads()
+    if threads == 1 or len(paths) < 2:
+        yield from map(safe, paths)
+        return
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="decode")
+    try:
+        futures = [pool.submit(safe, path) for path in paths]
+        for future in futures:
+            yield future.result()
+    finally:  # closed early (a strict read that raised): drop the decodes not started
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def find_image(image_dir: Path, frame_id: str) -> Path | None:
@@ -419,12 +495,15 @@ def read_kitti(
     distance_target: str = "z",
     frame_ids: Iterable[str | int] | None = None,
     on_error: str = "raise",
-    verify_images: bool = False,
+    verify_images: bool = True,
 ) -> tuple[list[FrameAnnotation], ReadSummary]:
     """Reads ROOT/{label_2,image_2,calib}. frame_ids None: every label file, sorted by id.
 
-    A frame-level problem (missing label or image, undecodable image, bad calib) rejects the
-    frame in collect mode; a bad label line rejects only that object.
+    A frame-level problem (missing label or image, an image that does not decode) rejects
+    the frame in collect mode; a bad label line rejects only that object; a bad calib file
+    only the frame's calibration (`calib_p2` None, `summary.calib_problems`). verify_images:
+    decode every image once (threads; about 15 ms a KITTI frame on one core), else read only
+    PNG headers and a damaged image is found when training reaches it.
     """
     check_on_error(on_error)
     parser = LabelParser(classes, class_map, distance_target)
@@ -445,20 +524,24 @@ def read_kitti(
         # Integer ids get KITTI's zero padding: 7 -> "000007".
         ids = [f"{i:06d}" if isinstance(i, int) else str(i) for i in frame_ids]
     frames: list[FrameAnnotation] = []
-    for frame_id in ids:
-        try:
-            frame = _read_frame(
-                parser, frame_id, image_dir, label_dir, calib_dir, summary, on_error, verify_images
-            )
-        except DataFormatError as e:
-            if on_error == "raise":
-                raise
-            summary.add_problem(e)
-            summary.rejected_frames += 1
-            continue
-        frames.append(frame)
-        summary.frames += 1
-        summary.frames_without_objects += frame.num_objects == 0
+    image_paths = [find_image(image_dir, frame_id) for frame_id in ids]
+    sizes = map_images(lambda p: checked_image_size(p, verify_images),
+                       [p for p in image_paths if p is not None])  # fmt: skip
+    with contextlib.closing(sizes):
+        for frame_id, image_path in zip(ids, image_paths, strict=True):
+            try:
+                size = next(sizes) if image_path is not None else None
+                frame = _read_frame(parser, frame_id, image_dir, label_dir, calib_dir,
+                                    summary, on_error, image_path, size)  # fmt: skip
+            except DataFormatError as e:
+                if on_error == "raise":
+                    raise
+                summary.add_problem(e)
+                summary.rejected_frames += 1
+                continue
+            frames.append(frame)
+            summary.frames += 1
+            summary.frames_without_objects += frame.num_objects == 0
     return frames, summary
 
 
@@ -470,23 +553,35 @@ def _read_frame(
     calib_dir: Path,
     summary: ReadSummary,
     on_error: str,
-    verify_images: bool,
+    image_path: Path | None,
+    image_size: tuple[int, int] | DataFormatError | None,
 ) -> FrameAnnotation:
+    """One frame; image_size is `checked_image_size(image_path)`, or its error."""
     label_path = label_dir / f"{frame_id}.txt"
     try:
         text = label_path.read_bytes()
     except OSError as e:
         raise DataFormatError(str(label_path), 0, "label", f"cannot read label file: {e}") from e
-    image_path = find_image(image_dir, frame_id)
-    if image_path is None:
+    if image_path is None or image_size is None:
         raise DataFormatError(
             str(label_path), 0, "image", f"no image {image_dir / frame_id}.png for this label"
         )
-    image_size = read_image_size(image_path)
-    if verify_images:
-        verify_image(image_path, image_size)
+    if isinstance(image_size, DataFormatError):
+        raise image_size
     calib_path = calib_dir / f"{frame_id}.txt"
-    calib = read_calib_p2(calib_path) if calib_path.is_file() else None
+    calib = None
+    if calib_path.is_file():
+        try:
+            calib = read_calib_p2(calib_path)
+        except DataFormatError as e:
+            if on_error == "raise":
+                raise
+            # Only the pinhole comparison needs P2: the frame and its labels stay.
+            summary.add_problem(DataFormatError(
+                e.path, e.line, e.field,
+                f"{e.message} (frame kept without calibration: no pinhole comparison for it)",
+            ))  # fmt: skip
+            summary.calib_problems += 1
     # Frame-level checks are done: from here a bad line rejects only its object.
     boxes, labels, distances, ignore = parser.parse(
         text, label_path, image_size=image_size, summary=summary, on_error=on_error

@@ -6,8 +6,10 @@ import dataclasses
 
 import numpy as np
 
+from distinajax.errors import UserError
 
-class DataFormatError(ValueError):
+
+class DataFormatError(UserError, ValueError):
     """Bad input data. Names the file, the 1-based line (0 when not line-bound) and the field."""
 
     def __init__(self, path: str, line: int, field: str, message: str):

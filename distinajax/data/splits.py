@@ -99,5 +99,7 @@ def read_split(directory: str | Path, name: str) -> list[str]:
         first_seen[entry] = line
         ids.append(entry)
     if not ids:
-        raise DataFormatError(str(path), 0, "id", "split file lists no frame ids")
+        raise DataFormatError(str(path), 0, "id", "split file lists no frame ids: list one "
+                              "frame id a line, or write the splits with `python -m "
+                              "distinajax.data split ROOT`")
     return ids

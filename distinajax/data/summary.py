@@ -40,6 +40,9 @@ class ReadSummary:
     # object with a bad distance is never trained as background.
     rejected_as_ignore: int = 0
     unlabelled_images: int = 0
+    # Frames kept without calibration because their calib file was unusable (the problem
+    # is in `problems`): only the pinhole comparison of evaluation loses them.
+    calib_problems: int = 0
     kept: Counter[str] = dataclasses.field(default_factory=Counter)
     clipped: Counter[str] = dataclasses.field(default_factory=Counter)
     dontcare: int = 0
@@ -70,6 +73,7 @@ class ReadSummary:
         self.rejected_frames += other.rejected_frames
         self.rejected_as_ignore += other.rejected_as_ignore
         self.unlabelled_images += other.unlabelled_images
+        self.calib_problems += other.calib_problems
         self.dontcare += other.dontcare
         for name in ("kept", "clipped", "ignored", "dropped", "rejected"):
             getattr(self, name).update(getattr(other, name))
@@ -93,6 +97,9 @@ class ReadSummary:
         ]
         if self.unlabelled_images:
             lines.append(f"images without a label file (not read): {self.unlabelled_images}")
+        if self.calib_problems:
+            lines.append(f"unusable calib files (frames kept, without the pinhole comparison): "
+                         f"{self.calib_problems}")
         lines.append(
             f"objects: {self.objects} kept, {sum(self.clipped.values())} clipped, "
             f"{self.dontcare} DontCare, {sum(self.ignored.values())} ignored, "
@@ -120,7 +127,10 @@ class ReadSummary:
                 lines.append(f"  {where}: field {field!r}: {message}")
             if len(self.problems) > max_problems:
                 lines.append(f"  ... and {len(self.problems) - max_problems} more")
-        lines.append("status: OK" if self.ok else "status: ERRORS")
+        if not self.ok:
+            lines.append("status: ERRORS")
+        else:  # nothing read is not a clean dataset: `data check` fails on it too
+            lines.append("status: OK" if self.frames else "status: EMPTY (no frames read)")
         return "\n".join(lines)
 
 

@@ -19,12 +19,16 @@ parallel and byte-identical on rerun.
     python -m distinajax.data.synthetic --out DIR --frames N --seed 16 [--layouts CSV]
 
 writes DIR/image_2/XXXXXX.png, DIR/label_2/XXXXXX.txt, DIR/calib/XXXXXX.txt,
-DIR/{train,val,test}.txt and, last, DIR/synthetic.json (the manifest that marks the set
-complete; see `is_complete`).
+DIR/{train,val,test}.txt and DIR/synthetic.json, the manifest: written first with
+"complete": false, rewritten last as complete (see `is_complete`); it lists every file the
+generator wrote. DIR must be new, empty or made by the generator: a folder holding any other
+file is refused before anything is written (`check_output_folder`), and only files listed
+in the manifest are ever replaced or deleted.
 
 Python API:
     generate(out_dir, frames, seed=16, layouts_csv=None, workers=0) -> stats dict
     is_complete(out_dir, frames, seed=16, layouts_csv=None) -> bool
+    check_output_folder(out_dir) -> files it wrote earlier; ForeignFolderError otherwise
     render_frame(seed, index, layout=None) -> (image [375, 1242, 3] BGR, labels, objects)
     sample_layout(seed, index) -> (scene, objects)     # the layout of a frame, no rendering
     load_kitti_layouts(csv_path) -> [(filename, objects)]
@@ -39,7 +43,6 @@ import dataclasses
 import json
 import math
 import os
-import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -50,8 +53,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from distinajax.data.datasets import DatasetError
+from distinajax.data.records import DataFormatError
+
 GENERATOR_VERSION = 1  # bump when the rendering changes: older caches are then regenerated
 MANIFEST = "synthetic.json"
+GENERATOR = "distinajax.data.synthetic"  # the manifest's mark of who wrote the folder
 IMAGE_H, IMAGE_W = 375, 1242
 CAMERA_HEIGHT = 1.65  # metres above the ground; the ground plane is y = +1.65
 # Huffman-only PNG with the SUB filter: sensor noise defeats LZ matching anyway, and this
@@ -580,20 +587,40 @@ def load_kitti_layouts(csv_path: str | Path) -> list[tuple[str, list[SceneObject
     Objects get neutral looks; `render_frame` dresses them from the frame's generator.
     """
     groups: dict[str, list[SceneObject]] = {}
-    with open(csv_path, newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            cls = row["label"]
-            if cls not in CLASS_DIMS:
-                continue
-            vals = [float(row[k]) for k in ("dim_height", "dim_width", "dim_length",
-                                            "loc_x", "loc_y", "loc_z", "rotation_y")]  # fmt: skip
-            if min(vals[:3]) <= 0:
-                continue
-            name = str(row["filename"]).strip()
-            name = name.zfill(6) if name.isdigit() else name
-            groups.setdefault(name, []).append(
-                SceneObject(cls, *(_round2(v) for v in vals[:6]), ry=_round2(vals[6]))
-            )
+    columns = ("filename", "label", "dim_height", "dim_width", "dim_length", "loc_x", "loc_y",
+               "loc_z", "rotation_y")  # fmt: skip
+    name = str(csv_path)
+    try:
+        f = open(csv_path, newline="", encoding="utf-8")  # noqa: SIM115 - closed below
+    except OSError as e:
+        raise DataFormatError(name, 0, "file", f"cannot read layouts CSV: {e}") from e
+    with f:
+        reader = csv.DictReader(f)
+        try:
+            missing = [c for c in columns if c not in (reader.fieldnames or ())]
+            if missing:
+                raise DataFormatError(name, 1, missing[0], f"layouts CSV lacks the columns "
+                                      f"{missing}; expected KITTI's label CSV header")  # fmt: skip
+            for row in reader:
+                cls = row["label"]
+                if cls not in CLASS_DIMS:
+                    continue
+                vals = []
+                for k in columns[2:]:
+                    try:
+                        vals.append(float(row[k]))
+                    except (TypeError, ValueError):
+                        raise DataFormatError(name, reader.line_num, k,
+                                              f"{row[k]!r} is not a number") from None
+                if min(vals[:3]) <= 0:
+                    continue
+                frame = str(row["filename"]).strip()
+                frame = frame.zfill(6) if frame.isdigit() else frame
+                groups.setdefault(frame, []).append(
+                    SceneObject(cls, *(_round2(v) for v in vals[:6]), ry=_round2(vals[6]))
+                )
+        except (UnicodeDecodeError, csv.Error) as e:
+            raise DataFormatError(name, reader.line_num, "row", f"unreadable CSV: {e}") from e
     return sorted(groups.items())
 
 
@@ -1718,19 +1745,25 @@ def _manifest_key(frames: int, seed: int, layouts_csv: str | Path | None) -> dic
 
 
 def read_manifest(out_dir: str | Path) -> dict[str, Any] | None:
-    """The manifest of a generated set, or None when absent or unreadable."""
+    """The manifest of a generated set, or None when absent, unreadable or not ours."""
     try:
-        return json.loads((Path(out_dir) / MANIFEST).read_text(encoding="utf-8"))
+        manifest = json.loads((Path(out_dir) / MANIFEST).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
+    key = manifest.get("key") if isinstance(manifest, dict) else None
+    if not isinstance(key, dict) or "generator_version" not in key:
+        return None  # a file of that name that this generator did not write
+    return manifest
 
 
 def is_complete(out_dir: str | Path, frames: int, seed: int = 16,
                 layouts_csv: str | Path | None = None) -> bool:  # fmt: skip
-    """True when out_dir holds a finished set made with these settings (the manifest is
-    written last, so an interrupted generation reads as incomplete)."""
+    """True when out_dir holds a finished set made with these settings (a generation in
+    progress, or one interrupted, has a manifest with "complete": false)."""
     manifest = read_manifest(out_dir)
     if manifest is None or manifest.get("key") != _manifest_key(frames, seed, layouts_csv):
+        return False
+    if manifest.get("complete", True) is not True:  # manifests before v2 were written last
         return False
     out = Path(out_dir)
     last = frame_id(frames - 1) if frames else None
@@ -1740,7 +1773,79 @@ def is_complete(out_dir: str | Path, frames: int, seed: int = 16,
     )
 
 
-_FRAME_FILE = re.compile(r"^\d{6}\.(png|txt)$")
+_FRAME_DIRS = (("image_2", ".png"), ("label_2", ".txt"), ("calib", ".txt"))
+_SPLIT_FILES = ("train.txt", "val.txt", "test.txt")
+_MANIFEST_TMP = MANIFEST + ".tmp"
+
+
+class ForeignFolderError(DatasetError):
+    """The output folder holds something the generator did not write: nothing is written.
+
+    folder: the folder; first: the first foreign entry (relative path, "" for the folder).
+    """
+
+    def __init__(self, folder: Path, first: str, message: str):
+        self.folder = folder
+        self.first = first
+        super().__init__(message)
+
+
+def frame_files(frames: int) -> list[str]:
+    """Relative paths (posix) of every file a set of `frames` frames consists of, except the
+    manifest: image_2/XXXXXX.png, label_2/XXXXXX.txt, calib/XXXXXX.txt and the split files."""
+    files = [f"{sub}/{frame_id(i)}{ext}" for sub, ext in _FRAME_DIRS for i in range(frames)]
+    return files + list(_SPLIT_FILES)
+
+
+def owned_files(manifest: dict[str, Any] | None) -> set[str]:
+    """The files a manifest says this generator wrote (relative posix paths)."""
+    if manifest is None:
+        return set()
+    files = manifest.get("files")
+    if isinstance(files, list) and all(isinstance(f, str) for f in files):
+        return set(files)
+    frames = manifest["key"].get("frames")  # manifests before the file list: derive it
+    return set(frame_files(frames)) if isinstance(frames, int) and frames > 0 else set()
+
+
+def check_output_folder(out_dir: str | Path) -> set[str]:
+    """The files of out_dir that the generator wrote earlier (and may replace or delete).
+
+    Accepts a missing folder, an empty one (empty subfolders are fine) and one holding only
+    files listed in its own manifest; anything else raises `ForeignFolderError` naming the
+    first foreign file. Reads only: nothing in out_dir is created or changed.
+    """
+    out = Path(out_dir)
+    if not out.exists() and not out.is_symlink():
+        return set()
+    pick = "pick an empty or new folder"
+    if not out.is_dir():
+        raise ForeignFolderError(out, "", f"{out} is a file, not a folder: {pick}; "
+                                          "nothing was written")  # fmt: skip
+    owned = owned_files(read_manifest(out))
+    allowed = owned | {MANIFEST, _MANIFEST_TMP} if owned else {_MANIFEST_TMP}
+    for top, dirs, files in os.walk(out):
+        dirs.sort()
+        rel_top = Path(top).relative_to(out)
+        # A linked folder or file could lead outside: never write through one.
+        entries = [(d, os.path.islink(os.path.join(top, d))) for d in dirs]
+        entries += [(f, True) for f in sorted(files)]
+        for name, check in entries:
+            rel = (rel_top / name).as_posix()
+            if check and rel not in allowed:
+                raise ForeignFolderError(
+                    out, rel,
+                    f"{out} holds files the scene generator did not write (first: {rel}); it "
+                    f"writes only into an empty folder or one it made itself: {pick}; "
+                    "nothing was written",
+                )  # fmt: skip
+    return owned
+
+
+def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
+    tmp = out / _MANIFEST_TMP
+    tmp.write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, out / MANIFEST)  # atomic: a kill leaves the old or the new manifest
 
 
 def generate(
@@ -1756,8 +1861,14 @@ def generate(
 
     Idempotent: when out_dir already holds a complete set with the same settings (see
     `is_complete`) nothing is rendered and the stored stats come back with "cached": True.
-    Otherwise the manifest is removed first, every frame written, stale frame files beyond
-    `frames` deleted, the splits (`make_split(ids, seed)`) written, and the manifest last.
+
+    Never overwrites data: out_dir must be missing, empty, or made by this generator
+    (`check_output_folder`; else `ForeignFolderError`, before anything is written). A
+    manifest with "complete": false that lists every file this run may write (and those of
+    the set it replaces) is written first, so an interrupted run stays recognisable as the
+    generator's own; then the frames, then files of the earlier set beyond `frames` are
+    deleted (only files its manifest lists), the splits (`make_split(ids, seed)`) written,
+    and the final manifest (the file list of this set) last.
     workers: processes (0: this one). Frames do not depend on the worker count.
     """
     from distinajax.data.splits import make_split, write_split
@@ -1769,9 +1880,7 @@ def generate(
         stats = dict(read_manifest(out)["stats"])
         stats["cached"] = True
         return stats
-    for sub in ("image_2", "label_2", "calib"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    (out / MANIFEST).unlink(missing_ok=True)
+    owned = check_output_folder(out)
     layouts = sources = None
     if layouts_csv is not None:
         groups = load_kitti_layouts(layouts_csv)
@@ -1780,6 +1889,13 @@ def generate(
         picked = [groups[i % len(groups)] for i in range(frames)]
         sources = [name for name, _ in picked]
         layouts = [objs for _, objs in picked]
+    key = _manifest_key(frames, seed, layouts_csv)
+    files = frame_files(frames)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_manifest(out, {"generator": GENERATOR, "complete": False, "key": key,
+                          "files": sorted(owned | set(files))})  # fmt: skip
+    for sub, _ in _FRAME_DIRS:
+        (out / sub).mkdir(exist_ok=True)
     start = time.perf_counter()
     indices = list(range(frames))
     results: list[dict[str, Any]] = []
@@ -1801,24 +1917,20 @@ def generate(
             if log and (i + 1) % 100 == 0:
                 log(f"  {i + 1}/{frames} frames")
     seconds = time.perf_counter() - start
+    for rel in sorted(owned - set(files) - {MANIFEST, _MANIFEST_TMP}):
+        (out / rel).unlink(missing_ok=True)  # a file of the earlier, larger set: ours
     ids = [frame_id(i) for i in indices]
-    keep = set(ids)
-    for sub in ("image_2", "label_2", "calib"):
-        for p in (out / sub).iterdir():
-            if _FRAME_FILE.match(p.name) and p.stem not in keep:
-                p.unlink()  # a frame of an earlier, larger set
     split = make_split(ids, seed=seed)
     write_split(out, split)
     stats = summarize(results)
     stats.update(frames=frames, seconds=round(seconds, 3),
                  frames_per_second=round(frames / max(seconds, 1e-9), 2), workers=workers,
                  split_sizes={k: len(v) for k, v in split.items()}, cached=False)  # fmt: skip
-    manifest = {"key": _manifest_key(frames, seed, layouts_csv), "stats": stats}
+    manifest = {"generator": GENERATOR, "complete": True, "key": key, "stats": stats,
+                "files": files}  # fmt: skip
     if sources is not None:
         manifest["sources"] = sources
-    tmp = out / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, out / MANIFEST)
+    _write_manifest(out, manifest)
     return stats
 
 
@@ -1850,17 +1962,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m distinajax.data.synthetic",
         description="Writes synthetic KITTI-format road scenes (image_2, label_2, calib, splits).",
     )
-    ap.add_argument("--out", required=True, help="output folder (KITTI training layout)")
+    ap.add_argument("--out", required=True,
+                    help="output folder (KITTI training layout): new, empty, or made by an "
+                         "earlier run of this command; any other folder is refused")
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--seed", type=int, default=16)
     ap.add_argument("--layouts", default=None,
                     help="KITTI label CSV: render its layouts (class, size, location, yaw)")
     ap.add_argument("--workers", type=int, default=0, help="processes (0: this one)")
     ap.add_argument("--overwrite", action="store_true",
-                    help="regenerate even when a complete set with these settings exists")
+                    help="regenerate even when a complete set with these settings exists "
+                         "(only in a folder this command made)")
     args = ap.parse_args(argv)
-    stats = generate(args.out, args.frames, seed=args.seed, layouts_csv=args.layouts,
-                     workers=args.workers, overwrite=args.overwrite, log=print)  # fmt: skip
+    try:
+        stats = generate(args.out, args.frames, seed=args.seed, layouts_csv=args.layouts,
+                         workers=args.workers, overwrite=args.overwrite, log=print)  # fmt: skip
+    except ForeignFolderError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except (DataFormatError, ValueError, OSError) as e:  # bad --layouts, --frames, disk
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if stats.get("cached"):
         print(f"{args.out}: complete set of {args.frames} frames already there (seed "
               f"{args.seed}); use --overwrite to regenerate")  # fmt: skip

@@ -27,7 +27,7 @@ from distinajax import config as config_lib
 from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config, ConfigError
 from distinajax.data import pipeline
-from distinajax.data.datasets import load_splits
+from distinajax.data.datasets import classes_from_data, load_splits
 from distinajax.errors import UsageError, UserError
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
@@ -291,6 +291,7 @@ def train_and_evaluate(
     workdir = Path(workdir)
     config = prepare_workdir(workdir, config, resume=resume, overwrite=overwrite, log=log)
     if not resume:
+        config = classes_from_data(config)
         config_lib.validate_for_training(config)
     workdir.mkdir(parents=True, exist_ok=True)
     config_lib.save(config, workdir / "config.json")
