@@ -2,8 +2,10 @@
 
 Each row is trained and evaluated (paper protocol, test split) in OUT/TABLE/ROW; a row whose
 results exist is skipped and an interrupted row resumes from its checkpoint, so the sweep
-survives a crash. The table is written as Markdown and CSV in the paper's columns, with the
-paper's published numbers beside ours where we have them on record.
+survives a crash. The table is written as Markdown and CSV in the paper's columns, each
+metric of ours beside the paper's published value (configs/experiments/tables.py).
+`--render CSV` re-renders a table written before (e.g. docs/results/table4.csv) with the
+current paper values and layout, without training.
 
 `--scale quick` shrinks every row the same way (generated data, small canvas, ResNet-18,
 narrow heads, short schedule); the shrink is printed in the table's header.
@@ -13,13 +15,16 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import hashlib
 import importlib.util
 import json
+import re
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from distinajax import config as config_lib
@@ -43,13 +48,19 @@ QUICK_SHRINK: dict[str, dict[str, Any]] = {
 }
 
 
-def load_tables() -> dict[str, dict]:
+@functools.cache
+def _tables_module() -> ModuleType:
     path = Path(__file__).resolve().parent.parent / "configs" / "experiments" / "tables.py"
     spec = importlib.util.spec_from_file_location("distinajax_tables", path)
     assert spec and spec.loader
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.TABLES
+    return module
+
+
+def load_tables() -> dict[str, dict]:
+    """configs/experiments/tables.py's TABLES: {table: {title, base, rows, ...}}."""
+    return _tables_module().TABLES
 
 
 def load_extra_rows(path: str | Path) -> list[tuple]:
@@ -146,42 +157,160 @@ def _fmt(x: float | None) -> str:
     return "" if x is None else f"{x:.3f}"
 
 
-def write_table(table: str, spec: dict, rows: list[tuple[str, dict, dict | None]],
-                scale: str, out: Path, wall: float) -> tuple[Path, Path]:
+MISSING_PAPER = "–"  # Markdown cell of a value the paper does not give (empty in the CSV)
+EXTRA = ("NMS-free MAE", "pinhole MAE")  # ours only, not in the paper
+
+
+def table_columns(spec: dict) -> list[str]:
+    """The CSV/Markdown header: each metric of ours followed by the paper's, then ours only."""
     cols = list(COLUMNS) + (["MIT"] if spec.get("mit") else [])
+    paired = [name for c in cols for name in (c, f"paper {c}")]
+    return ["row", *paired, "TPs", *EXTRA, "wall min", "note"]
+
+
+def _row_cells(name: str, vals: dict, paper: dict | None, spec: dict) -> list[str]:
+    """One row's cells in `table_columns` order; paper values missing -> ""."""
+    cols = list(COLUMNS) + (["MIT"] if spec.get("mit") else [])
+    paired = [cell for c in cols for cell in (_fmt(vals.get(c)), _fmt((paper or {}).get(c)))]
+    tps = "" if vals.get("TPs") is None else f"{vals['TPs']:.0f}"
+    wall_min = "" if vals.get("wall min") is None else f"{vals['wall min']:.1f}"
+    notes = []
+    if vals.get("same_as"):
+        notes.append(f"same config as {vals['same_as']}")
+    if paper and paper.get("row") not in (None, name):
+        notes.append(f"paper row: {paper['row']}")
+    return [name, *paired, tps, *[_fmt(vals.get(c)) for c in EXTRA], wall_min,
+            "; ".join(notes)]
+
+
+def _md_row(cells: list[str], header: list[str]) -> str:
+    shown = [MISSING_PAPER if h.startswith("paper ") and not c else c
+             for h, c in zip(header, cells, strict=True)]
+    return "| " + " | ".join(shown) + " |"
+
+
+def render_header(spec: dict, scale: str, wall: float | None) -> list[str]:
+    """Title, the shrink (quick scale) and the total wall time, as Markdown lines."""
     header = [f"# {spec['title']} (`--scale {scale}`)", ""]
     if scale == "quick":
         shrink = "; ".join(f"{s}: " + ", ".join(f"{k}={v}" for k, v in d.items())
                            for s, d in QUICK_SHRINK.items())
         header += [f"**Shrunk setting, not the paper's**: {shrink}.", ""]
-    header += [f"Total wall time: {wall / 60:.1f} min.", ""]
-    extra = ["NMS-free MAE", "pinhole MAE"]
-    names = ["row"] + cols + ["TPs"] + [f"paper {c}" for c in cols] + extra + ["wall min",
-                                                                                "note"]
-    lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
-    csv_rows = [names]
+    return header + [f"Total wall time: {wall / 60:.1f} min." if wall is not None
+                     else "Total wall time: not recorded.", ""]
+
+
+def render_table(spec: dict, rows: list[tuple[str, dict, dict | None]], scale: str,
+                 wall: float | None, header: list[str] | None = None,
+                 ) -> tuple[str, list[list[str]]]:
+    """-> (Markdown text, CSV rows with the header first). rows: (name, our values, paper).
+
+    Our values are `_row_values`' keys (and `same_as`); the paper's are a `PAPER` entry of
+    configs/experiments/tables.py (None: the paper has no such row). `header`: Markdown
+    lines to print above the table instead of `render_header`'s.
+    """
+    header_cols = table_columns(spec)
+    header = list(header) if header is not None else render_header(spec, scale, wall)
+    lines = ["| " + " | ".join(header_cols) + " |", "|" + "---|" * len(header_cols)]
+    csv_rows = [header_cols]
     for name, vals, paper in rows:
-        ours = [_fmt(vals.get(c)) for c in cols] + [
-            "" if vals.get("TPs") is None else f"{vals['TPs']:.0f}"]
-        theirs = [_fmt((paper or {}).get(c)) or "n/r" for c in cols]
-        more = [_fmt(vals.get(c)) for c in extra]
-        wall_min = "" if vals.get("wall min") is None else f"{vals['wall min']:.1f}"
-        note = f"same config as {vals['same_as']}" if vals.get("same_as") else ""
-        cells = [name, *ours, *theirs, *more, wall_min, note]
-        lines.append("| " + " | ".join(cells) + " |")
+        cells = _row_cells(name, vals, paper, spec)
+        lines.append(_md_row(cells, header_cols))
         csv_rows.append(cells)
-    footer = ["", "n/r: the paper's value is not recorded here (only Table I's DistinaNet row "
-              "is); MIT in seconds per image. mAP and the distance columns follow the paper's "
-              "protocol (test split, matched detections, TPs = their count). NMS-free MAE: "
-              "the distance head on each test object's best-matching anchor; pinhole MAE: "
-              "f * H_class / h_box on the same TPs. Both are ours, not the paper's."]
-    md = out / table / f"{table}.md"
+    source = _tables_module().PAPER_SOURCE
+    footer = ["", f"paper X: the published value ({source}; copied into "
+              "configs/experiments/tables.py), beside ours; "
+              f"{MISSING_PAPER}: the paper gives none (or has no such row)."]
+    if scale == "quick":
+        footer[-1] += (" Ours are at the shrunk setting above: compare trends across rows, "
+                       "not values with the paper's.")
+    if spec.get("footnote"):
+        footer[-1] += " " + spec["footnote"]
+    footer[-1] += (" MIT in seconds per image (ours blank where the run did not record it). "
+                   "mAP and the distance columns follow the paper's protocol (test split, "
+                   "matched detections, TPs = their count). "
+                   "NMS-free MAE: the distance head on each test object's best-matching "
+                   "anchor; pinhole MAE: f * H_class / h_box on the same TPs. Both are ours, "
+                   "not the paper's.")
+    others = spec.get("paper_only") or []
+    if others:
+        cols = list(COLUMNS) + (["MIT"] if spec.get("mit") else [])
+        footer += ["", "The paper's other rows of this table (other methods, not rerun here):",
+                   "", "| paper row | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+        footer += ["| " + " | ".join([p["row"]] + [_fmt(p.get(c)) or MISSING_PAPER
+                                                    for c in cols]) + " |" for p in others]
+    return "\n".join(header + lines + footer) + "\n", csv_rows
+
+
+def write_rendered(md_text: str, csv_rows: list[list[str]], md: Path, csv_path: Path) -> None:
     md.parent.mkdir(parents=True, exist_ok=True)
-    md.write_text("\n".join(header + lines + footer) + "\n")
-    csv_path = out / table / f"{table}.csv"
+    md.write_text(md_text)
     with csv_path.open("w", newline="") as f:
         csv.writer(f).writerows(csv_rows)
+
+
+def write_table(table: str, spec: dict, rows: list[tuple[str, dict, dict | None]],
+                scale: str, out: Path, wall: float) -> tuple[Path, Path]:
+    md, csv_path = out / table / f"{table}.md", out / table / f"{table}.csv"
+    write_rendered(*render_table(spec, rows, scale, wall), md, csv_path)
     return md, csv_path
+
+
+def _number(text: str, where: str) -> float | None:
+    if text.strip() in ("", "n/r", MISSING_PAPER):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{where}: {text!r} is not a number; fix the cell or re-run the "
+                         "sweep") from None
+
+
+def _recorded_header(md: Path) -> list[str] | None:
+    """The lines above the table of an earlier rendering (title, the shrink as it was then,
+    the total wall time), or None when there is no such Markdown file."""
+    if not md.exists():
+        return None
+    lines = md.read_text().splitlines()
+    end = next((i for i, line in enumerate(lines) if line.startswith("| row |")), None)
+    return lines[:end] if end else None
+
+
+def render_from_csv(table: str, csv_path: str | Path, *, scale: str = "quick",
+                    extra: str | None = None) -> Path:
+    """Re-renders a table the sweep wrote (CSV, any earlier column layout) with the current
+    paper values and layout, without training: our numbers come from the CSV's own columns,
+    the paper's from configs/experiments/tables.py. Rewrites CSV and the Markdown beside it
+    (same stem), keeping the header that Markdown recorded (the shrink as it was when the
+    rows ran, the total wall time). Returns the Markdown."""
+    tables = load_tables()
+    if table not in tables:
+        raise SystemExit(f"unknown table {table!r}; choose one of {sorted(tables)}")
+    spec = tables[table]
+    known = {r[0]: r[2] for r in list(spec["rows"]) + (load_extra_rows(extra) if extra else [])}
+    csv_path = Path(csv_path)
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        records = list(reader)
+    if "row" not in (reader.fieldnames or []):
+        raise ValueError(f"{csv_path}:1: no 'row' column: not a table written by the sweep")
+    rows = []
+    for line, rec in enumerate(records, start=2):  # line 1 is the header
+        name = rec.get("row") or ""
+        if name not in known:
+            raise ValueError(f"{csv_path}:{line}: row {name!r} is not a row of {table}; pass "
+                             "--extra FILE with the file that defined it")
+        where = f"{csv_path}:{line}"
+        vals: dict[str, Any] = {c: _number(rec.get(c) or "", f"{where}: {c}")
+                                for c in (*COLUMNS, "MIT", "TPs", *EXTRA, "wall min")}
+        note = rec.get("note") or ""
+        same = re.search(r"same config as ([^;]+)", note)
+        vals["same_as"] = same.group(1).strip() if same else None
+        rows.append((name, vals, known[name]))
+    md = csv_path.with_suffix(".md")
+    text, csv_rows = render_table(spec, rows, scale, None, header=_recorded_header(md))
+    write_rendered(text, csv_rows, md, csv_path)
+    return md
 
 
 def run_sweep(table: str, *, scale: str = "quick", data_root: str | None = None,
@@ -197,6 +326,10 @@ def run_sweep(table: str, *, scale: str = "quick", data_root: str | None = None,
     base = spec["base"]()
     rows = list(spec["rows"]) + (load_extra_rows(extra) if extra else [])
     if only:
+        unknown = sorted(set(only) - {r[0] for r in rows})
+        if unknown:
+            raise SystemExit(f"--rows: {', '.join(unknown)} not in {table}; its rows are "
+                             f"{', '.join(r[0] for r in rows)} (add rows with --extra FILE)")
         rows = [r for r in rows if r[0] in only]
     out = Path(out)
     t0 = time.time()
@@ -230,7 +363,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--extra", default=None, help="a .py file with get_rows() adding rows")
     p.add_argument("--rows", default=None, help="comma-separated subset of row names")
     p.add_argument("--epochs", type=int, default=None, help="override every row's epochs")
+    p.add_argument("--render", default=None, metavar="CSV",
+                   help="re-render this table's CSV (and the .md beside it) with the paper's "
+                        "values; trains nothing")
     args = p.parse_args(argv)
+    if args.render:
+        try:
+            md = render_from_csv(args.table, args.render, scale=args.scale, extra=args.extra)
+        except (OSError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {md} and {args.render}")
+        return 0
     from distinajax.cli import enable_compilation_cache
 
     enable_compilation_cache()

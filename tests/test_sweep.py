@@ -1,32 +1,65 @@
-"""The sweep: every paper row is a config, the quick shrink is uniform, finished rows are
-skipped, and the table is written in the paper's columns."""
+"""The sweep: every paper row is a config with the paper's published numbers attached, the
+quick shrink is uniform, finished and identical rows are not trained again, and the table
+puts the paper's value beside ours (also when re-rendered from a stored CSV)."""
 
 from __future__ import annotations
 
+import csv
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 
 from distinajax import config as config_lib
 from distinajax import sweep
 
+ROOT = Path(__file__).resolve().parents[1]
+# The paper's tables as a CSV, beside the project (like the shared data): ../shared/paper.
+PAPER_CSV = ROOT.parent / "shared" / "paper" / "tables.csv"
+ROMAN = {"table1": "I", "table2": "II", "table3": "III", "table4": "IV", "table5": "V"}
 
-def test_tables_hold_every_row_of_the_paper():
-    t = sweep.load_tables()
-    assert [r[0] for r in t["table1"]["rows"]] == ["DistinaNet", "DistinaNet-BBoxExt"]
-    gammas = [r[1]["loss"]["distance_weight"] for r in t["table2"]["rows"]]
-    assert gammas == [100, 10, 1, 0.1, 0.01, 0]
-    levels = [r[1]["model"]["levels"] for r in t["table3"]["rows"]]
-    assert levels == [(3, 4, 5, 6, 7), (3, 4, 5), (5, 6, 7), (3, 7)]
-    heads = [r[1]["model"]["distance_head"] for r in t["table4"]["rows"]]
-    assert heads == ["base", "deep", "cbam", "bottleneck", "dynamicbranching"]
-    losses = [r[1]["loss"]["distance_loss"] for r in t["table5"]["rows"]]
-    assert losses == ["l1", "l2", "smoothl1", "huber", "logcosh"]
-    base = t["table4"]["base"]()
+FAKE = {"mAP": 0.5, "distance": {"pooled": {"MAE": 1.25, "MRE": 0.05, "RMSE": 2.0,
+                                            "RMSLE": 0.1, "count": 42}}, "timing": None}
+
+
+def _paper_module():
+    return sweep._tables_module()
+
+
+def test_paper_values_match_the_shared_tables_csv():
+    if not PAPER_CSV.exists():
+        pytest.skip(f"the paper's tables not found at {PAPER_CSV} (../shared/paper)")
+    with PAPER_CSV.open(newline="") as f:
+        published = {(r["table"], r["row"]): {("MIT" if k == "MIT_s" else k): float(v)
+                                               for k, v in r.items()
+                                               if k not in ("table", "row") and v.strip()}
+                     for r in csv.DictReader(f)}
+    recorded = {(t, r): v for t, rows in _paper_module().PAPER.items() for r, v in rows.items()}
+    assert recorded == published  # every value, no more, no fewer
+
+
+def test_every_published_row_is_attached_to_a_sweep_row_or_listed():
+    module = _paper_module()
+    for table, spec in sweep.load_tables().items():
+        roman = ROMAN[table]
+        attached = [p for _, _, p in spec["rows"] if p is not None]
+        attached += spec.get("paper_only", [])
+        for p in attached:
+            # each attached dict is the paper's row, labelled with where it comes from
+            assert p["table"] == roman
+            assert {k: v for k, v in p.items() if k not in ("table", "row")} == \
+                module.PAPER[roman][p["row"]]
+        assert sorted(p["row"] for p in attached) == sorted(module.PAPER[roman]), table
+
+
+def test_bases_are_the_papers_stated_settings():
+    tables = sweep.load_tables()
+    base = tables["table4"]["base"]()
     assert (base.model.depth, base.train.batch_size, base.optim.learning_rate,
             base.train.epochs, base.model.distance_head, base.loss.distance_loss) == (
         101, 1, 1e-5, 200, "base", "l1")
-    main = t["table1"]["base"]()
+    main = tables["table1"]["base"]()
     assert (main.model.distance_head, main.loss.distance_loss, main.optim.learning_rate) == (
         "bottleneck", "huber", 5e-5)
 
@@ -47,7 +80,7 @@ def test_every_row_builds_a_valid_config_at_both_scales():
 
 def test_user_variant_row_with_a_callable_path():
     rows = sweep.load_extra_rows("configs/experiments/user_variant.py")
-    assert rows[0][0] == "SILog"
+    assert rows[0][0] == "SILog" and rows[0][2] is None  # not a row of the paper
     from distinajax.losses import resolve_distance_loss
 
     fn = resolve_distance_loss(rows[0][1]["loss"]["distance_loss"])
@@ -56,34 +89,119 @@ def test_user_variant_row_with_a_callable_path():
     assert float(fn(jnp.asarray(20.0), jnp.asarray(10.0))) == float(jnp.log(2.0))
 
 
-def test_finished_rows_are_skipped_and_the_table_is_written(tmp_path, monkeypatch):
-    spec = sweep.load_tables()["table4"]
-    fake = {"mAP": 0.5, "distance": {"pooled": {"MAE": 1.25, "MRE": 0.05, "RMSE": 2.0,
-                                                "RMSLE": 0.1, "count": 42}}, "timing": None}
-    for row, _, _ in spec["rows"]:
-        d = sweep._row_dir(tmp_path, "table4", row) / "eval_test"
-        d.mkdir(parents=True)
-        (d / "results.json").write_text(json.dumps(fake))
+def test_rendering_puts_the_paper_value_beside_ours():
+    tables = sweep.load_tables()
+    spec = tables["table2"]
+    vals = sweep._row_values(FAKE)
+    rows = [(n, vals, p) for n, _, p in spec["rows"] if n in ("gamma=1", "gamma=0")]
+    md, csv_rows = sweep.render_table(spec, rows, "quick", 60.0)
+    assert "| row | mAP | paper mAP | MAE | paper MAE | MRE | paper MRE |" in md
+    assert "| gamma=1 | 0.500 | 0.806 | 1.250 | 0.678 | 0.050 | 0.031 |" in md
+    # gamma=0 is plain RetinaNet in the paper: no distance values, shown as such
+    assert "| gamma=0 | 0.500 | 0.797 | 1.250 | – | 0.050 | – |" in md
+    assert csv_rows[2][:5] == ["gamma=0", "0.500", "0.797", "1.250", ""]
+    assert "Total wall time: 1.0 min." in md and "Shrunk setting, not the paper's" in md
+    # a row whose label differs from the paper's says which paper row it is
+    t3 = tables["table3"]
+    md3, _ = sweep.render_table(t3, [("P3+P7", vals, t3["rows"][3][2])], "quick", None)
+    assert "paper row: FPN 3-7" in md3
+    # Table I lists the paper's other methods under the table, with their published values
+    t1 = tables["table1"]
+    md1, _ = sweep.render_table(t1, [("DistinaNet", vals, t1["rows"][0][2])], "paper", 1.0)
+    assert "| DistinaNet | 0.500 | 0.811 | 1.250 | 0.645 |" in md1
+    assert "| RRN (Zhang et al. 2020) | – | 1.169 | 0.053 | 1.897 | – | – |" in md1
 
-    def boom(*a, **k):
-        raise AssertionError("a finished row must not be trained again")
 
-    monkeypatch.setattr("distinajax.training.loop.train_and_evaluate", boom)
-    md = sweep.run_sweep("table4", scale="quick", out=tmp_path, log=lambda s: None)
+def _fake_training(monkeypatch) -> list[str]:
+    """Replaces training and evaluation by fakes that write FAKE; returns the trained dirs."""
+    trained: list[str] = []
+
+    def train(cfg, workdir, resume=False, log=print, **kw):
+        trained.append(f"{Path(workdir).parent.name}/{Path(workdir).name}")
+
+    def evaluate(workdir, checkpoint="best", split="test", log=print, **kw):
+        (Path(workdir) / "eval_test").mkdir(parents=True, exist_ok=True)
+        return dict(FAKE)
+
+    monkeypatch.setattr("distinajax.training.loop.train_and_evaluate", train)
+    monkeypatch.setattr("distinajax.evaluation.runner.evaluate_run", evaluate)
+    return trained
+
+
+def test_identical_config_rows_are_trained_once(tmp_path, monkeypatch):
+    trained = _fake_training(monkeypatch)
+    # The paper's one ablation base experiment under four names (tables.csv README).
+    for table, row in (("table4", "BaseConv"), ("table5", "L1"), ("table2", "gamma=1"),
+                       ("table3", "P3-P7")):
+        md = sweep.run_sweep(table, scale="quick", out=tmp_path, only=[row], log=lambda s: None)
+        if table != "table4":
+            assert "same config as table4/BaseConv" in md.read_text()
+    assert trained == ["table4/BaseConv"]
+    # a different config trains; a finished row is not trained again
+    sweep.run_sweep("table5", scale="quick", out=tmp_path, only=["L2"], log=lambda s: None)
+    sweep.run_sweep("table5", scale="quick", out=tmp_path, only=["L2"], log=lambda s: None)
+    assert trained == ["table4/BaseConv", "table5/L2"]
+    assert (tmp_path / "table5" / "table5.csv").read_text().count("\n") == 2
+
+
+def test_unknown_row_names_stop_the_sweep(tmp_path):
+    with pytest.raises(SystemExit, match="Basecon not in table4; its rows are BaseConv"):
+        sweep.run_sweep("table4", out=tmp_path, only=["Basecon"], log=lambda s: None)
+
+
+def test_render_from_an_old_csv_fills_the_paper_columns_without_training(tmp_path,
+                                                                       monkeypatch):
+    _fake_training(monkeypatch)
+    old = tmp_path / "table5.csv"  # the layout written before the paper values were on record
+    old.write_text(
+        "row,mAP,MAE,MRE,RMSE,RMSLE,TPs,paper mAP,paper MAE,paper MRE,paper RMSE,paper RMSLE,"
+        "NMS-free MAE,pinhole MAE,wall min,note\n"
+        "L1,0.024,2.502,0.212,3.514,0.244,117,n/r,n/r,n/r,n/r,n/r,2.792,3.025,4.5,"
+        "same config as table4/BaseConv\n"
+        "L2,0.007,2.219,0.203,2.931,0.220,97,n/r,n/r,n/r,n/r,n/r,2.880,2.755,4.2,\n")
+    (tmp_path / "table5.md").write_text("# Table V (`--scale quick`)\n\nShrink as it was.\n\n"
+                                        "Total wall time: 16.6 min.\n\n| row | mAP |\n")
+    md = sweep.render_from_csv("table5", old)
     text = md.read_text()
-    assert "Shrunk setting, not the paper's" in text
-    assert "| row | mAP | MAE | MRE | RMSE | RMSLE | TPs |" in text
-    assert "| CBAM | 0.500 | 1.250 | 0.050 | 2.000 | 0.100 | 42 |" in text
-    assert (tmp_path / "table4" / "table4.csv").read_text().count("\n") == 6
+    assert text.startswith("# Table V (`--scale quick`)\n\nShrink as it was.\n\n"
+                           "Total wall time: 16.6 min.\n\n| row | mAP | paper mAP |")
+    assert ("| L1 | 0.024 | 0.806 | 2.502 | 0.678 | 0.212 | 0.031 | 3.514 | 1.305 | 0.244 "
+            "| 0.056 | 117 | 2.792 | 3.025 | 4.5 | same config as table4/BaseConv |") in text
+    assert "| L2 | 0.007 | 0.804 | 2.219 | 0.711 |" in text and "n/r" not in text
+    first = (old.read_bytes(), md.read_bytes())
+    sweep.render_from_csv("table5", old)  # rendering the new layout again changes nothing
+    assert (old.read_bytes(), md.read_bytes()) == first
 
-    # Table V's L1 row is Table IV's BaseConv row (the ablation base): reused, not retrained;
-    # L2 is a different config and would train.
-    t5 = sweep.run_sweep("table5", scale="quick", out=tmp_path, only=["L1"],
-                         log=lambda s: None).read_text()
-    assert "same config as table4/BaseConv" in t5
-    assert "| L1 | 0.500 | 1.250 |" in t5
-    with pytest.raises(AssertionError, match="must not be trained"):
-        sweep.run_sweep("table5", scale="quick", out=tmp_path, only=["L2"], log=lambda s: None)
+
+def test_render_errors_name_the_file_and_line(tmp_path, capsys):
+    bad = tmp_path / "t.csv"
+    bad.write_text("row,mAP\nL1,0.1\nSILog,0.2\n")
+    with pytest.raises(ValueError, match=r"t\.csv:3: row 'SILog' is not a row of table5; "
+                                         r"pass --extra FILE"):
+        sweep.render_from_csv("table5", bad)
+    extra = str(ROOT / "configs" / "experiments" / "user_variant.py")
+    assert "| SILog | 0.200 | – |" in sweep.render_from_csv("table5", bad,
+                                                           extra=extra).read_text()
+    bad.write_text("name,mAP\nL1,0.1\n")
+    assert sweep.main(["table5", "--render", str(bad)]) == 2
+    assert "t.csv:1: no 'row' column" in capsys.readouterr().err
+    bad.write_text("row,mAP\nL1,zero\n")
+    with pytest.raises(ValueError, match=r"t\.csv:2: mAP: 'zero' is not a number"):
+        sweep.render_from_csv("table5", bad)
+
+
+def test_docs_results_are_rendered_with_the_current_paper_values(tmp_path):
+    """docs/results/ is what `--render` makes of its own CSVs (regenerate after a change)."""
+    docs = ROOT / "docs" / "results"
+    extras = {"replicates": ("table4", "configs/experiments/replicates.py")}
+    for csv_path in sorted(docs.glob("*.csv")):
+        table, extra = extras.get(csv_path.stem, (csv_path.stem, None))
+        copy = tmp_path / csv_path.name
+        shutil.copy(csv_path, copy)
+        shutil.copy(csv_path.with_suffix(".md"), copy.with_suffix(".md"))
+        md = sweep.render_from_csv(table, copy, extra=str(ROOT / extra) if extra else None)
+        assert md.read_text() == csv_path.with_suffix(".md").read_text(), csv_path
+        assert copy.read_text() == csv_path.read_text(), csv_path
 
 
 def test_config_key_ignores_the_name_only():
@@ -97,3 +215,16 @@ def test_config_key_ignores_the_name_only():
     assert t2["rows"][2][0] == "gamma=1" and key(t4, 0) == key(t2, 2)  # an int for a float
     assert key(t4, 0) != key(t4, 1)  # DeepConv
     assert key(t4, 0) != key(t4, 0, epochs=7)
+
+
+def test_finished_row_results_are_read_back_into_the_table(tmp_path, monkeypatch):
+    spec = sweep.load_tables()["table4"]
+    for row, _, _ in spec["rows"]:
+        d = sweep._row_dir(tmp_path, "table4", row) / "eval_test"
+        d.mkdir(parents=True)
+        (d / "results.json").write_text(json.dumps(FAKE))
+    trained = _fake_training(monkeypatch)
+    text = sweep.run_sweep("table4", scale="quick", out=tmp_path, log=lambda s: None).read_text()
+    assert trained == []
+    assert "| CBAM | 0.500 | 0.788 | 1.250 | 0.817 | 0.050 | 0.037 |" in text
+    assert (tmp_path / "table4" / "table4.csv").read_text().count("\n") == 6

@@ -6,13 +6,16 @@ Command:  python -m distinajax.sweep table4 --scale quick \\
 Expected: the BaseConv row again with other init/data-order seeds (`train.init_seed`; the
 data, split and generated scenes stay those of seed 16): their spread is how far apart two
 rows of a table land by chance alone at this scale. The bfloat16 row (parameters float32)
-shows what the low-precision compute mode does to the metrics (docs/results.md).
+shows what the low-precision compute mode does to the metrics (docs/results.md). The paper
+ran each row once, so these rows carry no paper values (None: "–" in the paper columns); the
+BaseConv row itself keeps Table IV's.
 """
 
 from __future__ import annotations
 
 
 def get_rows() -> list[tuple[str, dict, None]]:
+    """(name, overrides, paper=None) rows added to Table IV's by `--extra`."""
     rows = [(f"BaseConv init_seed={s}", {"train": {"init_seed": s}}, None) for s in (17, 18)]
     rows.append(("BaseConv bfloat16", {"model": {"dtype": "bfloat16"}}, None))
     return rows

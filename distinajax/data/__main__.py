@@ -4,9 +4,13 @@
                                          [--distance z|euclidean] [--no-verify]
     python -m distinajax.data check ANNOTATIONS.csv --csv-classes CLASSES.csv [--no-verify]
     python -m distinajax.data split ROOT [--out DIR] [--seed 16] [--fractions 0.7,0.1,0.2]
+    python -m distinajax.data anchors [ROOT] [--config NAME] [--set K=V] [--grid 2:5:0.25]
 
-`check` reads everything in collect mode, prints the summary and exits 1 when anything was
-rejected, 0 when clean. `split` writes train.txt / val.txt / test.txt (default: into ROOT).
+`check` reads everything in collect mode (decoding every image), prints the summary and exits
+1 when anything was rejected or there was nothing to read, 0 when clean. `split` writes
+train.txt / val.txt / test.txt (default: into ROOT).
+`anchors` prints the share of objects some anchor covers at IoU >= anchors.fg_iou (by class,
+box height and distance) and the anchors.size_factor that maximises it (data/coverage.py).
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import sys
 from collections.abc import Sequence
 
 from distinajax.config import DISTANCE_TARGETS, KITTI_CLASSES
+from distinajax.data import coverage
 from distinajax.data.csv_format import read_csv_dataset
 from distinajax.data.kitti import list_frame_ids, read_kitti
 from distinajax.data.records import DataFormatError
@@ -83,6 +88,7 @@ def _parser() -> argparse.ArgumentParser:
         default=(0.7, 0.1, 0.2),
         help="train,val,test fractions (default 0.7,0.1,0.2)",
     )
+    coverage.add_parser(commands)
     return parser
 
 
@@ -109,11 +115,23 @@ def _check(args: argparse.Namespace) -> int:
             verify_images=verify,
         )
     print(summary.format(max_problems=200))
+    if not summary.frames and not summary.rejected_frames and not summary.problems:
+        # "OK on 0 frames" would pass a wrong path (or an empty label_2/) as a clean dataset.
+        where = args.root if args.root.endswith(".csv") else f"{args.root}/label_2"
+        print(f"error: {where} holds no frames to check: give a dataset root with "
+              "labelled frames (KITTI: ROOT/label_2/XXXXXX.txt beside ROOT/image_2/)",
+              file=sys.stderr)
+        return 1
     return 0 if summary.ok else 1
 
 
 def _split(args: argparse.Namespace) -> int:
-    split = make_split(list_frame_ids(args.root), seed=args.seed, fractions=args.fractions)
+    ids = list_frame_ids(args.root)
+    if not ids:
+        print(f"error: {args.root}/label_2 holds no label files (XXXXXX.txt): no split written",
+              file=sys.stderr)
+        return 1
+    split = make_split(ids, seed=args.seed, fractions=args.fractions)
     out = args.out or args.root
     for path in write_split(out, split):
         print(f"{path}: {len(split[path.stem])} frames")
@@ -123,6 +141,8 @@ def _split(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        if args.command == "anchors":
+            return coverage.command(args)
         return _check(args) if args.command == "check" else _split(args)
     except DataFormatError as e:  # fatal: e.g. no label_2 folder, unreadable class list
         print(f"error: {e}", file=sys.stderr)
