@@ -5,9 +5,12 @@ Huber distance loss (delta 0.5), Adam lr 5e-5, batch 1, up to 200 epochs with ea
 
 Command:  python train.py --config distinanet --data /path/to/kitti/training
 Expected: the paper reports MAE 0.645 m, RMSE 1.200, MRE 0.030, RMSLE 0.053, mAP 0.811 with
-ImageNet-initialised, frozen-BN ResNet-101 (0.037 s per image on an A100). Without ImageNet
-weights (`--set model.backbone_weights=...`, see docs/interop.md) use
-`--set model.norm=group`: a frozen BN is then an identity and ResNet-101 trains badly.
+ImageNet-initialised, frozen-BN ResNet-101 (0.037 s per image on an A100).
+ImageNet weights: torchvision's resnet101-63fe2227.pth, fetched, verified and converted once
+(`model.backbone_weights=imagenet`, docs/interop.md); without a network, place the file with
+`python -m distinajax.convert fetch-weights --depth 101 --file resnet101-63fe2227.pth`.
+Training from scratch needs `--set model.backbone_weights= --set model.norm=group` (a frozen
+BN without weights is an identity: refused at start).
 Not run at this scale on the 2-core development machine.
 """
 
@@ -28,6 +31,7 @@ def get_config() -> Config:
         name="distinanet",
         model=ModelConfig(depth=101, norm="frozen", train_norm_affine=False,
                           distance_head="bottleneck", variant="distinanet",
+                          backbone_weights="imagenet",
                           conv_impl="auto"),  # matmul weight gradients on CPU: 1.5-1.7x
         anchors=AnchorConfig(),
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),

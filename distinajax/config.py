@@ -107,7 +107,9 @@ class ModelConfig:
     head_convs: int = 4
     prior_prob: float = 0.01
     distance_bias_init: float = 0.0  # output bias of the distance head, metres
-    backbone_weights: str = ""  # converted ImageNet weights (see distinajax.convert)
+    # "imagenet" (torchvision's published weights for `depth`, fetched and cached), a
+    # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
+    backbone_weights: str = ""
     dtype: str = "float32"  # compute dtype; parameters stay float32
     # xla | matmul_wgrad (weight gradients as plain matmuls, models/fast_conv.py: the same
     # parameters and numerics to round-off, 1.5-1.7x faster training on CPU at 320x1024,
@@ -314,6 +316,11 @@ def validate_for_training(config: Config) -> None:
             "them is an identity and the backbone trains without normalisation. Set "
             "model.backbone_weights=imagenet (or a weights file / run folder), or "
             "model.norm=group to train from scratch")
+    if m.backbone_weights.strip().lower() == "imagenet" and m.norm == "group":
+        raise ConfigError(
+            "model.backbone_weights=imagenet holds BatchNorm statistics, which a "
+            "model.norm=group backbone cannot use; set model.norm=frozen (the paper) or batch, "
+            "or train from scratch with model.backbone_weights=")
     if m.num_classes != len(config.data.classes):
         raise ConfigError(
             f"model.num_classes={m.num_classes} but data.classes has "

@@ -1,19 +1,25 @@
 """Convert PyTorch weights into a DistinaNet run folder, or export a run for inference.
 
     python -m distinajax.convert SRC --out DIR [--config PRESET] [--depth 101]
-        [--variant distinanet|bboxext] [--distance-head base|deep|bottleneck|cbam|
+        [--variant distinanet|bboxext|retinanet] [--distance-head base|deep|bottleneck|cbam|
         dynamicbranching] [--num-classes 8] [--backbone-only | --mode full|detection|auto]
         [--dont-load REGEX ...] [--non-strict] [--set section.key=value ...] [--overwrite]
 
     python -m distinajax.convert export --workdir RUN --out model.jaxexport
         [--checkpoint best|latest|STEP] [--platforms cpu,cuda]
 
-SRC is a `.safetensors`, `.npz` or `.pth`/`.pt` (needs torch) file: a torchvision ImageNet
-ResNet, or a whole yhenon/pytorch-retinanet or DistinaNet model. Fields the checkpoint
-determines (depth, classes, variant, distance head, widths) are read from it unless given.
+    python -m distinajax.convert fetch-weights --depth 101 [--file resnet101-63fe2227.pth]
+
+SRC is a `.safetensors`, `.npz` or `.pth`/`.pt` file (read without torch; a pickle can never
+run code), an http(s) or `file://` URL, or `imagenet` (torchvision's ImageNet ResNet for
+--depth, downloaded and cached once): a torchvision ImageNet ResNet, or a whole
+yhenon/pytorch-retinanet or DistinaNet model. A backbone-only (ImageNet) checkpoint imports
+the ResNet and leaves the rest fresh. Fields the checkpoint determines (depth, classes,
+variant, distance head, widths) are read from it unless given.
 DIR becomes a run folder (config.json, checkpoints/ with step 0 marked best, import.json):
 `python evaluate.py --workdir DIR` evaluates it, and `--set model.backbone_weights=DIR`
-initialises a training run from it. See docs/interop.md.
+initialises a training run from it. `fetch-weights` downloads (or, with --file, places a
+file downloaded elsewhere into) the ImageNet weights cache, verified. See docs/interop.md.
 """
 
 from __future__ import annotations
@@ -26,14 +32,18 @@ from pathlib import Path
 
 from distinajax import config as config_lib
 from distinajax.config import ConfigError
+from distinajax.errors import UserError, cli_entry
+
+PROG = "python -m distinajax.convert"
 
 
 def _import_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m distinajax.convert",
+        prog=PROG,
         description="Convert PyTorch weights into a DistinaNet run folder "
-                    "(or: `python -m distinajax.convert export --help`).")
-    p.add_argument("src", help=".safetensors, .npz or .pth/.pt weights file")
+                    f"(or: `{PROG} export --help`, `{PROG} fetch-weights --help`).")
+    p.add_argument("src", help=".safetensors, .npz or .pth/.pt weights file, an http(s) or "
+                               "file:// URL, or 'imagenet' (torchvision's, for --depth)")
     p.add_argument("--out", required=True, help="output folder (a run directory)")
     p.add_argument("--config", default=None,
                    help="preset in configs/ or a .py path (default: the built-in defaults)")
@@ -46,9 +56,10 @@ def _import_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--backbone-only", action="store_true",
                    help="import only the ResNet (ImageNet weights); the rest starts fresh")
-    g.add_argument("--mode", default="full", choices=("full", "detection", "auto"),
-                   help="full: everything must fit; detection: heads that differ (e.g. "
-                        "classes) start fresh; auto: backbone for ImageNet, else detection")
+    g.add_argument("--mode", default=None, choices=("full", "detection", "auto"),
+                   help="full (default; a backbone-only checkpoint imports the backbone): "
+                        "everything must fit; detection: heads that differ (e.g. classes) "
+                        "start fresh; auto: backbone for ImageNet, else detection")
     p.add_argument("--dont-load", action="append", default=[], metavar="REGEX",
                    help="leave variables whose path (classification/output/kernel) or torch "
                         "key fully matches fresh (repeatable)")
@@ -64,15 +75,18 @@ def _import_parser() -> argparse.ArgumentParser:
 
 
 def _export_parser() -> argparse.ArgumentParser:
+    from distinajax.interop.export import PLATFORMS as EXPORT_PLATFORMS
+
     p = argparse.ArgumentParser(
-        prog="python -m distinajax.convert export",
+        prog=f"{PROG} export",
         description="Export a run's inference function (forward + top-k decode) with "
                     "jax.export; NMS stays on the host.")
     p.add_argument("--workdir", required=True, help="run folder (train.py or convert)")
     p.add_argument("--out", required=True, help="output file, e.g. model.jaxexport")
     p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
     p.add_argument("--platforms", default="cpu,cuda",
-                   help="comma-separated jax.export platforms (default cpu,cuda)")
+                   help="comma-separated jax.export platforms, of "
+                        f"{', '.join(EXPORT_PLATFORMS)} (default cpu,cuda)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override an eval field, e.g. eval.pre_nms_topk=500")
     return p
@@ -81,13 +95,13 @@ def _export_parser() -> argparse.ArgumentParser:
 def resolve_import_config(args: argparse.Namespace, state_dict: dict,
                           log=print) -> config_lib.Config:
     """Preset, then what the checkpoint implies, then the flags, then --set."""
-    from distinajax.interop.torch_import import infer_model_config
+    from distinajax.interop.torch_import import infer_model_config, is_backbone_only
 
     cfg = config_lib.load_preset(args.config) if args.config else config_lib.Config()
     model: dict = {}
     if not args.no_infer:
         inferred = infer_model_config(state_dict, cfg.anchors.num_anchors)
-        if args.backbone_only:
+        if args.backbone_only or is_backbone_only(state_dict):
             inferred = {k: v for k, v in inferred.items() if k == "depth"}
         if inferred:
             log("from the checkpoint: " + ", ".join(f"{k}={v}" for k, v in inferred.items()))
@@ -106,12 +120,25 @@ def resolve_import_config(args: argparse.Namespace, state_dict: dict,
     return cfg
 
 
+def _source_path(args: argparse.Namespace, log) -> Path:
+    """SRC as a local file: `imagenet` and URLs through the weights cache."""
+    from distinajax.interop import weights as weights_lib
+
+    if not weights_lib.is_remote(args.src):
+        return Path(args.src)
+    depth = args.depth
+    if depth is None:
+        cfg = config_lib.load_preset(args.config) if args.config else config_lib.Config()
+        depth = config_lib.apply_overrides(cfg, args.set).model.depth
+    return weights_lib.resolve(args.src, depth, log=log)
+
+
 def import_main(argv: Sequence[str], log=print) -> int:
     args = _import_parser().parse_args(list(argv))
     from distinajax.interop.torch_import import (
-        MissingTorchError,
         WeightImportError,
         convert_state_dict,
+        is_backbone_only,
         load_state_dict,
         model_variables,
         save_converted,
@@ -124,9 +151,17 @@ def import_main(argv: Sequence[str], log=print) -> int:
               "--overwrite", file=sys.stderr)
         return 2
     try:
-        sd = load_state_dict(args.src)
+        src = _source_path(args, log)
+        sd = load_state_dict(src)
         cfg = resolve_import_config(args, sd, log)
-        mode = "backbone" if args.backbone_only else args.mode
+        if args.backbone_only:
+            mode = "backbone"
+        elif args.mode is None and is_backbone_only(sd):
+            mode = "backbone"
+            log("a backbone-only (ImageNet) checkpoint: importing the ResNet; the FPN and "
+                "heads start fresh")
+        else:
+            mode = args.mode or "full"
         # Shapes first: a checkpoint that does not fit fails before any init compute.
         variables, report = convert_state_dict(
             sd, model_variables(cfg, abstract=True), mode=mode, dont_load=args.dont_load,
@@ -135,8 +170,8 @@ def import_main(argv: Sequence[str], log=print) -> int:
         if args.overwrite and ckpts.exists():
             shutil.rmtree(ckpts)  # only after the conversion worked
         save_converted(out, variables, cfg, report)
-    except (WeightImportError, MissingTorchError, ConfigError, FileNotFoundError,
-            FileExistsError, ValueError) as e:
+    except (UserError, WeightImportError, ConfigError, FileNotFoundError, FileExistsError,
+            ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     log(report.summary())
@@ -151,16 +186,23 @@ def import_main(argv: Sequence[str], log=print) -> int:
 def export_main(argv: Sequence[str], log=print) -> int:
     args = _export_parser().parse_args(list(argv))
     from distinajax.evaluation.runner import restore_run
-    from distinajax.interop.export import export_inference
+    from distinajax.interop.export import PLATFORMS, export_inference
 
+    platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
+    unknown = [p for p in platforms if p not in PLATFORMS]
+    if unknown or not platforms:
+        print(f"error: --platforms {args.platforms!r}: "
+              + (f"unknown {', '.join(unknown)}; " if unknown else "")
+              + f"valid platforms: {', '.join(PLATFORMS)} (comma-separated, e.g. cpu,cuda)",
+              file=sys.stderr)
+        return 2
     try:
         config = config_lib.load(Path(args.workdir) / "config.json")
         config = config_lib.apply_overrides(config, args.set)
         config, model, state, step = restore_run(args.workdir, args.checkpoint, config)
-        platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
         path = export_inference(state.variables(), config, args.out, platforms=platforms,
                                 model=model)
-    except (ConfigError, FileNotFoundError, ValueError, ImportError) as e:
+    except (UserError, ConfigError, FileNotFoundError, ValueError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     log(f"exported {args.workdir} step {step} for {list(platforms)} -> {path} "
@@ -168,10 +210,48 @@ def export_main(argv: Sequence[str], log=print) -> int:
     return 0
 
 
+def _fetch_parser() -> argparse.ArgumentParser:
+    from distinajax.interop import weights as weights_lib
+
+    p = argparse.ArgumentParser(
+        prog=f"{PROG} fetch-weights",
+        description="Download torchvision's ImageNet ResNet weights into the cache "
+                    f"({weights_lib.cache_dir()}, ${weights_lib.ENV_DIR}), verified and "
+                    "converted, or place a file downloaded elsewhere there (--file). Then "
+                    "--set model.backbone_weights=imagenet uses it without a network.")
+    p.add_argument("--depth", type=int, required=True,
+                   choices=sorted(weights_lib.IMAGENET_FILES), help="ResNet depth")
+    p.add_argument("--file", default=None,
+                   help="a downloaded copy of the published file (e.g. resnet101-63fe2227.pth)"
+                        "; its sha256 is checked against the published name")
+    return p
+
+
+def fetch_main(argv: Sequence[str], log=print) -> int:
+    args = _fetch_parser().parse_args(list(argv))
+    from distinajax.interop import weights as weights_lib
+    from distinajax.interop.errors import WeightImportError
+
+    try:
+        if args.file:
+            path = weights_lib.place_imagenet_file(args.depth, args.file, log=log)
+        else:
+            path = weights_lib.imagenet_weights(args.depth, log=log)
+    except (UserError, WeightImportError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    log(f"ImageNet ResNet-{args.depth} ready: {path} (--set model.backbone_weights=imagenet "
+        f"--set model.depth={args.depth})")
+    return 0
+
+
+@cli_entry(PROG)
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["export"]:
         return export_main(argv[1:])
+    if argv[:1] == ["fetch-weights"]:
+        return fetch_main(argv[1:])
     if argv[:1] == ["import"]:  # optional explicit verb
         argv = argv[1:]
     return import_main(argv)

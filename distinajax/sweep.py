@@ -36,7 +36,8 @@ COLUMNS = ("mAP", "MAE", "MRE", "RMSE", "RMSLE")
 QUICK_SHRINK: dict[str, dict[str, Any]] = {
     "model": {"depth": 18, "norm": "group", "zero_init_residual": True, "fpn_channels": 64,
               "head_channels": 64, "head_convs": 2, "distance_bias_init": 25.0,
-              "conv_impl": "xla"},  # measured no faster with matmul_wgrad at this size
+              "conv_impl": "xla",  # measured no faster with matmul_wgrad at this size
+              "backbone_weights": ""},  # from scratch: no download, group norm
     "anchors": {"size_factor": 3.0},
     "data": {"dataset": "synthetic", "cache_dir": "cache/synthetic_sweep",
              "synthetic_frames": 300, "min_side": 128, "max_side": 416, "canvas": (128, 416),

@@ -102,3 +102,21 @@ def test_cli_export_from_run_folder(exported, tmp_path, monkeypatch):
         load_exported(out)
     assert convert.main(["export", "--workdir", str(tmp_path / "nope"), "--out",
                          str(out)]) == 2
+
+
+def test_unknown_export_platform_is_a_clear_error(exported, tmp_path, capsys):
+    """`--platforms foo`: one line naming the valid platforms, before any work; the library
+    call refuses it the same way."""
+    from distinajax import convert
+    from distinajax.interop.export import PLATFORMS, export_inference
+
+    cfg, variables, _, _, _ = exported
+    out = tmp_path / "x.jaxexport"
+    for bad in ("foo", "cpu,foo", ","):
+        assert convert.main(["export", "--workdir", str(tmp_path / "any"), "--out", str(out),
+                             "--platforms", bad]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and all(p in err for p in PLATFORMS), err
+    with pytest.raises(ValueError, match="valid: cpu, cuda, rocm, tpu"):
+        export_inference(variables, cfg, out, platforms=("foo",))
+    assert not out.exists()

@@ -15,11 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import traverse_util
+from pth_files import write_pth
 
 from distinajax import config as config_lib
 from distinajax.interop.torch_import import (
     DISTANCE_HEAD_KEYS,
-    MissingTorchError,
     WeightImportError,
     convert_state_dict,
     infer_model_config,
@@ -32,6 +32,7 @@ from distinajax.models import build_model
 from distinajax.models.fpn import FPN
 from distinajax.models.heads import (
     BottleneckDistanceHead,
+    CBAMDistanceHead,
     ClassificationHead,
     DynamicBranchingDistanceHead,
     RegressionHead,
@@ -459,9 +460,10 @@ def test_dynamic_branching_head_linear_layout():
 # ----------------------------------------------------------------- names and coverage
 
 
-@pytest.mark.parametrize("depth", [18, 50])
-def test_torchvision_imagenet_names(depth, tmp_path):
-    """Every torchvision key lands (fc and num_batches_tracked skipped and reported)."""
+@pytest.mark.parametrize("depth,suffix", [(18, ".npz"), (50, ".pth")])
+def test_torchvision_imagenet_names(depth, suffix, tmp_path):
+    """Every torchvision key lands (fc and num_batches_tracked skipped and reported); the
+    .pth is laid out as torch.save writes it and read without torch."""
     resnet = ResNet(depth=depth, norm_kind="frozen")
     x = jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32)
     v = jax.eval_shape(lambda x: resnet.init(jax.random.key(0), x), x)
@@ -469,8 +471,11 @@ def test_torchvision_imagenet_names(depth, tmp_path):
     shapes = tv_resnet_shapes(depth)
     sd = {k: np.zeros(s, np.int64 if k.endswith("tracked") else np.float32)
           for k, s in shapes.items()}
-    path = tmp_path / "resnet.npz"
-    np.savez(path, **sd)
+    path = tmp_path / f"resnet{suffix}"
+    if suffix == ".npz":
+        np.savez(path, **sd)
+    else:
+        write_pth(path, sd)
     variables, report = convert_state_dict(load_state_dict(path), tmpl, mode="backbone")
     assert len(report.loaded) == sum(not k.startswith("fc.") and "tracked" not in k
                                      for k in shapes)
@@ -638,19 +643,76 @@ def test_other_distance_head_in_detection_mode(narrow):
     assert same_tree(variables["params"]["distance"], tmpl["params"]["distance"])
 
 
-def test_pth_without_torch(tmp_path):
-    try:
-        import torch  # noqa: F401
-        pytest.skip("torch is installed")
-    except ImportError:
-        pass
-    path = tmp_path / "w.pth"
-    path.write_bytes(b"not read")
-    with pytest.raises(MissingTorchError, match=r"distinajax\[torch\]"):
-        load_state_dict(path)
-    with pytest.raises(ValueError, match="unknown weights format"):
-        (tmp_path / "w.h5").write_bytes(b"")
-        load_state_dict(tmp_path / "w.h5")
+def test_strict_import_refuses_values_that_cannot_be_weights(narrow):
+    """NaN/inf, integer or bool dtypes and negative BN variances: each key named; with
+    strict=False those variables stay fresh and are reported."""
+    _, abstract, sd, _ = narrow
+    bad = dict(sd)
+    bad["backbone.conv1.weight"] = sd["backbone.conv1.weight"].copy()
+    bad["backbone.conv1.weight"][0, 0, 0, 0] = np.nan
+    bad["fpn.P6.bias"] = np.full_like(sd["fpn.P6.bias"], np.inf)
+    bad["backbone.bn1.running_var"] = sd["backbone.bn1.running_var"] - 2.0
+    bad["classificationModel.output.bias"] = sd["classificationModel.output.bias"].astype(
+        np.int64)
+    bad["regressionModel.output.bias"] = sd["regressionModel.output.bias"] > 0
+    with pytest.raises(WeightImportError) as e:
+        convert_state_dict(bad, abstract)
+    reasons = dict(e.value.bad_values)
+    assert set(reasons) == {"conv1.weight", "fpn.P6.bias", "bn1.running_var",
+                            "classificationModel.output.bias", "regressionModel.output.bias"}
+    assert "NaN or inf" in reasons["conv1.weight"] and "NaN or inf" in reasons["fpn.P6.bias"]
+    assert "negative BatchNorm variance" in reasons["bn1.running_var"]
+    assert "int64" in reasons["classificationModel.output.bias"]
+    assert "bool" in reasons["regressionModel.output.bias"]
+    assert "bn1.running_var: negative" in str(e.value)
+    tmpl = fill(abstract, np.random.default_rng(20))
+    variables, report = convert_state_dict(bad, tmpl, strict=False)
+    fresh = dict(report.fresh)
+    assert "NaN" in fresh["params/backbone/conv1/kernel"]
+    assert same_tree(variables["params"]["backbone"]["conv1"], tmpl["params"]["backbone"]["conv1"])
+    ok, _ = convert_state_dict(sd, abstract)  # the clean checkpoint still loads
+    assert np.isfinite(np.asarray(ok["params"]["backbone"]["conv1"]["kernel"])).all()
+
+
+def test_reference_cbam_head_imports_and_computes_the_same():
+    """The reference CBAMDistModel: conv_i -> CBAMBlock (channel attention: a shared MLP of
+    two bias-free 1x1 convs `fc.0`/`fc.2` over avg and max pools; spatial attention: a
+    bias-free 7x7 `conv1` over [mean, max]), no ReLU. At the reference width (256 channels,
+    so C // 16 = 16) its state dict loads strictly and gives the same distances."""
+    rng = np.random.default_rng(21)
+    ch, red = 256, 16
+    p = "distanceRegressionModel."
+    shapes = {p + "output.weight": (A, ch, 3, 3), p + "output.bias": (A,)}
+    for i in range(1, 5):
+        shapes[f"{p}conv{i}.weight"] = (ch, ch, 3, 3)
+        shapes[f"{p}conv{i}.bias"] = (ch,)
+        shapes[f"{p}cbam{i}.channel_attention.fc.0.weight"] = (red, ch, 1, 1)
+        shapes[f"{p}cbam{i}.channel_attention.fc.2.weight"] = (ch, red, 1, 1)
+        shapes[f"{p}cbam{i}.spatial_attention.conv1.weight"] = (1, 2, 7, 7)
+    sd = random_state_dict(shapes, rng)
+    head = CBAMDistanceHead(A, ch, name="distance")
+    x = rng.normal(size=(2, 4, 5, ch)).astype(np.float32)
+    tmpl = _sub_template(head, x, False, part="distance", name=None)
+    variables, report = convert_state_dict(sd, tmpl)
+    assert not report.fresh and not report.skipped
+    ours = head.apply(_sub(variables, "distance"), x, False)
+    y = x.transpose(0, 3, 1, 2).astype(np.float64)
+    for i in range(1, 5):
+        y = np_conv(y, sd[f"{p}conv{i}.weight"], sd[f"{p}conv{i}.bias"], pad=1)
+        fc0 = sd[f"{p}cbam{i}.channel_attention.fc.0.weight"]
+        fc2 = sd[f"{p}cbam{i}.channel_attention.fc.2.weight"]
+        mlp = lambda v, fc0=fc0, fc2=fc2: np_conv(relu(np_conv(v, fc0)), fc2)  # noqa: E731
+        y = y * sigmoid(mlp(y.mean((2, 3), keepdims=True)) + mlp(y.max((2, 3), keepdims=True)))
+        desc = np.concatenate([y.mean(1, keepdims=True), y.max(1, keepdims=True)], axis=1)
+        y = y * sigmoid(np_conv(desc, sd[f"{p}cbam{i}.spatial_attention.conv1.weight"], pad=3))
+    out = np_conv(y, sd[p + "output.weight"], sd[p + "output.bias"], pad=1)
+    assert_close(ours, out.transpose(0, 2, 3, 1).reshape(2, -1))
+    assert infer_model_config(sd)["distance_head"] == "cbam"
+    # Exported back under the reference's names and 1x1-conv shapes, it loads as it was.
+    back = variables_to_state_dict(variables)
+    for k, v in sd.items():
+        assert back[k].shape == v.shape, k
+        np.testing.assert_allclose(back[k], v, rtol=1e-6)
 
 
 def test_against_torch_modules(tmp_path):
@@ -699,7 +761,16 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     logs: list[str] = []
     # tiny uses GroupNorm: BN statistics cannot go there (fails on shapes, before any init).
     assert convert.main([str(src), "--out", str(out), "--config", "tiny"]) == 2
-    argv = [str(src), "--out", str(out), "--config", "tiny", "--norm", "frozen"]
+    # A plain RetinaNet becomes variant retinanet unless a DistinaNet is asked for.
+    plain = tmp_path / "plain"
+    assert convert.import_main([str(src), "--out", str(plain), "--config", "tiny", "--norm",
+                                "frozen"], log=logs.append) == 0
+    assert "variant=retinanet" in logs[0]
+    plain_cfg, _, plain_state, _ = restore_run(plain, "best")
+    assert plain_cfg.model.variant == "retinanet" and "distance" not in plain_state.params
+    logs.clear()
+    argv = [str(src), "--out", str(out), "--config", "tiny", "--norm", "frozen",
+            "--variant", "distinanet"]
     assert convert.import_main(argv, log=logs.append) == 0
     text = "\n".join(logs)
     assert "num_classes=3" in text and "plain RetinaNet" in text
@@ -722,7 +793,30 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     init2 = init_variables_from(imagenet, run_cfg, tmpl, log=None)
     assert same_tree(init2["params"]["fpn"], tmpl["params"]["fpn"])
     assert not same_tree(init2["params"]["backbone"], tmpl["params"]["backbone"])
+    init3 = init_variables_from(imagenet.as_uri(), run_cfg, tmpl, log=None)  # file:// URL
+    assert same_tree(init3, init2)
     assert convert.import_main(argv, log=logs.append) == 2  # never overwrites silently
+
+
+def test_cli_takes_an_imagenet_checkpoint_without_backbone_only(narrow, tmp_path):
+    """A backbone-only .pth: the ResNet is imported, the rest starts fresh, no flag needed;
+    `--mode full` still refuses it with the hint."""
+    from distinajax import convert
+    from distinajax.evaluation.runner import restore_run
+
+    imagenet = random_state_dict(tv_resnet_shapes(18), np.random.default_rng(17))
+    src = write_pth(tmp_path / "resnet18-imagenet.pth", imagenet)
+    out = tmp_path / "run"
+    logs: list[str] = []
+    argv = [str(src), "--out", str(out), "--config", "tiny", "--norm", "frozen"]
+    assert convert.import_main(argv, log=logs.append) == 0
+    assert any("backbone-only" in line for line in logs)
+    _, _, state, _ = restore_run(out, "best")
+    np.testing.assert_array_equal(state.params["backbone"]["conv1"]["kernel"],
+                                  imagenet["conv1.weight"].transpose(2, 3, 1, 0))
+    full = [str(src), "--out", str(tmp_path / "full"), "--config", "tiny", "--norm",
+            "frozen", "--mode", "full"]
+    assert convert.import_main(full, log=logs.append) == 2
 
 
 def test_flax_module_names_unchanged():

@@ -165,3 +165,23 @@ def test_print_config_of_a_run(tiny_config, tmp_path, capsys):
     run = _fake_run(tmp_path / "run", tiny_config)
     assert train_main(["--workdir", str(run), "--resume", "--print-config"]) == 0
     assert config_lib.from_dict(json.loads(capsys.readouterr().out)) == tiny_config
+
+
+def test_a_start_that_fails_on_the_config_can_simply_be_rerun(tiny_preset, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["--config", str(tiny_preset), "--workdir", str(run), "--no-eval"]
+    code = train_main([*args, "--set", "loss.distance_loss=no_such_module:silog"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "loss.distance_loss" in line and "cannot be imported" in line
+    assert not (run / "config.json").exists()  # not a run: the corrected command may start
+    code = train_main([*args, "--set", "loss.distance_loss=no_such_module:silog"])
+    assert code == 2 and "holds a run" not in _one_error_line(capsys)
+
+
+def test_paper_preset_defaults_to_imagenet_and_refuses_it_with_group_norm(tmp_path, capsys):
+    cfg = config_lib.load_preset("distinanet")
+    assert cfg.model.backbone_weights == "imagenet" and cfg.model.norm == "frozen"
+    code = train_main(["--config", "distinanet", "--data", str(tmp_path / "kitti"),
+                       "--set", "model.norm=group", "--workdir", str(tmp_path / "run")])
+    line = _one_error_line(capsys)
+    assert code == 2 and "model.norm=group" in line and "model.backbone_weights=" in line

@@ -29,6 +29,7 @@ from distinajax import config as config_lib
 from distinajax.config import Config
 
 FORMAT = "distinajax.jaxexport/1"
+PLATFORMS = ("cpu", "cuda", "rocm", "tpu")  # what jax.export lowers for
 OUTPUTS = ("boxes", "scores", "labels", "distances", "levels")
 # jax.default_backend() -> jax.export platform name.
 _BACKEND_TO_PLATFORM = {"cpu": "cpu", "gpu": "cuda", "cuda": "cuda", "rocm": "rocm",
@@ -67,6 +68,12 @@ def export_inference(
     platforms: jax.export platform names; lowering for one needs no such device here.
     -> the written path (suffix kept as given, e.g. `model.jaxexport`).
     """
+    platforms = tuple(platforms)
+    unknown = [p for p in platforms if p not in PLATFORMS]
+    if unknown or not platforms:
+        raise ValueError(f"export platforms {list(platforms)}: "
+                         + (f"unknown {unknown}; " if unknown else "none given; ")
+                         + f"valid: {', '.join(PLATFORMS)} (comma-separated)")
     _require_flatbuffers()
     h, w = config.data.canvas
     (b,) = jax.export.symbolic_shape("b")

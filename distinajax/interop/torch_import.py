@@ -1,8 +1,10 @@
 """Import PyTorch weights: torchvision ImageNet ResNets and whole RetinaNet / DistinaNet models.
 
-Nothing is downloaded: every file comes from a path the caller gives. PyTorch is optional;
-it is needed only to read `.pth`/`.pt` pickles (`torch.load(..., weights_only=True)`, so a
-checkpoint can never run code). `.safetensors` and `.npz` need only numpy.
+Files: `.safetensors`, `.npz` (no pickles) and `.pth`/`.pt` (read by `interop.pth`'s
+restricted unpickler, no torch needed, a file can never run code). `init_variables_from`
+also takes the word `imagenet` (torchvision's published ImageNet weights for the
+configured depth, downloaded once, verified and cached: `interop.weights`) and http(s) or
+`file://` URLs.
 
 How names map (flax path -> torch key), for a leaf of the target model's variables:
 
@@ -16,6 +18,7 @@ How names map (flax path -> torch key), for a leaf of the target model's variabl
     params/regression/...                   regressionModel....
     params/distance/...                     distanceRegressionModel.<DISTANCE_HEAD_KEYS>
     Dense kernels [in, out]                 Linear weights [out, in]
+    CBAM MLP Dense kernels [in, out]        1x1 Conv2d weights [out, in, 1, 1]
 
 Backbone keys may sit at the top level (yhenon/pytorch-retinanet, torchvision) or under
 `backbone.` (DistinaNet); `module.` (DataParallel) and `_orig_mod.` (torch.compile) prefixes
@@ -27,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +40,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+# The errors live in interop.errors and stay importable from here, as before.
+from distinajax.interop.errors import (  # noqa: F401
+    MissingTorchError,
+    WeightDownloadError,
+    WeightFileError,
+    WeightImportError,
+)
 from distinajax.models.resnet import RESNET_SPECS
 
 MODES = ("full", "backbone", "detection", "auto")
@@ -74,14 +85,19 @@ DISTANCE_HEAD_KEYS: dict[str, dict[str, tuple[str, ...]]] = {
         **{f"bn{i}": (f"bn{i}",) for i in range(1, 4)},
         "head/output": ("output_conv", "head.output"),
     },
-    # Ours, not the reference's CBAMDistModel: ours has a ReLU after each conv and MLP
-    # biases, so a reference checkpoint would compute another function; only our names.
+    # CBAMDistModel: conv_i then CBAMBlock `cbam_i` (channel attention: a shared MLP of two
+    # bias-free 1x1 convs, `fc.0` and `fc.2` of an nn.Sequential, over the average and max
+    # pools; spatial attention: a bias-free 7x7 conv `conv1` over [mean, max]), no ReLU.
+    # Ours holds the MLP as bias-free Dense layers: a 1x1 conv on a pooled [C, 1, 1] map is
+    # that Dense (see CONV_AS_DENSE). The later names are our module names with dots.
     "cbam": {
         **_convs(4),
         **{
-            f"cbam{i}/{m}": (f"cbam{i}.{m}",)
+            f"cbam{i}/{m}": (f"cbam{i}.{ref}", f"cbam{i}.{m}")
             for i in range(1, 5)
-            for m in ("mlp_fc1", "mlp_fc2", "spatial")
+            for m, ref in (("mlp_fc1", "channel_attention.fc.0"),
+                           ("mlp_fc2", "channel_attention.fc.2"),
+                           ("spatial", "spatial_attention.conv1"))
         },
         "head/output": ("output", "head.output"),
     },
@@ -94,6 +110,11 @@ DISTANCE_HEAD_KEYS: dict[str, dict[str, tuple[str, ...]]] = {
         "gate": ("gate.2", "gate"),
         "head/output": ("output_conv", "head.output"),
     },
+}
+# Dense layers of ours that are 1x1 convs in the reference (on a [C, 1, 1] pooled map):
+# torch [out, in, 1, 1] <-> flax [in, out]; a Linear-shaped [out, in] is accepted too.
+CONV_AS_DENSE: dict[str, frozenset[str]] = {
+    "cbam": frozenset(f"cbam{i}/mlp_fc{j}" for i in range(1, 5) for j in (1, 2)),
 }
 # Distance heads whose convs have no bias in our model but one in the reference:
 # conv module -> the norm after it. BN(conv(x) + b) == BN'(conv(x)) with mean' = mean - b.
@@ -108,42 +129,6 @@ _LEAF_TO_TORCH = {
     ("batch_stats", "mean"): "running_mean",
     ("batch_stats", "var"): "running_var",
 }
-
-
-class WeightImportError(ValueError):
-    """A checkpoint does not fit the model. Carries the three lists, never a silent skip.
-
-    missing: torch keys the model needs that the checkpoint lacks; unexpected: checkpoint
-    keys nothing uses; mis_shaped: (torch key, checkpoint shape, expected torch shape).
-    """
-
-    def __init__(self, missing: Sequence[str], unexpected: Sequence[str],
-                 mis_shaped: Sequence[tuple[str, tuple, tuple]], *, source: str = "",
-                 hints: Sequence[str] = ()):
-        self.missing = list(missing)
-        self.unexpected = list(unexpected)
-        self.mis_shaped = list(mis_shaped)
-        self.hints = list(hints)
-
-        def block(title: str, items: list[str], limit: int = 25) -> str:
-            if not items:
-                return ""
-            shown = "\n".join(f"    {s}" for s in items[:limit])
-            more = f"\n    ... and {len(items) - limit} more" if len(items) > limit else ""
-            return f"\n  {title} ({len(items)}):\n{shown}{more}"
-
-        shaped = [f"{k}: checkpoint {list(a)} vs model {list(b)}" for k, a, b in self.mis_shaped]
-        msg = (f"weights {source or ''} do not fit the model: {len(self.missing)} missing, "
-               f"{len(self.unexpected)} unexpected, {len(self.mis_shaped)} mis-shaped"
-               + block("missing", self.missing) + block("unexpected", self.unexpected)
-               + block("mis-shaped", shaped))
-        if self.hints:
-            msg += "\n  hints:\n" + "\n".join(f"    - {h}" for h in self.hints)
-        super().__init__(msg)
-
-
-class MissingTorchError(ImportError):
-    """Reading a `.pth`/`.pt` file needs PyTorch, which is an optional extra."""
 
 
 @dataclasses.dataclass
@@ -220,9 +205,9 @@ def _is_array(value: Any) -> bool:
 
 
 def unwrap_state_dict(obj: Any) -> dict[str, Any]:
-    """Finds the flat `{name: tensor}` mapping inside what `torch.load` returned."""
+    """Finds the flat `{name: tensor}` mapping inside a loaded checkpoint (dict wrappers)."""
     if isinstance(obj, Mapping) and not obj:
-        raise ValueError("the state dict is empty")
+        raise ValueError("holds no arrays (an empty state dict)")
     for _ in range(3):  # wrappers nest at most a couple of levels in practice
         if not isinstance(obj, Mapping):
             break
@@ -255,51 +240,64 @@ def _strip_prefixes(key: str) -> str:
     return key
 
 
-def _torch_load(path: Path) -> Any:
-    try:
-        import torch
-    except ImportError as e:
-        raise MissingTorchError(
-            f"reading {path.name} needs PyTorch: pip install 'distinajax[torch]'; or, where "
-            "torch is installed, re-save it without pickles: `from safetensors.torch import "
-            "save_file; save_file(torch.load(p, weights_only=True), 'weights.safetensors')`"
-        ) from e
-    import pickle
+def _read_safetensors(path: Path) -> dict[str, np.ndarray]:
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
 
     try:
-        # weights_only: the unpickler admits tensors and plain containers, never code.
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise WeightImportError([], [], [], source=str(path), hints=[
-            "torch.load(weights_only=True) refused this file: it pickles objects beyond "
-            "tensors (often a whole model, torch.save(model), as yhenon/pytorch-retinanet's "
-            "train.py does). Where you trust the file, load it and save model.state_dict() "
-            f"(torch.save or safetensors). Unpickler said: {e}"]) from e
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError, TypeError) as e:
+        raise WeightFileError(path, f"not a readable safetensors file ({e}); write it again "
+                                    "(safetensors.numpy.save_file) or copy it again") from None
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        z = np.load(path, allow_pickle=False)  # no pickles: data only
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError("a single .npy array, not an .npz archive of named arrays")
+        with z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        what = ("holds pickled objects, not plain arrays" if "allow_pickle" in str(e)
+                else f"not a readable .npz archive ({e})")
+        raise WeightFileError(path, f"{what}; write it again with numpy.savez") from None
 
 
 def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
-    """Reads `.safetensors`, `.npz` or `.pth`/`.pt` -> flat {torch name: float32 array}.
+    """Reads `.safetensors`, `.npz` or `.pth`/`.pt` -> flat {torch name: array} (floats as
+    float32, integer arrays kept as they are, for the checks in `convert_state_dict`).
 
     Wrappers (`model_state_dict`, `state_dict`, `model`) are unwrapped and `module.` /
-    `_orig_mod.` prefixes stripped; the names are otherwise the file's own.
+    `_orig_mod.` prefixes stripped; the names are otherwise the file's own. A file that
+    cannot be read as weights (damaged, truncated, empty, another format, a pickle of more
+    than tensors) raises `WeightFileError`, one line naming it.
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"weights file {path} not found")
+        raise FileNotFoundError(f"weights file {path} not found" + (
+            " (a folder, but not one written by distinajax.convert or train.py)"
+            if path.is_dir() else ""))
     suffix = path.suffix.lower()
     if suffix == ".safetensors":
-        from safetensors.numpy import load_file
-
-        raw: Any = load_file(str(path))
+        raw: Any = _read_safetensors(path)
     elif suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:  # no pickles: data only
-            raw = {k: z[k] for k in z.files}
+        raw = _read_npz(path)
     elif suffix in TORCH_SUFFIXES:
-        raw = _torch_load(path)
+        from distinajax.interop.pth import read_pth
+
+        raw = read_pth(path)
     else:
-        raise ValueError(f"{path}: unknown weights format {suffix!r}; use .safetensors, .npz "
-                         f"or one of {list(TORCH_SUFFIXES)} (needs torch)")
-    flat = unwrap_state_dict(raw)
+        raise WeightFileError(path, f"unknown weights format {suffix!r}; use .safetensors, "
+                                    f".npz or one of {list(TORCH_SUFFIXES)}")
+    try:
+        flat = unwrap_state_dict(raw)
+    except WeightImportError as e:
+        raise WeightFileError(path, "holds entries that are not tensors: "
+                                    f"{', '.join(map(str, e.unexpected[:5]))}; "
+                                    f"{e.hints[0] if e.hints else ''}") from None
+    except (TypeError, ValueError) as e:
+        raise WeightFileError(path, str(e)) from None
     out: dict[str, np.ndarray] = {}
     for k, v in flat.items():
         k2 = _strip_prefixes(str(k))
@@ -346,7 +344,9 @@ class LeafMap:
 
     path: tuple[str, ...]  # (collection, module, ..., leaf)
     torch: tuple[str, ...]  # accepted torch keys; the first is canonical
-    layout: str  # "conv" (HWIO <-> OIHW), "dense" ([in,out] <-> [out,in]) or "plain"
+    # "conv" (HWIO <-> OIHW), "dense" ([in,out] <-> [out,in]), "dense1x1" ([in,out] <->
+    # [out,in,1,1]) or "plain"
+    layout: str
 
     @property
     def name(self) -> str:
@@ -409,6 +409,9 @@ def leaf_maps(variables: Mapping[str, Any], distance_head: str | None = None) ->
         ndim = len(leaf.shape)
         layout = "conv" if name == "kernel" and ndim == 4 else (
             "dense" if name == "kernel" and ndim == 2 else "plain")
+        if (layout == "dense" and mods[0] == "distance"
+                and "/".join(mods[1:]) in CONV_AS_DENSE.get(distance_head or "", ())):
+            layout = "dense1x1"
         out.append(LeafMap(path, tuple(f"{n}.{suffix}" for n in names), layout))
     return out
 
@@ -416,7 +419,9 @@ def leaf_maps(variables: Mapping[str, Any], distance_head: str | None = None) ->
 def to_flax_layout(arr: np.ndarray, layout: str) -> np.ndarray:
     if layout == "conv":
         return np.ascontiguousarray(arr.transpose(2, 3, 1, 0))  # OIHW -> HWIO
-    if layout == "dense":
+    if layout == "dense1x1" and arr.ndim == 4:
+        arr = arr[:, :, 0, 0]  # [out, in, 1, 1] -> [out, in], then as a Linear
+    if layout in ("dense", "dense1x1"):
         return np.ascontiguousarray(arr.T)  # [out, in] -> [in, out]
     return arr
 
@@ -426,6 +431,8 @@ def to_torch_layout(arr: np.ndarray, layout: str) -> np.ndarray:
         return np.ascontiguousarray(arr.transpose(3, 2, 0, 1))  # HWIO -> OIHW
     if layout == "dense":
         return np.ascontiguousarray(arr.T)
+    if layout == "dense1x1":
+        return np.ascontiguousarray(arr.T[:, :, None, None])
     return arr
 
 
@@ -435,7 +442,16 @@ def _torch_shape(shape: Sequence[int], layout: str) -> tuple[int, ...]:
         return (s[3], s[2], s[0], s[1])
     if layout == "dense":
         return (s[1], s[0])
+    if layout == "dense1x1":
+        return (s[1], s[0], 1, 1)
     return s
+
+
+def _fits(arr_shape: Sequence[int], want: tuple[int, ...], layout: str) -> bool:
+    """Whether a checkpoint array has the torch shape `want` (a 1x1 conv standing for a
+    Dense may also come Linear-shaped, [out, in])."""
+    shape = tuple(int(x) for x in arr_shape)
+    return shape == want or (layout == "dense1x1" and shape == want[:2])
 
 
 def variables_to_state_dict(
@@ -487,7 +503,8 @@ def infer_source_distance_head(state_dict: Mapping[str, Any]) -> str | None:
 
 def infer_model_config(state_dict: Mapping[str, Any], num_anchors: int = 9) -> dict[str, Any]:
     """ModelConfig fields a checkpoint implies: depth, num_classes, variant, distance_head,
-    fpn_channels, head_channels, head_convs (only those it determines)."""
+    fpn_channels, head_channels, head_convs (only those it determines). A 4-value box head
+    with no distance head is variant `retinanet`, with one `distinanet`; 5 values `bboxext`."""
     sd, _ = normalize_state_dict(state_dict)
     out: dict[str, Any] = {}
     counts = []
@@ -511,8 +528,8 @@ def infer_model_config(state_dict: Mapping[str, Any], num_anchors: int = 9) -> d
         per_anchor = int(reg_w.shape[0]) // num_anchors
         if per_anchor == 5:
             out["variant"] = "bboxext"
-        elif per_anchor == 4:
-            out["variant"] = "distinanet"
+        elif per_anchor == 4:  # a plain RetinaNet, unless a distance head follows
+            out["variant"] = "retinanet"
     head = infer_source_distance_head(sd)
     if head is not None:
         out["distance_head"] = head
@@ -528,6 +545,12 @@ def _part_of_torch_key(key: str) -> str:
         if prefix and key.startswith(prefix):
             return part
     return "backbone"
+
+
+def is_backbone_only(state_dict: Mapping[str, Any]) -> bool:
+    """Whether a state dict holds a ResNet and nothing of a detector (an ImageNet file)."""
+    sd, _ = normalize_state_dict(state_dict)
+    return bool(sd) and all(_part_of_torch_key(k) == "backbone" for k in sd)
 
 
 def _compile(patterns: Sequence[str] | str) -> list[re.Pattern]:
@@ -567,7 +590,9 @@ def convert_state_dict(
     dont_load: regexes; a variable whose flax path without the collection
       (`classification/output/kernel`) or canonical torch key fully matches one stays fresh.
     strict: raise `WeightImportError` on any missing, unexpected or mis-shaped key of the
-      parts that must fit; with False these are reported and left fresh/unused instead.
+      parts that must fit, and on values that cannot be weights (NaN/inf, an integer or
+      bool dtype, a negative BatchNorm variance; `bad_values` names each key); with False
+      these are reported and left fresh/unused instead.
     fresh_init: with an abstract template, called (once) for real initial values only if
       something stays fresh, so a checkpoint that fits whole never pays for an init.
     -> (variables with the template's structure and dtypes, report).
@@ -601,6 +626,7 @@ def convert_state_dict(
     used: set[str] = set()
     missing: list[str] = []
     mis_shaped: list[tuple[str, tuple, tuple]] = []
+    bad_values: list[tuple[str, str]] = []
     values: dict[tuple[str, ...], Any] = {}
     fold_targets: dict[str, tuple[str, ...]] = {}  # torch conv bias key -> flax bn mean path
     for conv, bn in (FOLDED_CONV_BIAS.get(kind or "", {}) if has_distance else {}).items():
@@ -642,13 +668,21 @@ def convert_state_dict(
         used.add(key)
         arr = sd[key]
         want = _torch_shape(flat_t[lm.path].shape, lm.layout)
-        if tuple(arr.shape) != want:
+        if not _fits(arr.shape, want, lm.layout):
             if lm.part in lenient:
                 fresh(lm, f"shape {list(arr.shape)} in the checkpoint, {list(want)} in the "
                           "model")
                 report.skipped.append((key, "shape differs from the model's"))
             else:
                 mis_shaped.append((key, tuple(arr.shape), want))
+            continue
+        why = _bad_value(key, arr)
+        if why is not None:
+            if strict:
+                bad_values.append((key, why))
+            else:
+                fresh(lm, why)
+                report.skipped.append((key, why))
             continue
         values[lm.path] = to_flax_layout(arr, lm.layout)
         report.loaded.append((lm.name, key))
@@ -662,6 +696,10 @@ def convert_state_dict(
             used.add(bias_key)
             if bias.shape != values[mean_path].shape:
                 mis_shaped.append((bias_key, tuple(bias.shape), values[mean_path].shape))
+                continue
+            why = _bad_value(bias_key, bias)
+            if why is not None:  # (non-strict: the running mean stays unfolded, reported)
+                (bad_values if strict else report.skipped).append((bias_key, why))
                 continue
             values[mean_path] = values[mean_path] - bias
             report.notes.append(f"{bias_key} folded into {'/'.join(mean_path)} "
@@ -681,14 +719,15 @@ def convert_state_dict(
         elif part == "distance" and kind_mismatch and "distance" in lenient:
             report.skipped.append((key, f"{src_kind} distance head (model has {kind})"))
         elif part in lenient:
-            why = ("the model has no distance head (variant bboxext)"
+            why = ("the model has no distance head (variant bboxext or retinanet)"
                    if part == "distance" and not has_distance else "not used by the model")
             report.skipped.append((key, why))
         else:
             unexpected.append(key)
 
-    if missing or unexpected or mis_shaped:
+    if missing or unexpected or mis_shaped or bad_values:
         raise WeightImportError(missing, unexpected, mis_shaped, source=source,
+                                bad_values=bad_values,
                                 hints=_hints(sd, variables_template, kind, src_kind,
                                              unexpected, mis_shaped, mode))
 
@@ -708,6 +747,19 @@ def convert_state_dict(
         else:
             variables[lm.path] = t
     return traverse_util.unflatten_dict(variables), report
+
+
+def _bad_value(key: str, arr: np.ndarray) -> str | None:
+    """Why `arr` cannot be the weight `key` (None when it can): every variable of the
+    model is floating point, finite, and a BatchNorm variance is >= 0."""
+    if arr.dtype.kind != "f" and arr.dtype.name != "bfloat16":
+        return f"dtype {arr.dtype} where floating point belongs"
+    finite = np.isfinite(arr)
+    if not finite.all():
+        return f"{int((~finite).sum())} of {arr.size} values are NaN or inf"
+    if key.endswith("running_var") and arr.size and arr.min() < 0:
+        return f"negative BatchNorm variance (min {float(arr.min()):.3g})"
+    return None
 
 
 def _hints(sd: Mapping[str, np.ndarray], template: Mapping[str, Any], kind: str | None,
@@ -848,15 +900,29 @@ def init_variables_from(
 ) -> dict:
     """Training-time initialisation from `path` -> variables shaped like the template.
 
-    path: a folder written by `python -m distinajax.convert` (or a train.py run: fine-tune
-      from it), or a weights file (.safetensors, .npz, .pth/.pt).
-    config: the run's Config (its distance head names the table to use).
+    path: `imagenet` (torchvision's published ImageNet weights for `config.model.depth`:
+      downloaded once, verified, cached and converted, see `interop.weights`; the backbone
+      only), an http(s) or `file://` URL, a folder written by `python -m distinajax.convert`
+      (or a train.py run: fine-tune from it), or a weights file (.safetensors, .npz,
+      .pth/.pt; read without torch, a pickle can never run code).
+    config: the run's Config (its depth names the ImageNet file, its distance head the
+      table to use).
     template_variables: the freshly initialised {'params', 'batch_stats'} of the run's
       model; whatever the source does not provide stays as it is there.
     mode: see `convert_state_dict`; `auto` imports the backbone of an ImageNet file and
       everything that fits of a detector (heads of other shapes start fresh). From a
       converted folder, arrays that were random there (not imported) are never copied.
     """
+    from distinajax.interop import weights as weights_lib
+
+    spec = str(path)
+    source = spec
+    if weights_lib.is_remote(spec):
+        depth = getattr(getattr(config, "model", None), "depth", None)
+        path = weights_lib.resolve(spec, depth, log=log)
+        if spec.strip().lower() == weights_lib.IMAGENET:
+            mode = "backbone"  # an ImageNet classifier: nothing else of the detector
+            source = f"imagenet ({weights_lib.imagenet_file(depth)}, cached at {path})"
     path = Path(path)
     if path.is_dir():
         source_vars = load_converted(path)
@@ -869,13 +935,15 @@ def init_variables_from(
                 sd.pop(src_names.get(flax_name, ""), None)
     else:
         sd = load_state_dict(path)
+        if source == spec:
+            source = str(path)
     kind = infer_distance_head(template_variables)
     want = getattr(getattr(config, "model", None), "distance_head", kind)
     if kind is not None and want != kind:
         raise ValueError(f"template has a {kind!r} distance head but the config says {want!r}")
     variables, report = convert_state_dict(
         sd, template_variables, mode=mode, dont_load=dont_load, strict=strict,
-        distance_head=kind, source=str(path))
+        distance_head=kind, source=source)
     if log is not None:
         log(report.summary())
     return variables
