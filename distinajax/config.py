@@ -491,19 +491,35 @@ def load(path: str | Path) -> Config:
         raise ConfigError(f"{path}: invalid config ({e})") from None
 
 
+def known_presets() -> list[str]:
+    """Names of the presets shipped in the `configs` package."""
+    import importlib.resources
+
+    root = importlib.resources.files("configs")
+    return sorted(p.name[:-3] for p in root.iterdir()
+                  if p.name.endswith(".py") and not p.name.startswith("_"))
+
+
 def load_preset(name_or_path: str) -> Config:
-    """Loads `configs/<name>.py` (or a path to such a file) and calls its `get_config()`."""
+    """Calls `get_config()` of the preset `configs.<name>` (installed with the package, so
+    any install has them) or of a `.py` file given by path."""
     path = Path(name_or_path)
-    if not path.suffix:
-        root = Path(__file__).resolve().parent.parent / "configs"
-        path = root / f"{name_or_path.replace('.', '/')}.py"
-    if not path.exists():
-        root = Path(__file__).resolve().parent.parent / "configs"
-        known = sorted(p.stem for p in root.glob("*.py") if not p.stem.startswith("_"))
-        raise ConfigError(f"config preset {name_or_path!r} not found; known presets: {known}")
-    spec = importlib.util.spec_from_file_location(f"distinajax_preset_{path.stem}", path)
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    get_config: Callable[[], Config] = module.get_config
-    return get_config()
+    if path.suffix == ".py":
+        if not path.exists():
+            raise ConfigError(f"config file {path} not found")
+        spec = importlib.util.spec_from_file_location(f"distinajax_preset_{path.stem}", path)
+        assert spec and spec.loader
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    else:
+        try:
+            module = importlib.import_module(f"configs.{name_or_path}")
+        except ModuleNotFoundError as e:
+            if e.name not in (f"configs.{name_or_path}", "configs") and not (
+                    e.name and f"configs.{name_or_path}".startswith(e.name + ".")):
+                raise  # the preset exists but imports something missing: a real error
+            raise ConfigError(f"config preset {name_or_path!r} not found; known presets: "
+                              f"{known_presets()} (or give a path to a .py file)") from None
+    if not callable(getattr(module, "get_config", None)):
+        raise ConfigError(f"config {name_or_path!r} has no get_config() function")
+    return module.get_config()

@@ -51,12 +51,7 @@ QUICK_SHRINK: dict[str, dict[str, Any]] = {
 
 @functools.cache
 def _tables_module() -> ModuleType:
-    path = Path(__file__).resolve().parent.parent / "configs" / "experiments" / "tables.py"
-    spec = importlib.util.spec_from_file_location("distinajax_tables", path)
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("configs.experiments.tables")
 
 
 def load_tables() -> dict[str, dict]:

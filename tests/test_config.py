@@ -85,3 +85,20 @@ def test_replace_stores_ints_given_for_floats_as_floats():
     assert type(cfg.loss.distance_weight) is float and cfg.data.canvas == (128, 416)
     assert cfg == config_lib.replace(config_lib.Config(), loss={"distance_weight": 1.0},
                                      data={"canvas": (128, 416)})
+
+
+def test_presets_load_from_the_installed_package_not_the_checkout_layout(tmp_path):
+    """From another working directory, presets come through importlib (`configs` is a
+    package of the distribution), so a non-editable `pip install .` has them too."""
+    import subprocess
+    import sys
+
+    code = ("from distinajax.config import load_preset, known_presets\n"
+            "import configs\n"
+            "print(sorted(known_presets())[:2], load_preset('tiny').name, configs.__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=tmp_path, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "tiny configs" in out.stdout and "distinanet" in out.stdout
+    with pytest.raises(config_lib.ConfigError, match="known presets"):
+        config_lib.load_preset("no_such_preset")

@@ -1,0 +1,1 @@
+"""The paper's tables as sweep rows, replicates and a user variant (distinajax.sweep)."""
