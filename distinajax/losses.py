@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from distinajax.config import ConfigError
+
 DistanceLoss = Callable[[jax.Array, jax.Array], jax.Array]
 
 
@@ -68,11 +70,12 @@ def resolve_distance_loss(
         try:
             fn = getattr(importlib.import_module(module_name), attr)
         except (ImportError, AttributeError) as e:
-            raise ValueError(f"distance loss {loss!r} cannot be imported: {e}") from e
+            raise ConfigError(f"loss.distance_loss={loss!r} cannot be imported ({e}); check "
+                              "the module is on PYTHONPATH and defines the function") from e
         if not callable(fn):
-            raise ValueError(f"distance loss {loss!r} is not callable")
+            raise ConfigError(f"loss.distance_loss={loss!r} is not callable")
         return fn
-    raise ValueError(
+    raise ConfigError(
         f"unknown distance loss {loss!r}; valid: {sorted(DISTANCE_LOSSES)} or 'module:function'"
     )
 
@@ -96,7 +99,9 @@ def detection_loss(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The DistinaNet loss L_cls + L_box + gamma * L_dist over a batch.
 
-    outputs: cls_logits [B, A, K], box_deltas [B, A, 4], distance [B, A].
+    outputs: cls_logits [B, A, K], box_deltas [B, A, 4], distance [B, A] (absent for a model
+    without a distance head, `model.variant=retinanet`: the distance term is then exactly 0
+    and the total is L_cls + L_box).
     targets: labels [B, A] (class id, -1 background, -2 ignore), box [B, A, 4], distance [B, A].
     Per image: focal loss summed over non-ignored anchors and classes / max(1, positives);
     smooth-L1 (beta 1/9) on encoded deltas averaged over positives x 4 (0 without positives);
@@ -120,18 +125,21 @@ def detection_loss(
     box_err = smooth_l1_loss(outputs["box_deltas"].astype(jnp.float32), targets["box"], box_beta)
     box_per_image = jnp.sum(box_err * posf[..., None], axis=(1, 2)) / (4.0 * denom)
 
-    # Non-positive anchors get a harmless (1, 1) pair so that a user's loss (e.g. a log)
-    # cannot produce NaN there: a NaN times a zero weight would still poison the gradient.
-    pred_d = jnp.where(pos, outputs["distance"].astype(jnp.float32), 1.0)
-    tgt_d = jnp.where(pos, targets["distance"], 1.0)
-    dist_err = distance_loss(pred_d, tgt_d)
-    dist_per_image = jnp.sum(dist_err * posf, axis=1) / denom
-    has_pos = (num_pos > 0).astype(jnp.float32)
-
     cls = jnp.mean(cls_per_image)
     box = jnp.mean(box_per_image)
-    dist = jnp.sum(dist_per_image * has_pos) / jnp.maximum(jnp.sum(has_pos), 1.0)
-    total = cls + box + distance_weight * dist
+    if "distance" in outputs:
+        # Non-positive anchors get a harmless (1, 1) pair so that a user's loss (e.g. a log)
+        # cannot produce NaN there: a NaN times a zero weight would still poison the gradient.
+        pred_d = jnp.where(pos, outputs["distance"].astype(jnp.float32), 1.0)
+        tgt_d = jnp.where(pos, targets["distance"], 1.0)
+        dist_err = distance_loss(pred_d, tgt_d)
+        dist_per_image = jnp.sum(dist_err * posf, axis=1) / denom
+        has_pos = (num_pos > 0).astype(jnp.float32)
+        dist = jnp.sum(dist_per_image * has_pos) / jnp.maximum(jnp.sum(has_pos), 1.0)
+        total = cls + box + distance_weight * dist
+    else:  # no distance head: no distance term, reported as 0
+        dist = jnp.zeros((), jnp.float32)
+        total = cls + box
     terms = {"loss": total, "cls": cls, "box": box, "distance": dist,
              "num_pos": jnp.mean(num_pos)}
     return total, terms

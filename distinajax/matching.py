@@ -9,26 +9,47 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from distinajax.boxes import BoxCoder, pairwise_iou
+from distinajax.boxes import BoxCoder, box_area, pairwise_iou
+from distinajax.evaluation.metrics import DONTCARE_IOF_THRESHOLD
 
 BACKGROUND = -1
 IGNORE = -2
 
 
+def pairwise_ioa(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Intersection over the area of the *first* box: [N, 4] x [M, 4] -> [N, M]; 0 where a
+    box of `a` has no area. The jax twin of `evaluation.metrics.box_ioa`."""
+    lt = jnp.maximum(a[:, None, :2], b[None, :, :2])
+    rb = jnp.minimum(a[:, None, 2:], b[None, :, 2:])
+    wh = jnp.clip(rb - lt, 0)
+    inter = wh[..., 0] * wh[..., 1]
+    area = box_area(a)[:, None]
+    return jnp.where(area > 0, inter / jnp.where(area > 0, area, 1.0), 0.0)
+
+
 class Matcher:
     """IoU >= fg_iou: positive; < bg_iou: background; between: ignored.
 
-    DontCare: an anchor that is not positive and whose best overlap is a DontCare region
-    (IoU >= bg_iou and above its best ground-truth IoU) is ignored, never a negative.
+    DontCare (and every other ignore region, e.g. objects beyond `data.max_boxes`): an
+    anchor that is not positive and whose intersection with some ignore region covers at
+    least `ignore_iof` of the *anchor's own area* is ignored, never a negative. That is the
+    evaluator's rule for detections (`evaluation.metrics`, criterion "iof", threshold
+    `DONTCARE_IOF_THRESHOLD`), so what evaluation would not count as a false positive is
+    not trained as background either: a small anchor inside a large DontCare region has a
+    tiny IoU with it but an intersection-over-own-area of 1.
     `allow_low_quality`: each ground truth also claims the anchors of its highest IoU
     (torchvision's rule; off by default, as in the reference).
     """
 
     def __init__(self, fg_iou: float = 0.5, bg_iou: float = 0.4,
-                 allow_low_quality: bool = False):
+                 allow_low_quality: bool = False,
+                 ignore_iof: float = DONTCARE_IOF_THRESHOLD):
         if not 0 < bg_iou <= fg_iou <= 1:
             raise ValueError(f"need 0 < bg_iou <= fg_iou <= 1, got {bg_iou}, {fg_iou}")
+        if not 0 < ignore_iof <= 1:
+            raise ValueError(f"need 0 < ignore_iof <= 1, got {ignore_iof}")
         self.fg_iou, self.bg_iou, self.allow_low_quality = fg_iou, bg_iou, allow_low_quality
+        self.ignore_iof = ignore_iof
 
     @classmethod
     def from_config(cls, anchor_cfg) -> Matcher:
@@ -58,11 +79,10 @@ class Matcher:
             is_best = (iou == per_gt_best[None, :]) & (per_gt_best[None, :] > 0) & gt_valid[None]
             matches = jnp.where(jnp.any(is_best, axis=1), idx, matches)
         if ignore_boxes is not None and ignore_boxes.shape[0]:
-            dc = pairwise_iou(anchors, ignore_boxes)
+            dc = pairwise_ioa(anchors, ignore_boxes)  # [A, D] over the anchor's area
             if ignore_valid is not None:
                 dc = jnp.where(ignore_valid[None, :], dc, 0.0)
-            dc_best = jnp.max(dc, axis=1)
-            dontcare = (matches < 0) & (dc_best >= self.bg_iou) & (dc_best > best)
+            dontcare = (matches < 0) & (jnp.max(dc, axis=1) >= self.ignore_iof)
             matches = jnp.where(dontcare, IGNORE, matches)
         return matches
 

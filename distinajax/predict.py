@@ -41,10 +41,10 @@ import numpy as np
 
 from distinajax.anchors import AnchorGenerator
 from distinajax.data.pipeline import preprocess_image
+from distinajax.errors import cli_entry
 from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
 from distinajax.evaluation.postprocess import make_decode_fn, to_detections
-from distinajax.errors import cli_entry
 from distinajax.evaluation.runner import restore_run
 from distinajax.training.step import make_predict_fn
 

@@ -248,6 +248,22 @@ def test_no_objects_through_assign_targets() -> None:
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
 
 
+def test_without_distance_output_the_loss_has_no_distance_term() -> None:
+    """A RetinaNet (no `distance` output): cls + box exactly, distance reported as 0, and the
+    gradient reaches the two heads it has."""
+    out, tgt = small_case(LABELS)
+    _, want = hand_detection_loss(out, tgt, 1.0)
+    plain = {k: v for k, v in out.items() if k != "distance"}
+    total, terms = jit_loss(plain, tgt, distance_weight=3.0)
+    assert float(terms["distance"]) == 0.0
+    assert float(terms["cls"]) == pytest.approx(want["cls"], rel=1e-5)
+    assert float(terms["box"]) == pytest.approx(want["box"], rel=1e-5)
+    assert float(total) == pytest.approx(want["cls"] + want["box"], rel=1e-5)
+    grads = jax.jit(jax.grad(lambda o: detection_loss(o, tgt)[0]))(plain)
+    assert set(grads) == {"cls_logits", "box_deltas"}
+    assert float(jnp.abs(grads["box_deltas"]).sum()) > 0
+
+
 def test_distance_averaged_over_images_with_positives_only() -> None:
     out, tgt = small_case([[1, -1, 0, -1], [-1, -1, -1, -1]])
     _, both = jit_loss(out, tgt)

@@ -74,14 +74,16 @@ def test_invalid_padded_ground_truth_is_never_matched() -> None:
 def test_dontcare_makes_negative_anchors_ignored() -> None:
     anchors = [GT, [40, 0, 50, 10], [40, 0, 50, 5], [80, 0, 90, 10]]
     dontcare = [[40, 0, 50, 10]]
-    # Anchor 1 (IoU 1 with DontCare) and 2 (0.5 >= bg) would be negatives: ignored instead.
+    # Anchors 1 and 2 lie inside the DontCare region (intersection over their own area 1)
+    # and would be negatives: ignored instead.
     np.testing.assert_array_equal(
         match(anchors, [GT], ignore=dontcare), [0, IGNORE, IGNORE, BACKGROUND]
     )
     # A positive stays positive under a DontCare region.
     np.testing.assert_array_equal(match(anchors, [GT], ignore=[GT]), [0, BACKGROUND,
                                                                        BACKGROUND, BACKGROUND])
-    # A DontCare overlap below bg_iou leaves the negative alone (3.75 / 10 = 0.375).
+    # The overlap counts over the anchor's own area: a region covering 37.5 % of anchor 1
+    # leaves it a negative, but 75 % of anchor 2 (IoU only 0.75) ignores it.
     np.testing.assert_array_equal(
         match(anchors, [GT], ignore=[[40, 0, 50, 3.75]]), [0, BACKGROUND, IGNORE, BACKGROUND]
     )
@@ -90,6 +92,42 @@ def test_dontcare_makes_negative_anchors_ignored() -> None:
         match(anchors, [GT], ignore=dontcare, ignore_valid=[False]),
         [0, BACKGROUND, BACKGROUND, BACKGROUND],
     )
+
+
+def test_small_anchor_inside_large_dontcare_is_ignored_as_the_evaluator_would() -> None:
+    """The rule is the evaluator's: a detection that is not a TP and covers >= 0.5 of its own
+    area with a DontCare region is dropped, so training must not call such an anchor
+    background (it has IoU 0.01 with the region: the old IoU rule trained it as one)."""
+    from distinajax.evaluation.metrics import DONTCARE_IOF_THRESHOLD, box_ioa, match_image
+
+    region = [0, 0, 200, 100]  # a large DontCare region (a group of far cars)
+    gt = [[300, 0, 310, 10]]
+    anchors = [
+        [50, 50, 60, 60],      # small, fully inside: iof 1, IoU 0.005 -> ignored
+        [195, 0, 205, 10],     # half inside: iof exactly 0.5 (the threshold) -> ignored
+        [196, 0, 206, 10],     # 40 % inside -> background
+        [250, 0, 260, 10],     # outside -> background
+        [300, 0, 310, 10],     # on the object, which is positive even under a region
+        [0, 0, 400, 400],      # a huge anchor over the region: iof 0.125 -> background
+    ]
+    m = Matcher()
+    assert m.ignore_iof == DONTCARE_IOF_THRESHOLD
+    want = [IGNORE, IGNORE, BACKGROUND, BACKGROUND, 0, BACKGROUND]
+    np.testing.assert_array_equal(match(anchors, gt, ignore=[region, [300, 0, 310, 10]]), want)
+    np.testing.assert_array_equal(match(anchors, gt, ignore=[region]), want)
+    # Each anchor, as a detection of a class without GT, is dropped by the evaluator iff the
+    # matcher ignores it (the positive anchor aside, which evaluation counts as a TP).
+    status, _ = match_image(np.asarray(anchors, np.float32), np.ones(6), np.zeros(6),
+                            np.zeros((0, 4)), np.zeros(0), np.asarray([region], np.float32))
+    np.testing.assert_array_equal((status == 2)[:4], np.asarray(want[:4]) == IGNORE)
+    np.testing.assert_allclose(box_ioa(np.asarray(anchors[:1]), np.asarray([region])), 1.0)
+    # Another threshold moves the boundary.
+    np.testing.assert_array_equal(
+        match(anchors, gt, ignore=[region], ignore_iof=0.3),
+        [IGNORE, IGNORE, IGNORE, BACKGROUND, 0, BACKGROUND],
+    )
+    with pytest.raises(ValueError, match="ignore_iof"):
+        Matcher(ignore_iof=0.0)
 
 
 def test_allow_low_quality_claims_best_anchors() -> None:
@@ -127,10 +165,23 @@ def numpy_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def numpy_match(anchors, gt, valid, dc, dc_valid, fg=0.5, bg=0.4, low_quality=False):
+def numpy_ioa(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Independent float64 intersection over the area of a's box, [N, 4] x [M, 4]."""
+    out = np.zeros((len(a), len(b)))
+    for i, p in enumerate(a):
+        for j, q in enumerate(b):
+            iw = max(0.0, min(p[2], q[2]) - max(p[0], q[0]))
+            ih = max(0.0, min(p[3], q[3]) - max(p[1], q[1]))
+            area = (p[2] - p[0]) * (p[3] - p[1])
+            out[i, j] = iw * ih / area if area > 0 else 0.0
+    return out
+
+
+def numpy_match(anchors, gt, valid, dc, dc_valid, fg=0.5, bg=0.4, low_quality=False,
+                ignore_iof=0.5):
     """The matching rules written out anchor by anchor."""
     iou = numpy_iou(anchors, gt)
-    dc_iou = numpy_iou(anchors, dc)
+    dc_ioa = numpy_ioa(anchors, dc)
     out = np.empty(len(anchors), np.int64)
     best_per_gt = [max(iou[:, j]) if valid[j] else None for j in range(len(gt))]
     for i in range(len(anchors)):
@@ -150,8 +201,8 @@ def numpy_match(anchors, gt, valid, dc, dc_valid, fg=0.5, bg=0.4, low_quality=Fa
             for j in range(len(gt))
         ):
             out[i] = idx
-        dc_best = max([dc_iou[i, k] for k in range(len(dc)) if dc_valid[k]], default=0.0)
-        if out[i] < 0 and dc_best >= bg and dc_best > best:
+        dc_best = max([dc_ioa[i, k] for k in range(len(dc)) if dc_valid[k]], default=0.0)
+        if out[i] < 0 and dc_best >= ignore_iof:
             out[i] = -2
     return out
 
@@ -208,6 +259,8 @@ def test_vmapped_equals_loop_equals_numpy(low_quality: bool) -> None:
         for i in range(len(gt))
     ])
     np.testing.assert_array_equal(plain, ref_plain)
+    # ... and the DontCare regions do ignore some anchors that would be negatives.
+    assert np.any((ref == IGNORE) & (ref_plain == BACKGROUND))
 
 
 # ----------------------------------------------------------------------------- assign_targets

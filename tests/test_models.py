@@ -350,6 +350,33 @@ def test_bboxext_splits_box_and_distance() -> None:
     assert "distance" not in variables["params"]
 
 
+def test_retinanet_has_no_distance_head_and_no_distance_output() -> None:
+    """`model.variant=retinanet`: the reference RetinaNet's tree (backbone, fpn,
+    classification, regression with 4 values per anchor), no distance output, and no
+    variable that would map onto a torch distance-head key (so a reference RetinaNet
+    checkpoint converts without a dummy head)."""
+    from distinajax.interop.torch_import import leaf_maps
+    from distinajax.models.distinanet import has_distance
+
+    config = ModelConfig(**TINY, variant="retinanet")
+    assert not has_distance(config) and has_distance(ModelConfig(**TINY))
+    out, variables = shapes(config)
+    n = AnchorGenerator()(CANVAS).num
+    assert set(out) == {"cls_logits", "box_deltas"}
+    assert out["box_deltas"].shape == (2, n, 4)
+    assert set(variables["params"]) == {"backbone", "fpn", "classification", "regression"}
+    assert flat(variables["params"])["regression/output/kernel"].shape == (3, 3, 32, 9 * 4)
+    maps = leaf_maps(variables)
+    torch_keys = [k for lm in maps for k in lm.torch]
+    assert maps and not any(lm.path[1] == "distance" for lm in maps)
+    assert not any(k.startswith("distanceRegressionModel.") for k in torch_keys)
+    assert "regressionModel.output.weight" in torch_keys
+    # The same tree as DistinaNet's minus its distance head.
+    _, full = shapes(ModelConfig(**TINY))
+    rest = {k: v.shape for k, v in flat(full["params"]).items() if not k.startswith("distance/")}
+    assert {k: v.shape for k, v in flat(variables["params"]).items()} == rest
+
+
 def test_head_outputs_at_init() -> None:
     """The heads alone on a small map: constant outputs, bboxext's fifth value = bias."""
     x = jax.random.normal(KEY, (1, 4, 5, 8))

@@ -173,3 +173,18 @@ def test_image_without_objects(anchors, stats_fn, case):
     red = reduce_stats(stats)
     assert red["count"] == 0 and red["missed"] == 0
     assert red["MAE"] is None and red["RMSE"] is None and red["anchor_recall"] is None
+
+
+def test_without_distance_output_only_the_anchor_recall_remains(anchors, stats_fn, case):
+    """A RetinaNet: the same objects found and missed, no error sums (`pairs` 0), distance
+    metrics None, never numbers."""
+    outputs, batch, stats = case
+    plain = {k: v for k, v in outputs.items() if k != "distance"}
+    got = jax.device_get(stats_fn(plain, batch))
+    assert float(got["count"]) == float(stats["count"]) > 0
+    assert float(got["missed"]) == float(stats["missed"])
+    assert float(got["pairs"]) == 0.0 and float(stats["pairs"]) == float(stats["count"])
+    assert all(float(got[k]) == 0.0 for k in ("abs", "sq", "rel", "sqlog", "delta1"))
+    red = reduce_stats(got)
+    assert all(red[k] is None for k in ("MAE", "RMSE", "MRE", "RMSLE", "delta1"))
+    assert red["anchor_recall"] == pytest.approx(reduce_stats(stats)["anchor_recall"])

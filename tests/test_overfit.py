@@ -116,3 +116,62 @@ def test_batch_norm_running_averages_move_in_training(history) -> None:
     moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), before, after)
     assert moved["backbone"]["bn1"]["mean"] > 0 and moved["backbone"]["bn1"]["var"] > 0
     assert all(np.isfinite(v) for v in jax.tree.leaves(moved))
+
+
+def test_retinanet_trains_and_evaluates_without_distance(tiny_config) -> None:
+    """`model.variant=retinanet` through the real train step and the evaluation runner:
+    distance loss 0, total = cls + box, mAP computed, every distance metric None and the
+    reason stated, decode + NMS give detections with NaN (JSON: null) distances."""
+    from distinajax import config as config_lib
+    from distinajax.anchors import AnchorGenerator
+    from distinajax.data import pipeline
+    from distinajax.data.datasets import load_splits
+    from distinajax.evaluation.metrics import format_table
+    from distinajax.evaluation.runner import evaluate_frames
+    from distinajax.predict import detection_records
+    from distinajax.training.optim import make_optimizer
+    from distinajax.training.state import create_train_state
+    from distinajax.training.step import make_predict_fn, make_train_step
+
+    cfg = config_lib.replace(tiny_config, model={"variant": "retinanet"})
+    splits, _ = load_splits(cfg.data, seed=cfg.train.seed, splits=("train",), log=lambda _: None)
+    frames = splits["train"][:4]
+    tx, schedule = make_optimizer(cfg.optim, 4)
+    model, state = create_train_state(cfg, tx, jax.random.key(0))
+    assert "distance" not in state.params
+    anchors = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas).boxes
+    step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss), anchors,
+                           Matcher.from_config(cfg.anchors))
+    batch = next(pipeline.make_iterator(
+        pipeline.build_train_dataset(frames, cfg.data, seed=0, batch_size=2)))
+    keys = ("image", "boxes", "labels", "distances", "box_valid", "ignore_boxes", "ignore_valid")
+    state, metrics = step(state, {k: jnp.asarray(batch[k]) for k in keys})
+    m = {k: float(v) for k, v in metrics.items()}
+    assert m["finite"] == 1.0 and m["num_pos"] > 0
+    assert m["distance"] == 0.0
+    assert m["loss"] == pytest.approx(m["cls"] + m["box"], rel=1e-6)
+
+    results = evaluate_frames(cfg, model, state, frames, timing=False, log=lambda _: None)
+    assert results["mAP"] is not None
+    assert results["distance_applicable"] is False
+    assert "retinanet has no distance head" in results["distance_note"]
+    pooled = results["distance"]["pooled"]
+    assert all(pooled[k] is None for k in ("MAE", "RMSE", "MRE", "RMSLE", "delta1"))
+    assert all(r["MAE"] is None for r in results["by_distance_bin"])
+    nms_free = results["nms_free"]
+    assert nms_free["MAE"] is None and nms_free["anchor_recall"] is not None
+    assert results["losses"]["distance"] == 0.0
+    assert "n/a: model.variant=retinanet" in format_table(results)
+    # The pinhole prior still gives distances for the same detections.
+    assert results["pinhole_baseline"]["distance"]["pooled"]["count"] == results["num_tp"]
+    # Decoding and NMS (what predict.py runs) give finite boxes and null distances.
+    from distinajax.evaluation.postprocess import make_decode_fn, to_detections
+
+    ag = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
+    decode = make_decode_fn(ag.boxes, ag.levels, cfg.data.canvas)
+    out = make_predict_fn(model)(state.variables(), jnp.asarray(batch["image"]))
+    dets = to_detections(jax.device_get(decode(out)), batch["scale"], batch["image_size"],
+                         score_threshold=0.0)
+    assert len(dets[0]) > 0 and np.all(np.isfinite(dets[0].boxes))
+    recs = detection_records(dets[0], cfg.data.classes)
+    assert all(r["distance"] is None for r in recs)

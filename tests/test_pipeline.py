@@ -79,6 +79,7 @@ def _expected_shapes(cfg: DataConfig) -> dict[str, tuple[tuple[int, ...], np.dty
         "index": ((), np.int32),
         "valid": ((), np.bool_),
         "boxes_dropped": ((), np.int32),
+        "boxes_to_ignore": ((), np.int32),
         "ignore_dropped": ((), np.int32),
     }
 
@@ -213,26 +214,75 @@ def test_overflow_keeps_largest_and_counts(frames, cfg):
     frame = frames[3]  # 40 objects, 20 ignore regions
     ex = P.load_example(frame, cfg, index=3)
     assert int(ex["boxes_dropped"]) == 40 - MAX_BOXES and ex["box_valid"].all()
-    assert int(ex["ignore_dropped"]) == 20 - MAX_IGNORE and ex["ignore_valid"].all()
     area = T.box_areas(frame.boxes)
     keep = np.sort(np.argsort(-area, kind="stable")[:MAX_BOXES])
     np.testing.assert_allclose(ex["boxes"] / ex["scale"], frame.boxes[keep], atol=1e-3)
     np.testing.assert_array_equal(ex["distances"], frame.distances[keep])
     assert area[keep].min() >= np.delete(area, keep).max()
+    # The 8 objects beyond max_boxes compete with the 20 DontCare regions for the 16 ignore
+    # slots: the 16 largest of the 28 are kept, the other 12 counted.
+    beyond = np.delete(frame.boxes, keep, axis=0)
+    candidates = np.concatenate([frame.ignore_boxes, beyond])
+    slots = np.sort(np.argsort(-T.box_areas(candidates), kind="stable")[:MAX_IGNORE])
+    assert ex["ignore_valid"].all()
+    np.testing.assert_allclose(ex["ignore_boxes"] / ex["scale"], candidates[slots], atol=1e-3)
+    assert int(ex["ignore_dropped"]) == 28 - MAX_IGNORE
+    assert int(ex["boxes_to_ignore"]) == int(np.sum(slots >= 20))
 
     stats = P.overflow_stats(frames, cfg)
     assert stats == P.OverflowStats(
         frames=5,
         frames_over=1,
         boxes_dropped=8,
-        ignore_dropped=4,
+        boxes_to_ignore=int(np.sum(slots >= 20)),
+        ignore_dropped=12,
         max_objects=40,
         max_ignore_regions=20,
     )
+    assert "12 ignore regions do not fit data.max_ignore=16" in stats.message(cfg)
+    assert P.overflow_stats(frames[:3], cfg).message(cfg) == ""
     with pytest.raises(ValueError, match="max_boxes=32"):
         P.load_example(frame, cfg, strict=True)
     with pytest.raises(ValueError, match="strict"):
         P.build_train_dataset(frames, cfg, seed=16, batch_size=2, strict=True)
+
+
+def test_objects_beyond_max_boxes_are_ignored_never_background(frames):
+    """The smallest object of a frame over max_boxes becomes an ignore region: the anchor on
+    it is ignored by the matcher, where it used to be trained as background."""
+    from distinajax.matching import BACKGROUND, IGNORE, Matcher, assign_targets
+
+    big, small = [100, 60, 300, 200], [600, 150, 640, 190]
+    frame = dataclasses.replace(
+        frames[0], boxes=np.asarray([big, small], np.float32),
+        labels=np.asarray([0, 3], np.int32), distances=np.asarray([10.0, 40.0], np.float32),
+        ignore_boxes=np.zeros((0, 4), np.float32),
+    )
+    cfg1 = DataConfig(max_boxes=1, max_ignore=1)
+    ex = P.load_example(frame, cfg1)
+    assert (int(ex["boxes_dropped"]), int(ex["boxes_to_ignore"]), int(ex["ignore_dropped"])) \
+        == (1, 1, 0)
+    np.testing.assert_allclose(ex["boxes"][0] / ex["scale"], big, atol=1e-3)
+    np.testing.assert_allclose(ex["ignore_boxes"][0] / ex["scale"], small, atol=1e-3)
+    assert ex["ignore_valid"].tolist() == [True]
+    anchors = np.stack([ex["boxes"][0], ex["ignore_boxes"][0], [0, 0, 30, 30]])
+    batch = {k: np.asarray(ex[k])[None] for k in
+             ("boxes", "labels", "distances", "box_valid", "ignore_boxes", "ignore_valid")}
+    t = assign_targets(anchors.astype(np.float32), batch, Matcher())
+    np.testing.assert_array_equal(t["labels"][0], [0, IGNORE, BACKGROUND])
+
+    # No free ignore slot: the object is left out and counted, and the batch summary says so.
+    frame2 = dataclasses.replace(frame, ignore_boxes=np.asarray([[0, 0, 400, 300]], np.float32))
+    ex2 = P.load_example(frame2, cfg1)
+    assert (int(ex2["boxes_dropped"]), int(ex2["boxes_to_ignore"]), int(ex2["ignore_dropped"])) \
+        == (1, 0, 1)
+    np.testing.assert_allclose(ex2["ignore_boxes"][0] / ex2["scale"], [0, 0, 400, 300],
+                               atol=1e-3)
+    summary = P.batch_summary(P.stack_examples([ex, ex2]))
+    assert summary == {"valid": 2, "boxes_dropped": 2, "boxes_to_ignore": 1,
+                       "ignore_dropped": 1}
+    stats = P.overflow_stats([frame, frame2], cfg1)
+    assert (stats.boxes_dropped, stats.boxes_to_ignore, stats.ignore_dropped) == (2, 1, 1)
 
 
 def test_degenerate_boxes_are_kept_and_clipped(tmp_path, frames, cfg):

@@ -165,3 +165,22 @@ def test_end_to_end_decode_then_nms(decoded):
             iou = box_iou(b, b)
             np.fill_diagonal(iou, 0.0)
             assert iou.max(initial=0.0) <= 0.5 + 1e-6
+
+
+def test_decode_without_distance_output_gives_nan_distances(anchors, outputs, decoded):
+    """A RetinaNet's outputs (no `distance`): the same boxes, scores and labels, NaN
+    distances, which the evaluator leaves out of every distance metric (None)."""
+    from distinajax.evaluation.metrics import GroundTruth, evaluate
+
+    decode = make_decode_fn(anchors.boxes, anchors.levels, CANVAS, pre_nms_topk=TOPK)
+    plain = {k: v for k, v in outputs.items() if k != "distance"}
+    got = {k: np.asarray(v) for k, v in decode(plain).items()}
+    for key in ("boxes", "scores", "labels", "levels"):
+        np.testing.assert_array_equal(got[key], decoded[key], err_msg=key)
+    assert got["distances"].dtype == np.float32 and np.all(np.isnan(got["distances"]))
+    dets = to_detections(got, np.ones(B), np.tile([[CANVAS[0], CANVAS[1]]], (B, 1)))
+    # Ground truth = the detections themselves: every one a TP, no distance pair usable.
+    gts = [GroundTruth(d.boxes, d.labels, np.full(len(d), 10.0)) for d in dets]
+    res = evaluate(dets, gts, num_classes=K, include_curves=False)
+    assert res["mAP"] == pytest.approx(1.0) and res["num_tp"] == sum(len(d) for d in dets)
+    assert res["distance"]["pooled"]["MAE"] is None and res["distance"]["pooled"]["count"] == 0

@@ -3,6 +3,7 @@ resumes exactly after SIGKILL, and shards over 2 simulated devices identically."
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -327,11 +328,10 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
         while True:
             finished = done.is_set()
             dst = tmp_path / f"snap_{step}_{len(snaps)}"
-            try:
+            # a folder renamed or removed while copying: keep the rest
+            with contextlib.suppress(shutil.Error):
                 shutil.copytree(run, dst, ignore_dangling_symlinks=True,
                                 copy_function=_copy_if_present, dirs_exist_ok=True)
-            except shutil.Error:  # a folder renamed or removed while copying: keep the rest
-                pass
             snaps.append((step, dst))
             if finished:
                 break
@@ -380,10 +380,8 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
 def _copy_if_present(src, dst):
     import shutil
 
-    try:
+    with contextlib.suppress(FileNotFoundError):  # removed meanwhile: the kill came after
         shutil.copy2(src, dst)
-    except FileNotFoundError:  # removed while copying: as if the kill came just after
-        pass
 
 
 def test_damaged_checkpoint_bytes_are_detected(reference_run, tmp_path, capsys):

@@ -30,14 +30,19 @@ Element (numpy dict; a batch adds a leading B axis):
     image_size     [2] int32  original (h, w)
     index          [] int32  position of the frame in `frames` (-1: none / padding)
     valid          [] bool  False for padding elements of the last eval batch
-    boxes_dropped  [] int32  objects beyond max_boxes left out of this element
-    ignore_dropped [] int32  ignore regions beyond max_ignore left out
+    boxes_dropped  [] int32  objects beyond max_boxes: no positive targets in this element
+    boxes_to_ignore [] int32  of those, how many became ignore regions
+    ignore_dropped [] int32  ignore regions (DontCare and overflow objects) beyond
+                   max_ignore, left out: their anchors can be trained as background
 
 Overflow: a frame with more than `max_boxes` objects keeps its `max_boxes` largest boxes
-(by area: the small ones are the far, least reliable ones) and reports the rest in
-`boxes_dropped`; likewise for ignore regions. Nothing is dropped silently: each element
-carries its counts (sum them in the training loop), `overflow_stats(frames, cfg)` gives the
-totals up front without decoding any image, and `strict=True` raises instead.
+(by area: the small ones are the far, least reliable ones) as targets; the rest become
+ignore regions, so their anchors are ignored, never trained as background. The ignore
+slots then hold the `max_ignore` largest of the frame's ignore regions and those overflow
+objects together (a larger region covers more anchors); what does not fit is counted in
+`ignore_dropped`. Nothing is dropped silently: each element carries its counts (sum them
+in the training loop, `batch_summary`), `overflow_stats(frames, cfg)` gives the totals up
+front without decoding any image, and `strict=True` raises instead.
 Boxes that become degenerate after resizing or flipping are kept, clipped to the canvas.
 
 Determinism: all per-element randomness comes from grain's `random_map`, which hands the
@@ -162,27 +167,65 @@ def _targets(
             out = T.hflip_boxes(out, float(flip_width))
         return T.clip_boxes(out, canvas_h, canvas_w)
 
-    boxes = np.asarray(frame.boxes, np.float32).reshape(-1, 4)
-    keep = T.select_largest(boxes, params.max_boxes)
-    ignore = np.asarray(frame.ignore_boxes, np.float32).reshape(-1, 4)
-    keep_ignore = T.select_largest(ignore, params.max_ignore)
-    dropped = boxes.shape[0] - keep.size
-    ignore_dropped = ignore.shape[0] - keep_ignore.size
-    if params.strict and (dropped or ignore_dropped):
-        raise ValueError(_overflow_message(frame, boxes.shape[0], ignore.shape[0], params))
-    n, d = keep.size, keep_ignore.size
+    sel = select_targets(frame, params)
+    if params.strict and (sel.boxes_dropped or sel.ignore_dropped):
+        raise ValueError(_overflow_message(frame, sel.boxes.shape[0], frame_ignore_count(frame),
+                                           params))
+    n, d = sel.keep.size, sel.ignore.shape[0]
     return {
-        "boxes": T.pad_rows(place(boxes[keep]), params.max_boxes, 0.0),
-        "labels": T.pad_rows(np.asarray(frame.labels, np.int32)[keep], params.max_boxes, -1),
+        "boxes": T.pad_rows(place(sel.boxes[sel.keep]), params.max_boxes, 0.0),
+        "labels": T.pad_rows(np.asarray(frame.labels, np.int32)[sel.keep], params.max_boxes,
+                             -1),
         "distances": T.pad_rows(
-            np.asarray(frame.distances, np.float32)[keep], params.max_boxes, 0.0
+            np.asarray(frame.distances, np.float32)[sel.keep], params.max_boxes, 0.0
         ),
         "box_valid": np.arange(params.max_boxes) < n,
-        "ignore_boxes": T.pad_rows(place(ignore[keep_ignore]), params.max_ignore, 0.0),
+        "ignore_boxes": T.pad_rows(place(sel.ignore), params.max_ignore, 0.0),
         "ignore_valid": np.arange(params.max_ignore) < d,
-        "boxes_dropped": np.asarray(dropped, np.int32),
-        "ignore_dropped": np.asarray(ignore_dropped, np.int32),
+        "boxes_dropped": np.asarray(sel.boxes_dropped, np.int32),
+        "boxes_to_ignore": np.asarray(sel.boxes_to_ignore, np.int32),
+        "ignore_dropped": np.asarray(sel.ignore_dropped, np.int32),
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class TargetSelection:
+    """Which of a frame's boxes fill the fixed target slots (original pixels).
+
+    boxes [N, 4] all objects; keep [n] indices of the objects kept as targets (n <=
+    max_boxes, original order); ignore [d, 4] the ignore regions kept (d <= max_ignore):
+    DontCare regions and objects beyond max_boxes, the largest first chosen, original order
+    (DontCare first).
+    """
+
+    boxes: np.ndarray
+    keep: np.ndarray
+    ignore: np.ndarray
+    boxes_dropped: int  # objects beyond max_boxes
+    boxes_to_ignore: int  # of those, kept as ignore regions
+    ignore_dropped: int  # ignore regions (DontCare + overflow objects) without a slot
+
+
+def frame_ignore_count(frame: FrameAnnotation) -> int:
+    return int(np.asarray(frame.ignore_boxes).reshape(-1, 4).shape[0])
+
+
+def select_targets(frame: FrameAnnotation, params: PipelineParams) -> TargetSelection:
+    """The overflow rule of the module docstring, on the annotation alone (no image)."""
+    boxes = np.asarray(frame.boxes, np.float32).reshape(-1, 4)
+    keep = T.select_largest(boxes, params.max_boxes)
+    beyond = np.setdiff1d(np.arange(boxes.shape[0]), keep)
+    dontcare = np.asarray(frame.ignore_boxes, np.float32).reshape(-1, 4)
+    candidates = np.concatenate([dontcare, boxes[beyond]], axis=0)
+    slots = T.select_largest(candidates, params.max_ignore)
+    return TargetSelection(
+        boxes=boxes,
+        keep=keep,
+        ignore=candidates[slots],
+        boxes_dropped=int(beyond.size),
+        boxes_to_ignore=int(np.count_nonzero(slots >= dontcare.shape[0])),
+        ignore_dropped=int(candidates.shape[0] - slots.size),
+    )
 
 
 def _overflow_message(
@@ -191,8 +234,8 @@ def _overflow_message(
     return (
         f"frame {frame.frame_id!r} ({frame.image_path}) has {n_boxes} objects and {n_ignore}"
         f" ignore regions; data.max_boxes={params.max_boxes}, data.max_ignore="
-        f"{params.max_ignore} (strict mode; raise the limits or disable strict to keep the"
-        " largest boxes and count the rest)"
+        f"{params.max_ignore} (strict mode; raise the limits, or disable strict to keep the"
+        " largest boxes as targets, the rest as ignore regions, and count them)"
     )
 
 
@@ -258,6 +301,7 @@ def padding_example(data_cfg: DataConfig | PipelineParams) -> Example:
         "ignore_boxes": np.zeros((params.max_ignore, 4), np.float32),
         "ignore_valid": np.zeros((params.max_ignore,), bool),
         "boxes_dropped": np.asarray(0, np.int32),
+        "boxes_to_ignore": np.asarray(0, np.int32),
         "ignore_dropped": np.asarray(0, np.int32),
         "scale": np.asarray(1.0, np.float32),
         "image_size": np.asarray((canvas_h, canvas_w), np.int32),
@@ -271,14 +315,29 @@ def padding_example(data_cfg: DataConfig | PipelineParams) -> Example:
 
 @dataclasses.dataclass(frozen=True)
 class OverflowStats:
-    """What the fixed target sizes leave out of a frame list (no image is decoded)."""
+    """What the fixed target sizes do to a frame list (no image is decoded); the same
+    counts the elements carry, summed."""
 
     frames: int
-    frames_over: int  # frames with more than max_boxes objects or max_ignore regions
-    boxes_dropped: int
-    ignore_dropped: int
+    frames_over: int  # frames with objects beyond max_boxes or regions beyond max_ignore
+    boxes_dropped: int  # objects beyond max_boxes: not positives (ignored where a slot is)
+    boxes_to_ignore: int  # of those, kept as ignore regions
+    ignore_dropped: int  # ignore regions (DontCare + overflow objects) beyond max_ignore
     max_objects: int
-    max_ignore_regions: int
+    max_ignore_regions: int  # most DontCare regions in one frame
+
+    def message(self, data_cfg: DataConfig | PipelineParams) -> str:
+        """One line for the training log, '' when nothing overflows."""
+        if not self.frames_over:
+            return ""
+        text = (f"note: {self.boxes_dropped} objects beyond data.max_boxes={data_cfg.max_boxes}"
+                f" in {self.frames_over} of {self.frames} frames are not targets;"
+                f" {self.boxes_to_ignore} of them are ignore regions")
+        if self.ignore_dropped:
+            text += (f"; {self.ignore_dropped} ignore regions do not fit data.max_ignore="
+                     f"{data_cfg.max_ignore} and their anchors can train as background"
+                     " (raise data.max_ignore to keep them)")
+        return text
 
 
 def overflow_stats(
@@ -286,17 +345,15 @@ def overflow_stats(
 ) -> OverflowStats:
     """Counts the objects / ignore regions beyond max_boxes / max_ignore over `frames`."""
     params = PipelineParams.from_config(data_cfg)
-    n_obj = np.array([f.boxes.reshape(-1, 4).shape[0] for f in frames], np.int64)
-    n_ign = np.array([f.ignore_boxes.reshape(-1, 4).shape[0] for f in frames], np.int64)
-    over_b = np.clip(n_obj - params.max_boxes, 0, None)
-    over_i = np.clip(n_ign - params.max_ignore, 0, None)
+    sel = [select_targets(f, params) for f in frames]
     return OverflowStats(
         frames=len(frames),
-        frames_over=int(np.count_nonzero((over_b > 0) | (over_i > 0))),
-        boxes_dropped=int(over_b.sum()),
-        ignore_dropped=int(over_i.sum()),
-        max_objects=int(n_obj.max(initial=0)),
-        max_ignore_regions=int(n_ign.max(initial=0)),
+        frames_over=sum(1 for s in sel if s.boxes_dropped or s.ignore_dropped),
+        boxes_dropped=sum(s.boxes_dropped for s in sel),
+        boxes_to_ignore=sum(s.boxes_to_ignore for s in sel),
+        ignore_dropped=sum(s.ignore_dropped for s in sel),
+        max_objects=max((s.boxes.shape[0] for s in sel), default=0),
+        max_ignore_regions=max((frame_ignore_count(f) for f in frames), default=0),
     )
 
 
@@ -453,5 +510,6 @@ def batch_summary(batch: Example) -> dict[str, Any]:
     return {
         "valid": int(np.count_nonzero(batch["valid"])),
         "boxes_dropped": int(np.sum(batch["boxes_dropped"])),
+        "boxes_to_ignore": int(np.sum(batch["boxes_to_ignore"])),
         "ignore_dropped": int(np.sum(batch["ignore_dropped"])),
     }

@@ -44,6 +44,9 @@ from typing import Any
 import numpy as np
 
 DISTANCE_METRICS = ("MAE", "RMSE", "MRE", "RMSLE", "delta1")
+# A non-TP detection covering at least this share of its own area with an ignore region is
+# dropped. Training ignores anchors by the same rule (`matching.Matcher.ignore_iof`).
+DONTCARE_IOF_THRESHOLD = 0.5
 # d_hat is clamped to this before the ratio test of delta1 (avoids dividing by 0 or a negative).
 _DELTA_EPS = 1e-6
 UNKNOWN_LEVEL = "unknown"
@@ -178,7 +181,7 @@ def match_image(
     gt_labels: np.ndarray,
     ignore_boxes: np.ndarray | None = None,
     iou_threshold: float = 0.5,
-    ignore_threshold: float = 0.5,
+    ignore_threshold: float = DONTCARE_IOF_THRESHOLD,
     ignore_criterion: str = "iof",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Match one image's detections to its GT with the VOC rule (see the module docstring).
@@ -339,7 +342,7 @@ class DetectionEvaluator:
         iou_threshold: float = 0.5,
         distance_bin: float = 5.0,
         levels: Sequence[int] = (3, 4, 5, 6, 7),
-        ignore_threshold: float = 0.5,
+        ignore_threshold: float = DONTCARE_IOF_THRESHOLD,
         ignore_criterion: str = "iof",
     ):
         if num_classes < 1:
@@ -588,4 +591,6 @@ def format_table(results: dict[str, Any], mit_seconds: float | None = None) -> s
     notes = ""
     if results.get("classes_without_gt"):
         notes = "\nleft out of mAP (no GT): " + ", ".join(results["classes_without_gt"])
+    if results.get("distance_note"):  # e.g. a RetinaNet: no distance output at all
+        notes += f"\ndistance metrics {results['distance_note']}"
     return f"{summary}\n\n{per_class}{notes}"

@@ -6,6 +6,8 @@ distance. Sums of absolute, squared, relative and squared-log errors are accumul
 device and reduced to MAE, RMSE, MRE and RMSLE at the end. Objects with no assigned anchor
 are counted apart (`missed`): their share is the anchor recall, not a distance error.
 Objects without a usable reference distance (not finite, or <= 0) are in neither count.
+A model without a distance output (`model.variant=retinanet`) still gets `count`, `missed`
+and the anchor recall; its distance metrics are None (`pairs` = 0), never numbers.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 
 from distinajax.matching import Matcher
 
-STAT_KEYS = ("count", "missed", "abs", "sq", "rel", "sqlog", "delta1")
+STAT_KEYS = ("count", "missed", "pairs", "abs", "sq", "rel", "sqlog", "delta1")
 
 
 def per_object_predictions(
@@ -25,7 +27,8 @@ def per_object_predictions(
     anchors: jax.Array,
     matcher: Matcher,
 ) -> tuple[jax.Array, jax.Array]:
-    """-> (pred [B, M] distance of the best assigned anchor, has_anchor [B, M] bool)."""
+    """-> (pred [B, M] distance of the best assigned anchor, has_anchor [B, M] bool).
+    pred is NaN everywhere when `outputs` has no distance (a RetinaNet)."""
     matches = matcher.batched(
         anchors, batch["boxes"], batch["box_valid"],
         batch.get("ignore_boxes"), batch.get("ignore_valid"),
@@ -41,7 +44,10 @@ def per_object_predictions(
         best = jnp.argmax(s, axis=0)  # [M]
         return dist[best], jnp.any(assigned, axis=0)
 
-    return jax.vmap(one)(matches, scores, outputs["distance"].astype(jnp.float32), labels)
+    dist = outputs.get("distance")
+    if dist is None:
+        dist = jnp.full(scores.shape[:2], jnp.nan, jnp.float32)
+    return jax.vmap(one)(matches, scores, dist.astype(jnp.float32), labels)
 
 
 def distance_stats(
@@ -50,7 +56,9 @@ def distance_stats(
     anchors: jax.Array,
     matcher: Matcher,
 ) -> dict[str, jax.Array]:
-    """Sums over one batch (add them across batches, then `reduce_stats`)."""
+    """Sums over one batch (add them across batches, then `reduce_stats`). `count`: objects
+    with an assigned anchor; `pairs`: those whose errors are in the sums (= count, or 0 for
+    a model without a distance output)."""
     pred, has = per_object_predictions(outputs, batch, anchors, matcher)
     valid = batch["box_valid"]
     if "valid" in batch:  # padding images of the last evaluation batch
@@ -60,6 +68,9 @@ def distance_stats(
     # same filter on `missed` keeps anchor_recall = count / (count + missed) over one set.
     valid = valid & (target > 0) & jnp.isfinite(target)
     use = valid & has
+    found = jnp.sum(use.astype(jnp.float32))
+    if "distance" not in outputs:
+        use = jnp.zeros_like(use)  # nothing to compare: no error sums, `pairs` 0
     w = use.astype(jnp.float32)
     safe_t = jnp.where(use, target, 1.0)
     p = jnp.where(use, pred, 1.0)
@@ -67,8 +78,9 @@ def distance_stats(
     pc = jnp.maximum(p, 0.0)
     ratio = jnp.maximum(pc / safe_t, safe_t / jnp.maximum(pc, 1e-6))
     return {
-        "count": jnp.sum(w),
+        "count": found,
         "missed": jnp.sum((valid & ~has).astype(jnp.float32)),
+        "pairs": jnp.sum(w),
         "abs": jnp.sum(jnp.abs(err) * w),
         "sq": jnp.sum(err**2 * w),
         "rel": jnp.sum(jnp.abs(err) / safe_t * w),
@@ -82,15 +94,17 @@ def add_stats(a: dict | None, b: dict) -> dict:
 
 
 def reduce_stats(stats: dict) -> dict[str, float | None]:
-    """Sums -> {MAE, RMSE, MRE, RMSLE, delta1, count, missed, anchor_recall}; None if no object."""
+    """Sums -> {MAE, RMSE, MRE, RMSLE, delta1, count, missed, anchor_recall}. The distance
+    metrics are None without a pair (no object, or no distance output), anchor_recall
+    without an object."""
     s = {k: float(np.asarray(v)) for k, v in stats.items()}
-    n = s["count"]
-    total = n + s["missed"]
+    total = s["count"] + s["missed"]
     out: dict[str, float | None] = {
-        "count": n,
+        "count": s["count"],
         "missed": s["missed"],
-        "anchor_recall": (n / total) if total else None,
+        "anchor_recall": (s["count"] / total) if total else None,
     }
+    n = s.get("pairs", s["count"])
     if n == 0:
         out.update(MAE=None, RMSE=None, MRE=None, RMSLE=None, delta1=None)
         return out

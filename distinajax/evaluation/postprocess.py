@@ -27,7 +27,9 @@ def make_decode_fn(
     pre_nms_topk: int = 1000,
 ) -> Callable[[dict[str, jax.Array]], dict[str, jax.Array]]:
     """-> jitted fn(outputs) -> {boxes [B, T, 4] canvas px, scores [B, T], labels [B, T],
-    distances [B, T], levels [B, T]}, T = min(pre_nms_topk, A * K), sorted by score."""
+    distances [B, T], levels [B, T]}, T = min(pre_nms_topk, A * K), sorted by score.
+    Outputs without `distance` (a RetinaNet) decode to NaN distances: the metrics leave
+    non-finite pairs out (None), predict writes null and paints '? m'."""
     anchors_j = jnp.asarray(anchors)
     levels_j = jnp.asarray(anchor_levels)
     coder = BoxCoder()
@@ -42,7 +44,10 @@ def make_decode_fn(
         anchor_idx, label = idx // k, idx % k
         deltas = jnp.take_along_axis(outputs["box_deltas"], anchor_idx[..., None], axis=1)
         boxes = coder.decode(deltas, anchors_j[anchor_idx], canvas)
-        dist = jnp.take_along_axis(outputs["distance"], anchor_idx, axis=1)
+        if "distance" in outputs:
+            dist = jnp.take_along_axis(outputs["distance"], anchor_idx, axis=1)
+        else:
+            dist = jnp.full(anchor_idx.shape, jnp.nan, jnp.float32)
         return {
             "boxes": boxes,
             "scores": jax.nn.sigmoid(top),

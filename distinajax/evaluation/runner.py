@@ -23,6 +23,7 @@ from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.evaluation.postprocess import make_decode_fn, to_detections
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
+from distinajax.models.distinanet import has_distance
 from distinajax.training.checkpoint import Checkpointer
 from distinajax.training.optim import make_optimizer
 from distinajax.training.state import TrainState, create_train_state
@@ -129,12 +130,20 @@ def evaluate_frames(
             frame = frames[int(idx)]
             gt = GroundTruth.from_annotation(frame)
             evaluator.add(det, gt)
-            if baseline is not None:
+            # KITTI frames whose calib was unreadable (counted by the reader) have no focal
+            # length: only their pinhole comparison is dropped. Other formats carry no calib
+            # and use KITTI's focal length.
+            if baseline is not None and not (frame.calib_p2 is None and dc.dataset == "kitti"):
                 p2 = frame.calib_p2
                 focal = float(p2[0, 0]) if p2 is not None else KITTI_FOCAL
                 baseline.add(Detections(det.boxes, det.scores, det.labels,
                                         pinhole_distances(det, names, focal), det.levels), gt)
     results = evaluator.compute(include_curves=True)
+    # A RetinaNet has no distance output: its distances decode to NaN, so every distance
+    # metric above is None; say why instead of leaving a reader to guess.
+    results["distance_applicable"] = has_distance(config.model)
+    results["distance_note"] = None if results["distance_applicable"] else (
+        f"n/a: model.variant={config.model.variant} has no distance head")
     sums = {k: float(v) for k, v in jax.device_get(sums).items()} if sums else {}
     n = max(sums.get("images", 0.0), 1.0)
     results["losses"] = {

@@ -1,4 +1,5 @@
-"""DistinaNet and DistinaNet-BBoxExt: ResNet + FPN + classification, box and distance heads."""
+"""DistinaNet, DistinaNet-BBoxExt and plain RetinaNet: ResNet + FPN + classification, box and
+(but for RetinaNet) distance heads."""
 
 from __future__ import annotations
 
@@ -29,6 +30,10 @@ class DistinaNet(nn.Module):
     N = sum over levels of H_l * W_l * A, ordered level (lowest first), position, anchor.
     Variant `bboxext` has no distance head: its box head emits 5 values per anchor
     `[tx, ty, tw, th, d]`, split here into `box_deltas` and `distance`.
+    Variant `retinanet` (the paper's gamma = 0 row) has no distance head and returns no
+    `distance` at all: losses, steps and evaluation treat the absent key as "no distance"
+    (distance loss 0, distance metrics None), and its parameter tree is the reference
+    RetinaNet's (backbone, fpn, classification, regression).
     """
 
     config: ModelConfig
@@ -72,15 +77,22 @@ class DistinaNet(nn.Module):
             cls.append(cls_head(p))
             reg = box_head(p)
             box.append(reg[..., :4])
-            if dist_head is None:
+            if cfg.variant == "bboxext":
                 dist.append(reg[..., 4])
-            else:
+            elif dist_head is not None:
                 dist.append(dist_head(p, train).astype(jnp.float32))
-        return {
+        out = {
             "cls_logits": jnp.concatenate(cls, axis=1),
             "box_deltas": jnp.concatenate(box, axis=1),
-            "distance": jnp.concatenate(dist, axis=1),
         }
+        if dist:
+            out["distance"] = jnp.concatenate(dist, axis=1)
+        return out
+
+
+def has_distance(config: ModelConfig) -> bool:
+    """Whether the variant predicts distances (every variant but `retinanet`)."""
+    return config.variant != "retinanet"
 
 
 def build_model(config: ModelConfig, num_anchors: int = 9) -> DistinaNet:

@@ -265,7 +265,7 @@ def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable
     pooled = r["distance"]["pooled"]
     for k in ("MAE", "RMSE", "MRE", "RMSLE"):
         out[f"val/protocol_{k.lower()}"] = pooled.get(k)
-    out["val/protocol_tp"] = pooled.get("count")
+    out["val/protocol_tp"] = r.get("num_tp", pooled.get("count"))
     return out
 
 
@@ -293,14 +293,15 @@ def train_and_evaluate(
     if not resume:
         config = classes_from_data(config)
         config_lib.validate_for_training(config)
-    workdir.mkdir(parents=True, exist_ok=True)
-    config_lib.save(config, workdir / "config.json")
     tc = config.train
 
+    # Everything that can fail on the config alone fails here, before data or compile time.
+    loss_fn = make_detection_loss(config.loss, distance_loss)
     mesh = make_mesh()
     _check_batch(tc.batch_size, "train.batch_size")
     # Collect mode: a bad object is counted, reported and kept as an ignore region when its
     # box is readable; a strict read (`python -m distinajax.data check`) lists every problem.
+    workdir.mkdir(parents=True, exist_ok=True)
     splits, info = load_splits(config.data, seed=tc.seed, split_out=workdir,
                                splits=("train", "val"), on_error="collect", log=log)
     for name, summary in info["summaries"].items():
@@ -308,16 +309,15 @@ def train_and_evaluate(
             log(f"data problems in split {name}:\n{summary.format()}")
     train_frames, val_frames = splits["train"], splits["val"]
     overflow = pipeline.overflow_stats(train_frames, config.data)
-    if overflow.boxes_dropped:
-        log(f"note: {overflow.boxes_dropped} training objects exceed data.max_boxes="
-            f"{config.data.max_boxes} in {overflow.frames_over} frames and are left out")
+    note = overflow.message(config.data)
+    if note:
+        log(note)
     steps_per_epoch = tc.steps_per_epoch or max(len(train_frames) // tc.batch_size, 1)
     total_steps = tc.max_steps or tc.epochs * steps_per_epoch
 
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
         config.data.canvas)
     matcher = Matcher.from_config(config.anchors)
-    loss_fn = make_detection_loss(config.loss, distance_loss)
     tx, schedule = make_optimizer(config.optim, total_steps)
     run_seed = tc.seed if tc.init_seed is None else tc.init_seed
     rng = jax.random.key(run_seed)
@@ -339,6 +339,9 @@ def train_and_evaluate(
     state = jax.device_put(state, replicated)
     jax.block_until_ready(state)
     init_time = time.time() - t0
+    # config.json marks the folder as a run (prepare_workdir): written once data, model and
+    # loss are known to work, so a start that failed on any of them can simply be rerun.
+    config_lib.save(config, workdir / "config.json")
 
     train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes, matcher,
                                  skip_nonfinite=tc.skip_nonfinite)
