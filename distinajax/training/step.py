@@ -43,7 +43,8 @@ def make_train_step(
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """Builds the jitted step: value_and_grad of the total loss, clip + Adam update.
 
-    Returned metrics: loss, cls, box, distance, num_pos, grad_norm, learning_rate, and
+    Returned metrics: loss, cls, box, distance (0 for a model without a distance output,
+    `model.variant=retinanet`), num_pos, grad_norm, learning_rate, and
     `finite` (1.0 when every term and the gradient norm are finite). With `skip_nonfinite`
     a non-finite step leaves the state unchanged but for the step counter.
     """
