@@ -279,7 +279,7 @@ def test_layout_statistics_follow_kitti():
         prints = [o.footprint() for o in objs]
         for i in range(len(prints)):
             for j in range(i):
-                assert syn._separating_axis(prints[i], prints[j]) is not None
+                assert syn.scene._separating_axis(prints[i], prints[j]) is not None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,17 +317,17 @@ def test_cache_is_reused_and_half_written_sets_are_redone(dataset, tmp_path, mon
 
     small = tmp_path / "small"
     syn.generate(small, 2, seed=SEED)
-    write_frame = syn._write_frame
+    write_frame = syn.cache._write_frame
 
     def killed_at_frame_3(out, seed, index, layout):
         if index == 3:
             raise KeyboardInterrupt  # as if killed while writing a larger set
         return write_frame(out, seed, index, layout)
 
-    monkeypatch.setattr(syn, "_write_frame", killed_at_frame_3)
+    monkeypatch.setattr(syn.cache, "_write_frame", killed_at_frame_3)
     with pytest.raises(KeyboardInterrupt):
         syn.generate(small, 5, seed=SEED)
-    monkeypatch.setattr(syn, "_write_frame", write_frame)
+    monkeypatch.setattr(syn.cache, "_write_frame", write_frame)
     (small / "label_2" / "000002.txt").write_text("garbage")
     assert not syn.is_complete(small, 5, seed=SEED) and not syn.is_complete(small, 2, seed=SEED)
     # The interrupted run's manifest still claims its files: the folder is the generator's.
