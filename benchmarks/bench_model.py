@@ -56,12 +56,13 @@ import numpy as np  # noqa: E402
 
 from distinajax import config as config_lib  # noqa: E402
 from distinajax.anchors import AnchorGenerator  # noqa: E402
-from distinajax.evaluation.postprocess import make_decode_fn, to_detections  # noqa: E402
+from distinajax.decode import make_decode_fn
+from distinajax.evaluation.postprocess import to_detections  # noqa: E402
 from distinajax.losses import make_detection_loss  # noqa: E402
 from distinajax.matching import Matcher  # noqa: E402
 from distinajax.models import fast_conv, fpn, heads, layers, resnet  # noqa: E402
-from distinajax.training.optim import make_optimizer  # noqa: E402
-from distinajax.training.state import create_train_state  # noqa: E402
+from distinajax.optim import make_optimizer  # noqa: E402
+from distinajax.runs.state import create_train_state  # noqa: E402
 from distinajax.training.step import make_train_step  # noqa: E402
 
 IMPLS = ("xla", "matmul_wgrad")

@@ -141,8 +141,8 @@ def import_main(argv: Sequence[str], log=print) -> int:
         is_backbone_only,
         load_state_dict,
         model_variables,
-        save_converted,
     )
+    from distinajax.runs.folder import save_converted
 
     out = Path(args.out)
     ckpts = out / "checkpoints"
@@ -185,8 +185,8 @@ def import_main(argv: Sequence[str], log=print) -> int:
 
 def export_main(argv: Sequence[str], log=print) -> int:
     args = _export_parser().parse_args(list(argv))
-    from distinajax.evaluation.runner import restore_run
     from distinajax.interop.export import PLATFORMS, export_inference
+    from distinajax.runs.folder import restore_run
 
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
     unknown = [p for p in platforms if p not in PLATFORMS]

@@ -10,10 +10,12 @@ import jax
 import jax.numpy as jnp
 
 from distinajax.boxes import BoxCoder, box_area, pairwise_iou
-from distinajax.evaluation.metrics import DONTCARE_IOF_THRESHOLD
 
 BACKGROUND = -1
 IGNORE = -2
+# A non-positive anchor (and, in evaluation, a non-TP detection) covering at least this share
+# of its own area with a DontCare/ignore region is ignored: one rule for training and metrics.
+DONTCARE_IOF_THRESHOLD = 0.5
 
 
 def pairwise_ioa(a: jax.Array, b: jax.Array) -> jax.Array:

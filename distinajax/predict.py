@@ -41,12 +41,13 @@ import numpy as np
 
 from distinajax.anchors import AnchorGenerator
 from distinajax.data.pipeline import preprocess_image
+from distinajax.decode import make_decode_fn
 from distinajax.errors import cli_entry
 from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
-from distinajax.evaluation.postprocess import make_decode_fn, to_detections
-from distinajax.evaluation.runner import restore_run
-from distinajax.training.step import make_predict_fn
+from distinajax.evaluation.postprocess import to_detections
+from distinajax.evaluation.steps import make_predict_fn
+from distinajax.runs.folder import restore_run
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")

@@ -8,7 +8,8 @@ import pytest
 
 from distinajax import config as config_lib
 from distinajax.interop.export import export_inference, load_exported, make_inference_fn
-from distinajax.interop.torch_import import model_variables, save_converted
+from distinajax.interop.torch_import import model_variables
+from distinajax.runs.folder import save_converted
 
 pytest.importorskip("flatbuffers", reason="jax.export serialisation needs flatbuffers")
 

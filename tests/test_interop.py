@@ -23,7 +23,6 @@ from distinajax.interop.torch_import import (
     WeightImportError,
     convert_state_dict,
     infer_model_config,
-    init_variables_from,
     load_state_dict,
     model_variables,
     variables_to_state_dict,
@@ -39,6 +38,7 @@ from distinajax.models.heads import (
     make_distance_head,
 )
 from distinajax.models.resnet import BasicBlock, Bottleneck, ResNet
+from distinajax.runs.folder import init_variables_from
 
 A = 9  # anchors per position
 
@@ -751,7 +751,7 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     from safetensors.numpy import save_file
 
     from distinajax import convert
-    from distinajax.evaluation.runner import restore_run
+    from distinajax.runs.folder import restore_run
 
     cfg, abstract, sd, _ = narrow
     retina = {k: v for k, v in sd.items() if not k.startswith("distanceRegressionModel.")}
@@ -802,7 +802,7 @@ def test_cli_takes_an_imagenet_checkpoint_without_backbone_only(narrow, tmp_path
     """A backbone-only .pth: the ResNet is imported, the rest starts fresh, no flag needed;
     `--mode full` still refuses it with the hint."""
     from distinajax import convert
-    from distinajax.evaluation.runner import restore_run
+    from distinajax.runs.folder import restore_run
 
     imagenet = random_state_dict(tv_resnet_shapes(18), np.random.default_rng(17))
     src = write_pth(tmp_path / "resnet18-imagenet.pth", imagenet)

@@ -32,9 +32,9 @@ DET_FIELDS = {"box", "class", "label", "score", "distance", "level"}
 def make_run(workdir: Path) -> Path:
     """A run directory holding the tiny model's initial state as its 'best' checkpoint:
     enough for predict (what it paints does not depend on training)."""
-    from distinajax.training.checkpoint import Checkpointer
-    from distinajax.training.optim import make_optimizer
-    from distinajax.training.state import create_train_state
+    from distinajax.optim import make_optimizer
+    from distinajax.runs.checkpoint import Checkpointer
+    from distinajax.runs.state import create_train_state
 
     cfg = config_lib.load_preset("tiny")
     workdir.mkdir(parents=True, exist_ok=True)

@@ -39,13 +39,15 @@ from distinajax import config as config_lib
 from distinajax.anchors import AnchorGenerator
 from distinajax.data import pipeline
 from distinajax.data.kitti import read_kitti
+from distinajax.decode import make_decode_fn
 from distinajax.evaluation.metrics import TP, DetectionEvaluator, GroundTruth, box_iou, match_image
-from distinajax.evaluation.postprocess import make_decode_fn, to_detections
+from distinajax.evaluation.postprocess import to_detections
+from distinajax.evaluation.steps import make_predict_fn
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
-from distinajax.training.optim import make_optimizer
-from distinajax.training.state import create_train_state
-from distinajax.training.step import make_predict_fn, make_train_step
+from distinajax.optim import make_optimizer
+from distinajax.runs.state import create_train_state
+from distinajax.training.step import make_train_step
 
 pytestmark = [pytest.mark.slow, pytest.mark.real_data]
 

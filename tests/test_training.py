@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.evaluation.runner import restore_run
+from distinajax.runs.folder import restore_run
 from distinajax.training.logs import read_metrics
 from distinajax.training.loop import NonFiniteLossError, train_and_evaluate
 
@@ -57,7 +57,7 @@ def test_run_directory_has_everything(reference_run):
         assert key in val[-1]
     assert (workdir / "training_curves.png").stat().st_size > 1000
     assert list((workdir / "tensorboard").iterdir())
-    from distinajax.training.checkpoint import Checkpointer
+    from distinajax.runs.checkpoint import Checkpointer
 
     ck = Checkpointer(workdir / "checkpoints", metric=cfg.train.early_stop_metric)
     best = ck.best()
@@ -166,7 +166,7 @@ def test_nonfinite_loss_stops_and_names_the_term(tiny_config, tmp_path):
 
 
 def test_batch_not_dividing_devices_is_a_clear_error(tiny_config, tmp_path):
-    from distinajax.training.loop import _check_batch
+    from distinajax.parallel import check_batch_divides as _check_batch
 
     _check_batch(2, "train.batch_size")  # 1 device: anything divides
     code = textwrap.dedent("""
@@ -175,7 +175,7 @@ def test_batch_not_dividing_devices_is_a_clear_error(tiny_config, tmp_path):
         import jax
         jax.config.update("jax_platforms", "cpu")
         from distinajax.config import ConfigError
-        from distinajax.training.loop import _check_batch
+        from distinajax.parallel import check_batch_divides as _check_batch
         try:
             _check_batch(3, "train.batch_size")
         except ConfigError as e:
@@ -197,9 +197,9 @@ SHARDED = textwrap.dedent("""
     from distinajax.anchors import AnchorGenerator
     from distinajax.losses import make_detection_loss
     from distinajax.matching import Matcher
-    from distinajax.training.loop import make_mesh, shard_batch
-    from distinajax.training.optim import make_optimizer
-    from distinajax.training.state import create_train_state
+    from distinajax.parallel import make_mesh, shard_batch
+    from distinajax.optim import make_optimizer
+    from distinajax.runs.state import create_train_state
     from distinajax.training.step import make_train_step
     assert jax.device_count() == 2
     cfg = config_lib.replace(config_lib.load_preset("tiny"), model={"norm": "batch"})
@@ -279,7 +279,7 @@ def test_sigint_stops_cleanly_saves_and_resumes_exactly(reference_run, tmp_path)
     assert len(line) == 1 and "--resume" in line[0], err[-2000:]
     stopped = int(line[0].split("step ")[1].split()[0])
     assert 2 <= stopped < 8
-    from distinajax.training.checkpoint import Checkpointer
+    from distinajax.runs.checkpoint import Checkpointer
 
     ck = Checkpointer(run / "checkpoints", metric=cfg.train.early_stop_metric)
     assert ck.steps()[-1] == stopped  # the step it stopped at is saved
@@ -302,7 +302,7 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
     import shutil
     import threading
 
-    from distinajax.training import checkpoint as ckpt_lib
+    from distinajax.runs import checkpoint as ckpt_lib
 
     cfg = _cfg(tiny_config, max_steps=6, eval_every_steps=2, early_stop_metric="val/loss")
     run = tmp_path / "run"
@@ -388,7 +388,7 @@ def test_damaged_checkpoint_bytes_are_detected(reference_run, tmp_path, capsys):
     import shutil
 
     from distinajax.cli import evaluate_main
-    from distinajax.training.checkpoint import CheckpointError
+    from distinajax.runs.checkpoint import CheckpointError
 
     _, ref_dir, _ = reference_run
     run = tmp_path / "run"

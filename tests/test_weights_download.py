@@ -24,7 +24,8 @@ from distinajax import config as config_lib
 from distinajax import convert
 from distinajax.interop import weights
 from distinajax.interop.errors import WeightDownloadError, WeightFileError
-from distinajax.interop.torch_import import init_variables_from, load_state_dict, model_variables
+from distinajax.interop.torch_import import load_state_dict, model_variables
+from distinajax.runs.folder import init_variables_from
 
 
 def resnet18_state_dict(rng) -> dict[str, np.ndarray]:

@@ -22,17 +22,12 @@ from pathlib import Path
 
 from distinajax import config as config_lib
 from distinajax.config import KITTI_CLASSES, Config, ConfigError, DataConfig
-from distinajax.data.records import FrameAnnotation
+from distinajax.data.records import DatasetError, FrameAnnotation
 from distinajax.data.splits import make_split, read_split, split_path, write_split
 from distinajax.data.summary import ReadSummary
-from distinajax.errors import UserError
 
 SPLITS = ("train", "val", "test")
 _KITTI_LAYOUT = "KITTI's training layout (image_2/, label_2/, calib/)"
-
-
-class DatasetError(UserError, RuntimeError):
-    """A dataset root or split that cannot be used; the message says what to change."""
 
 
 def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None] = print) -> Path:

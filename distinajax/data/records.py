@@ -9,6 +9,10 @@ import numpy as np
 from distinajax.errors import UserError
 
 
+class DatasetError(UserError, RuntimeError):
+    """A dataset root or split that cannot be used; the message says what to change."""
+
+
 class DataFormatError(UserError, ValueError):
     """Bad input data. Names the file, the 1-based line (0 when not line-bound) and the field."""
 

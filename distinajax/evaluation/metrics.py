@@ -43,10 +43,9 @@ from typing import Any
 
 import numpy as np
 
+from distinajax.matching import DONTCARE_IOF_THRESHOLD
+
 DISTANCE_METRICS = ("MAE", "RMSE", "MRE", "RMSLE", "delta1")
-# A non-TP detection covering at least this share of its own area with an ignore region is
-# dropped. Training ignores anchors by the same rule (`matching.Matcher.ignore_iof`).
-DONTCARE_IOF_THRESHOLD = 0.5
 # d_hat is clamped to this before the ratio test of delta1 (avoids dividing by 0 or a negative).
 _DELTA_EPS = 1e-6
 UNKNOWN_LEVEL = "unknown"

@@ -17,17 +17,17 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config
 from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
+from distinajax.decode import make_decode_fn
 from distinajax.evaluation import plots
 from distinajax.evaluation.metrics import DetectionEvaluator, Detections, GroundTruth, format_table
 from distinajax.evaluation.nms_free import add_stats, reduce_stats
-from distinajax.evaluation.postprocess import make_decode_fn, to_detections
+from distinajax.evaluation.postprocess import to_detections
+from distinajax.evaluation.steps import make_eval_step
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.models.distinanet import has_distance
-from distinajax.training.checkpoint import Checkpointer
-from distinajax.training.optim import make_optimizer
-from distinajax.training.state import TrainState, create_train_state
-from distinajax.training.step import make_eval_step
+from distinajax.runs.folder import restore_run
+from distinajax.runs.state import TrainState
 
 # Mean 3D height per KITTI class (metres), measured on all 40,570 KITTI training objects:
 # the pinhole baseline's prior, d = f * H_class / h_box.
@@ -36,33 +36,6 @@ KITTI_MEAN_HEIGHTS = {
     "Person_sitting": 1.275, "Cyclist": 1.737, "Tram": 3.529, "Misc": 1.907,
 }
 KITTI_FOCAL = 721.5377
-
-
-def restore_run(workdir: str | Path, checkpoint: str | int = "best",
-                config: Config | None = None) -> tuple[Config, Any, TrainState, int]:
-    """-> (config, model, state, step) of a train.py run directory."""
-    workdir = Path(workdir)
-    cfg_path = workdir / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
-    config = config or config_lib.load(cfg_path)
-    ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
-                        mode=config.train.early_stop_mode)
-    try:
-        step = ckpt.resolve(checkpoint)
-        tx, _ = make_optimizer(config.optim, 1)
-        holder: dict[str, Any] = {}
-
-        def build(rng):
-            model, state = create_train_state(config, tx, rng)
-            holder["model"] = model
-            return state
-
-        abstract = jax.eval_shape(build, jax.random.key(0))  # shapes only: no init compute
-        state, _, _ = ckpt.restore(step, abstract)
-    finally:
-        ckpt.close()
-    return config, holder["model"], state, step
 
 
 def pinhole_distances(det: Detections, class_names: Sequence[str], focal: float) -> np.ndarray:
@@ -100,7 +73,7 @@ def evaluate_frames(
 ) -> dict[str, Any]:
     """The paper protocol, the NMS-free metrics, the losses and (optionally) inference
     timing over `frames`; one forward pass per batch feeds all metrics."""
-    from distinajax.training.loop import make_mesh, shard_batch
+    from distinajax.parallel import make_mesh, shard_batch
 
     ec, dc = config.eval, config.data
     if ec.max_frames:

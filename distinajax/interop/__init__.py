@@ -1,5 +1,6 @@
 """Interoperability: PyTorch weight import (no torch needed), published ImageNet weights by
-name, and `jax.export` of the inference function."""
+name, and `jax.export` of the inference function. Run folders (writing converted weights as
+one, initialising a run from any weight source) are `distinajax.runs.folder`'s."""
 
 from distinajax.interop.errors import (
     MissingTorchError,
@@ -14,10 +15,7 @@ from distinajax.interop.torch_import import (
     ImportReport,
     convert_state_dict,
     infer_model_config,
-    init_variables_from,
-    load_converted,
     load_state_dict,
-    save_converted,
     variables_to_state_dict,
 )
 
@@ -31,11 +29,8 @@ __all__ = [
     "convert_state_dict",
     "export_inference",
     "infer_model_config",
-    "init_variables_from",
-    "load_converted",
     "load_exported",
     "load_state_dict",
     "read_pth",
-    "save_converted",
     "variables_to_state_dict",
 ]

@@ -2,7 +2,7 @@
 
 The exported function is `(variables, images [b, H, W, 3] float32) -> {boxes [b, T, 4]
 canvas px, scores [b, T], labels [b, T] int32, distances [b, T] metres, levels [b, T]}`:
-the forward pass plus the device-side decode of `evaluation.postprocess.make_decode_fn`
+the forward pass plus the device-side decode of `distinajax.decode.make_decode_fn`
 (sigmoid, top-k T = min(pre_nms_topk, anchors * classes), box decode). The batch size `b`
 is symbolic; the canvas (H, W) is fixed, because the anchors are computed for it. NMS is
 left to the host (`postprocess.to_detections`, or any NMS).
@@ -39,7 +39,7 @@ _BACKEND_TO_PLATFORM = {"cpu": "cpu", "gpu": "cuda", "cuda": "cuda", "rocm": "ro
 def make_inference_fn(config: Config, model: Any = None):
     """-> fn(variables, images [B, H, W, 3]) -> decoded dict (see the module docstring)."""
     from distinajax.anchors import AnchorGenerator
-    from distinajax.evaluation.postprocess import make_decode_fn
+    from distinajax.decode import make_decode_fn
     from distinajax.models import build_model
 
     model = model or build_model(config.model, config.anchors.num_anchors)

@@ -31,14 +31,17 @@ from distinajax.data.datasets import classes_from_data, load_splits
 from distinajax.errors import UsageError, UserError
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
-from distinajax.training.checkpoint import Checkpointer
+from distinajax.optim import make_optimizer
+from distinajax.parallel import (
+    check_batch_divides,
+    make_mesh,
+    maybe_initialize_distributed,
+    shard_batch,
+)
+from distinajax.runs.checkpoint import Checkpointer
+from distinajax.runs.state import TrainState, create_train_state
 from distinajax.training.logs import MetricsLogger, plot_training_curves
-from distinajax.training.optim import make_optimizer
-from distinajax.training.state import TrainState, create_train_state
 from distinajax.training.step import LOSS_TERMS, make_train_step
-
-DEVICE_KEYS = ("image", "boxes", "labels", "distances", "box_valid", "ignore_boxes",
-               "ignore_valid", "valid")
 
 
 class NonFiniteLossError(UserError, FloatingPointError):
@@ -201,41 +204,6 @@ class EarlyStopping:
         self.best, self.best_step, self.bad = s["best"], s["best_step"], s["bad"]
 
 
-def maybe_initialize_distributed() -> None:
-    """Multi-host: join the cluster when a coordinator is configured in the environment."""
-    cluster = bool(os.environ.get("JAX_COORDINATOR_ADDRESS")) or (
-        int(os.environ.get("SLURM_NTASKS", "1")) > 1
-    )
-    if cluster and not getattr(maybe_initialize_distributed, "_done", False):
-        jax.distributed.initialize()
-        maybe_initialize_distributed._done = True  # type: ignore[attr-defined]
-
-
-def make_mesh() -> jax.sharding.Mesh:
-    # Auto axes: XLA propagates the batch sharding through the model (explicit sharding
-    # types would demand an out_sharding on every reshape).
-    return jax.make_mesh(
-        (jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,)
-    )
-
-
-def shard_batch(batch: dict[str, np.ndarray], mesh) -> dict[str, jax.Array]:
-    """Host batch (this process's rows) -> global arrays split over the "data" axis."""
-    sharding = NamedSharding(mesh, P("data"))
-    return {
-        k: jax.make_array_from_process_local_data(sharding, np.asarray(batch[k]))
-        for k in DEVICE_KEYS if k in batch
-    }
-
-
-def _check_batch(batch_size: int, what: str) -> None:
-    n = jax.device_count()
-    if batch_size % n:
-        raise ConfigError(
-            f"{what}={batch_size} does not divide over {n} devices; use a multiple of {n}"
-        )
-
-
 def _fetch(metrics_list: list[dict]) -> list[dict[str, float]]:
     host = jax.device_get(metrics_list)
     return [{k: float(v) for k, v in m.items()} for m in host]
@@ -255,7 +223,7 @@ def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable
     and the paper protocol (`val/mAP`, `val/protocol_mae`...), from one forward pass."""
     from distinajax.evaluation.runner import evaluate_frames
 
-    _check_batch(config.eval.batch_size, "eval.batch_size")
+    check_batch_divides(config.eval.batch_size, "eval.batch_size")
     r = evaluate_frames(config, model, state, frames, timing=False, pinhole=False,
                         loss_fn=loss_fn, steps=steps)
     out: dict[str, Any] = {f"val/{k}": v for k, v in r["losses"].items()}
@@ -298,7 +266,7 @@ def train_and_evaluate(
     # Everything that can fail on the config alone fails here, before data or compile time.
     loss_fn = make_detection_loss(config.loss, distance_loss)
     mesh = make_mesh()
-    _check_batch(tc.batch_size, "train.batch_size")
+    check_batch_divides(tc.batch_size, "train.batch_size")
     # Collect mode: a bad object is counted, reported and kept as an ignore region when its
     # box is readable; a strict read (`python -m distinajax.data check`) lists every problem.
     workdir.mkdir(parents=True, exist_ok=True)
@@ -326,7 +294,7 @@ def train_and_evaluate(
     if config.model.backbone_weights and not resume:
         # A converted folder, a run folder or a weights file (ImageNet or a detector);
         # what does not fit starts fresh and is reported (docs/interop.md).
-        from distinajax.interop.torch_import import init_variables_from
+        from distinajax.runs.folder import init_variables_from
 
         variables = init_variables_from(config.model.backbone_weights, config,
                                         state.variables(), log=log)

@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from distinajax.data.datasets import DatasetError
+from distinajax.data.records import DatasetError
 from distinajax.data.splits import make_split, write_split
 from distinajax.data.synthetic.camera import calib_text
 from distinajax.data.synthetic.layout import load_kitti_layouts

@@ -1,0 +1,1 @@
+"""Run folders: the train state, checkpoints (orbax, with digests) and folder I/O."""

@@ -1,0 +1,179 @@
+"""Run folders: what a train.py run (or a converted checkpoint) leaves on disk, and back.
+
+A run folder holds `config.json`, `checkpoints/<step>` (orbax: the train state, the data
+iterator state and bookkeeping, with a SHA-256 of the state) and, for a converted
+checkpoint, `import.json` (the import report). This module restores them for inference
+or fine-tuning, writes converted weights as such a folder, and initialises a new run from
+any weight source (`model.backbone_weights`). It knows models, weight files and
+checkpoints; it never imports training or evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from distinajax import config as config_lib
+from distinajax.config import Config
+from distinajax.interop import weights as weights_lib
+from distinajax.interop.torch_import import (
+    IMPORT_FILE,
+    ImportReport,
+    convert_state_dict,
+    infer_distance_head,
+    leaf_maps,
+    load_state_dict,
+    variables_to_state_dict,
+)
+from distinajax.optim import make_optimizer
+from distinajax.runs.checkpoint import Checkpointer
+from distinajax.runs.state import TrainState, create_train_state
+
+
+def restore_run(workdir: str | Path, checkpoint: str | int = "best",
+                config: Config | None = None) -> tuple[Config, Any, TrainState, int]:
+    """-> (config, model, state, step) of a train.py run directory."""
+    workdir = Path(workdir)
+    cfg_path = workdir / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
+    config = config or config_lib.load(cfg_path)
+    ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
+                        mode=config.train.early_stop_mode)
+    try:
+        step = ckpt.resolve(checkpoint)
+        tx, _ = make_optimizer(config.optim, 1)
+        holder: dict[str, Any] = {}
+
+        def build(rng):
+            model, state = create_train_state(config, tx, rng)
+            holder["model"] = model
+            return state
+
+        abstract = jax.eval_shape(build, jax.random.key(0))  # shapes only: no init compute
+        state, _, _ = ckpt.restore(step, abstract)
+    finally:
+        ckpt.close()
+    return config, holder["model"], state, step
+
+
+def save_converted(directory: str | Path, variables: Mapping[str, Any], config: Any,
+                   report: ImportReport | None = None) -> Path:
+    """Writes a run-directory-like folder: config.json, an orbax TrainState at step 0
+    (marked best, so `evaluate.py --workdir DIR` works) and import.json (the report)."""
+    directory = Path(directory)
+    ckpt_dir = directory / "checkpoints"
+    if ckpt_dir.exists() and any(ckpt_dir.iterdir()):
+        raise FileExistsError(f"{ckpt_dir} already holds checkpoints; choose another --out "
+                              "(or pass --overwrite to the CLI)")
+    directory.mkdir(parents=True, exist_ok=True)
+    config_lib.save(config, directory / "config.json")
+    # The optimizer only shapes opt_state; it must be the one restore_run rebuilds.
+    tx, _ = make_optimizer(config.optim, 1)
+    params = variables["params"]
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                       batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params))
+    tc = config.train
+    ckpt = Checkpointer(ckpt_dir, metric=tc.early_stop_metric, mode=tc.early_stop_mode)
+    # The worst possible value: any trained checkpoint in this folder later counts as better.
+    worst = 1e30 if tc.early_stop_mode == "min" else -1e30
+    rep = report.to_dict() if report is not None else {}
+    meta = {"step": 0, "config_name": config.name, "converted_from": rep.get("source", ""),
+            "import_mode": rep.get("mode", "")}
+    try:
+        ckpt.save(0, state, {}, meta, metrics={tc.early_stop_metric: worst})
+    finally:
+        ckpt.close()
+    (directory / IMPORT_FILE).write_text(json.dumps(rep, indent=1) + "\n")
+    return directory
+
+
+def _is_run_dir(path: Path) -> bool:
+    return path.is_dir() and (path / "config.json").exists() and (path / "checkpoints").is_dir()
+
+
+def load_converted(directory: str | Path, checkpoint: str | int = "best") -> dict:
+    """The {'params', 'batch_stats'} of a folder written by `distinajax.convert` (or any
+    train.py run directory), from its `checkpoint` (best, latest or a step)."""
+
+    directory = Path(directory)
+    if not _is_run_dir(directory):
+        raise FileNotFoundError(f"{directory} is not a converted/run folder (needs config.json "
+                                "and checkpoints/)")
+    try:
+        _, _, state, _ = restore_run(directory, checkpoint)
+    except FileNotFoundError:
+        if checkpoint != "best":
+            raise
+        _, _, state, _ = restore_run(directory, "latest")  # a run that never validated
+    return state.variables()
+
+
+def read_import_report(directory: str | Path) -> ImportReport | None:
+    p = Path(directory) / IMPORT_FILE
+    return ImportReport.from_dict(json.loads(p.read_text())) if p.exists() else None
+
+
+def init_variables_from(
+    path: str | Path,
+    config: Any,
+    template_variables: Mapping[str, Any],
+    *,
+    mode: str = "auto",
+    dont_load: Sequence[str] = (),
+    strict: bool = True,
+    log: Callable[[str], None] | None = print,
+) -> dict:
+    """Training-time initialisation from `path` -> variables shaped like the template.
+
+    path: `imagenet` (torchvision's published ImageNet weights for `config.model.depth`:
+      downloaded once, verified, cached and converted, see `interop.weights`; the backbone
+      only), an http(s) or `file://` URL, a folder written by `python -m distinajax.convert`
+      (or a train.py run: fine-tune from it), or a weights file (.safetensors, .npz,
+      .pth/.pt; read without torch, a pickle can never run code).
+    config: the run's Config (its depth names the ImageNet file, its distance head the
+      table to use).
+    template_variables: the freshly initialised {'params', 'batch_stats'} of the run's
+      model; whatever the source does not provide stays as it is there.
+    mode: see `convert_state_dict`; `auto` imports the backbone of an ImageNet file and
+      everything that fits of a detector (heads of other shapes start fresh). From a
+      converted folder, arrays that were random there (not imported) are never copied.
+    """
+
+    spec = str(path)
+    source = spec
+    if weights_lib.is_remote(spec):
+        depth = getattr(getattr(config, "model", None), "depth", None)
+        path = weights_lib.resolve(spec, depth, log=log)
+        if spec.strip().lower() == weights_lib.IMAGENET:
+            mode = "backbone"  # an ImageNet classifier: nothing else of the detector
+            source = f"imagenet ({weights_lib.imagenet_file(depth)}, cached at {path})"
+    path = Path(path)
+    if path.is_dir():
+        source_vars = load_converted(path)
+        # Through torch names, so one set of rules (modes, checks, report) serves both.
+        sd = variables_to_state_dict(source_vars, backbone_prefix="", reference_biases=False)
+        prior = read_import_report(path)
+        if prior is not None:  # a converted folder: what was random there is not a weight
+            src_names = {lm.name: lm.torch[0] for lm in leaf_maps(source_vars)}
+            for flax_name, _ in prior.fresh:
+                sd.pop(src_names.get(flax_name, ""), None)
+    else:
+        sd = load_state_dict(path)
+        if source == spec:
+            source = str(path)
+    kind = infer_distance_head(template_variables)
+    want = getattr(getattr(config, "model", None), "distance_head", kind)
+    if kind is not None and want != kind:
+        raise ValueError(f"template has a {kind!r} distance head but the config says {want!r}")
+    variables, report = convert_state_dict(
+        sd, template_variables, mode=mode, dont_load=dont_load, strict=strict,
+        distance_head=kind, source=source)
+    if log is not None:
+        log(report.summary())
+    return variables
