@@ -29,6 +29,7 @@ from typing import Any
 
 from distinajax import config as config_lib
 from distinajax.config import Config
+from distinajax.errors import cli_entry
 
 COLUMNS = ("mAP", "MAE", "MRE", "RMSE", "RMSLE")
 
@@ -349,6 +350,7 @@ def run_sweep(table: str, *, scale: str = "quick", data_root: str | None = None,
     return md
 
 
+@cli_entry("python -m distinajax.sweep")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m distinajax.sweep", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

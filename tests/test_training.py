@@ -86,14 +86,8 @@ def test_resume_after_sigkill_matches_uninterrupted(reference_run, tmp_path):
     workdir = tmp_path / "killed"
     workdir.mkdir()
     # Slow the process down between steps so the kill lands mid-run, not after the end.
-    cfg_file = workdir / "preset.py"
-    config_lib.save(cfg, workdir / "resolved.json")
-    cfg_file.write_text(textwrap.dedent(f"""
-        from distinajax import config as config_lib
-        def get_config():
-            return config_lib.load({str(workdir / 'resolved.json')!r})
-    """))
-    env = dict(os.environ, DISTINAJAX_STEP_DELAY="0.5", JAX_PLATFORMS="cpu")
+    cfg_file = _preset_for(_slow(cfg), workdir)
+    env = _slow_env()
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), "--config", str(cfg_file), "--workdir",
          str(workdir / "run"), "--no-eval"],
@@ -114,7 +108,7 @@ def test_resume_after_sigkill_matches_uninterrupted(reference_run, tmp_path):
     steps_before = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
     assert max(steps_before) < 8, out[-2000:]
 
-    summary = train_and_evaluate(cfg, workdir / "run", resume=True, log=lambda s: None)
+    summary = train_and_evaluate(None, workdir / "run", resume=True, log=lambda s: None)
     assert summary["steps"] == 8
     _, _, resumed, _ = restore_run(workdir / "run", "latest")
     _, _, reference, _ = restore_run(ref_dir, "latest")
@@ -244,6 +238,21 @@ def test_sharded_step_equals_single_device_step():
     assert maxdiff < 1e-5
 
 
+def _slow(cfg):
+    """`cfg` with tests/slow_loss.py's Huber: the same numbers, 0.5 s of sleep per step."""
+    return config_lib.replace(cfg, loss={"distance_loss": "slow_loss:huber"})
+
+
+def _slow_env() -> dict:
+    path = os.pathsep.join(filter(None, [str(ROOT / "tests"), os.environ.get("PYTHONPATH")]))
+    return dict(os.environ, PYTHONPATH=path, JAX_PLATFORMS="cpu")
+
+
+@pytest.fixture(autouse=True)
+def _tests_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "tests"))  # resumed runs import slow_loss too
+
+
 def _preset_for(cfg, folder: Path) -> Path:
     """A preset file that returns `cfg`, so train.py can run it in a subprocess."""
     config_lib.save(cfg, folder / "resolved.json")
@@ -258,9 +267,9 @@ def _preset_for(cfg, folder: Path) -> Path:
 
 def test_sigint_stops_cleanly_saves_and_resumes_exactly(reference_run, tmp_path):
     cfg, ref_dir, _ = reference_run
-    preset = _preset_for(cfg, tmp_path)
+    preset = _preset_for(_slow(cfg), tmp_path)
     run = tmp_path / "run"
-    env = dict(os.environ, DISTINAJAX_STEP_DELAY="0.5", JAX_PLATFORMS="cpu")
+    env = _slow_env()
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--workdir",
          str(run), "--no-eval"],

@@ -25,6 +25,7 @@ from distinajax.data.csv_format import read_csv_dataset
 from distinajax.data.kitti import list_frame_ids, read_kitti
 from distinajax.data.records import DataFormatError
 from distinajax.data.splits import make_split, write_split
+from distinajax.errors import cli_entry
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -138,6 +139,7 @@ def _split(args: argparse.Namespace) -> int:
     return 0
 
 
+@cli_entry("python -m distinajax.data")
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:

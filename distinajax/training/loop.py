@@ -9,7 +9,6 @@ early stopping, orbax checkpoints (latest + best) that resume exactly.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import threading
@@ -391,8 +390,6 @@ def train_and_evaluate(
                             img_s=f"{ips:.1f}", refresh=False)
         pending, t_log, n_log = [], time.time(), 0
 
-    # Seconds to sleep after each step: throttles a run for interruption tests and demos.
-    step_delay = float(os.environ.get("DISTINAJAX_STEP_DELAY", "0") or 0)
     sigint = _SigintFlag(log)
     try:
         sigint.__enter__()
@@ -408,8 +405,6 @@ def train_and_evaluate(
                 n_log += 1
             pending.append(metrics)
             step += 1
-            if step_delay:
-                time.sleep(step_delay)
             if bar is not None:
                 bar.update(1)
             if step % max(tc.log_every, 1) == 0:

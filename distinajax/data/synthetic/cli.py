@@ -10,8 +10,10 @@ from collections.abc import Sequence
 
 from distinajax.data.records import DataFormatError
 from distinajax.data.synthetic.cache import ForeignFolderError, generate
+from distinajax.errors import cli_entry
 
 
+@cli_entry("python -m distinajax.data.synthetic")
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m distinajax.data.synthetic",
