@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from distinajax.boxes import BoxCoder, box_area, pairwise_iou
+from distinajax.boxes import BoxCoder, pairwise_ioa, pairwise_iou
 
 BACKGROUND = -1
 IGNORE = -2
@@ -18,24 +18,13 @@ IGNORE = -2
 DONTCARE_IOF_THRESHOLD = 0.5
 
 
-def pairwise_ioa(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Intersection over the area of the *first* box: [N, 4] x [M, 4] -> [N, M]; 0 where a
-    box of `a` has no area. The jax twin of `evaluation.metrics.box_ioa`."""
-    lt = jnp.maximum(a[:, None, :2], b[None, :, :2])
-    rb = jnp.minimum(a[:, None, 2:], b[None, :, 2:])
-    wh = jnp.clip(rb - lt, 0)
-    inter = wh[..., 0] * wh[..., 1]
-    area = box_area(a)[:, None]
-    return jnp.where(area > 0, inter / jnp.where(area > 0, area, 1.0), 0.0)
-
-
 class Matcher:
     """IoU >= fg_iou: positive; < bg_iou: background; between: ignored.
 
     DontCare (and every other ignore region, e.g. objects beyond `data.max_boxes`): an
     anchor that is not positive and whose intersection with some ignore region covers at
     least `ignore_iof` of the *anchor's own area* is ignored, never a negative. That is the
-    evaluator's rule for detections (`evaluation.metrics`, criterion "iof", threshold
+    evaluator's rule for detections (`evaluation.matching`, criterion "iof", threshold
     `DONTCARE_IOF_THRESHOLD`), so what evaluation would not count as a false positive is
     not trained as background either: a small anchor inside a large DontCare region has a
     tiny IoU with it but an intersection-over-own-area of 1.

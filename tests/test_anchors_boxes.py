@@ -10,7 +10,17 @@ import numpy as np
 import pytest
 
 from distinajax.anchors import AnchorGenerator, base_anchors, grid_size
-from distinajax.boxes import BOX_STDS, DWH_CLAMP, BoxCoder, box_area, pairwise_iou
+from distinajax.boxes import (
+    BOX_STDS,
+    DWH_CLAMP,
+    BoxCoder,
+    box_area,
+    box_area_np,
+    pairwise_ioa,
+    pairwise_ioa_np,
+    pairwise_iou,
+    pairwise_iou_np,
+)
 from distinajax.config import AnchorConfig
 
 RATIOS = (0.5, 1.0, 2.0)
@@ -105,6 +115,35 @@ def test_pairwise_iou_by_hand() -> None:
     np.testing.assert_allclose(iou[0], [1.0, 50 / 150, 0.0, 0.0], rtol=1e-6)
     np.testing.assert_array_equal(iou[1], [0, 0, 0, 0])  # empty unions give 0, not NaN
     np.testing.assert_allclose(box_area(b), [100, 100, 100, 0])
+
+
+def test_pairwise_ioa_by_hand() -> None:
+    a = jnp.array([[0, 0, 10, 10], [2, 2, 4, 4], [0, 0, 0, 5]], jnp.float32)
+    b = jnp.array([[5, 0, 15, 10], [0, 0, 100, 100]], jnp.float32)
+    ioa = np.asarray(pairwise_ioa(a, b))  # over the area of the first box
+    np.testing.assert_allclose(ioa, [[0.5, 1.0], [0.0, 1.0], [0.0, 0.0]], rtol=1e-6)
+    np.testing.assert_allclose(pairwise_ioa_np(a, b), ioa)
+
+
+def test_numpy_twins_match_the_jax_overlaps() -> None:
+    """Training (jax, float32) and evaluation (numpy, float64) share one formula: random
+    boxes, a fifth of them of zero width or height, give the same IoU, IoA and areas."""
+    rng = np.random.default_rng(16)
+
+    def boxes(n: int) -> np.ndarray:
+        xy = rng.uniform(0, 300, (n, 2))
+        wh = rng.uniform(0, 80, (n, 2)) * (rng.random((n, 2)) > 0.1)
+        return np.concatenate([xy, xy + wh], 1).astype(np.float32)
+
+    a, b = boxes(60), boxes(40)
+    iou_np, ioa_np = pairwise_iou_np(a, b), pairwise_ioa_np(a, b)
+    assert iou_np.dtype == np.float64 and iou_np.shape == (60, 40)
+    assert 0 < np.count_nonzero(iou_np) < iou_np.size  # overlapping and disjoint pairs
+    np.testing.assert_allclose(np.asarray(pairwise_iou(a, b)), iou_np, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(pairwise_ioa(a, b)), ioa_np, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(box_area_np(a), np.asarray(box_area(a)))
+    assert box_area_np(a).dtype == np.float32  # the boxes' own dtype
+    np.testing.assert_allclose(pairwise_iou_np(b, a), iou_np.T)  # IoU is symmetric
 
 
 # -------------------------------------------------------------------------------- BoxCoder

@@ -2,7 +2,10 @@
 
 A jitted `value_and_grad` of the total loss (matching inside), batch norm with mutable
 running averages, Adam. Miswired pieces (anchor order vs head order, target encoding, loss
-signs, a stopped gradient) would most likely keep the loss from falling this fast.
+signs, a stopped gradient) would most likely keep the loss from falling this fast. A falling
+loss alone is not enough: a distance head that learnt one constant, or a box head that
+learnt the mean offset, lowers it too. So the fitted outputs at the positive anchors are
+compared with the best such trivial predictor, which must fail the same bound.
 """
 
 from __future__ import annotations
@@ -21,7 +24,12 @@ from distinajax.models import build_model, init_variables
 
 CANVAS = (32, 64)
 LEVELS = (3, 4)  # fewer levels and head convs: the compile is most of this test's time
-STEPS = 10  # the suite runs XLA unoptimised (tests/conftest.py): ~1 s per step
+STEPS = 20
+# Bounds at the positive anchors after STEPS (measured on CPU: 0.92 m and 0.17); the best
+# constant output misses each by far (3.33 m, 0.84), asserted below so that they keep
+# telling a fitted head from a trivial one.
+MAX_DISTANCE_ERR = 2.0  # mean |d_hat - d| in metres
+MAX_BOX_ERR = 0.4  # mean |delta_hat - delta| of the encoded (std-divided) box deltas
 CONFIG = ModelConfig(depth=18, fpn_channels=32, head_channels=32, head_convs=2, levels=LEVELS,
                      num_classes=2, norm="batch", distance_head="base")
 # (image, slot, box x1y1x2y2, class, distance in metres); slot 1 of image 1 stays padding.
@@ -75,14 +83,30 @@ def history():
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
         return optax.apply_updates(params, updates), stats, opt_state, terms, matches, finite
 
+    # conftest.py compiles the suite without backend optimisations; for STEPS steps they
+    # pay for themselves (about 3x faster steps for a somewhat longer compile).
+    step = step.lower(params, stats, opt_state).compile(
+        compiler_options={"xla_backend_optimization_level": 3})
     terms_seen, finite_seen, matches = [], [], None
     first_stats = stats
     for _ in range(STEPS):
         params, stats, opt_state, terms, matches, finite = step(params, stats, opt_state)
         terms_seen.append({k: float(v) for k, v in terms.items()})
         finite_seen.append(bool(finite))
+    # The fitted outputs, as the loss sees them (batch statistics), against the targets.
+    out, _ = jax.jit(lambda p, s: model.apply({"params": p, "batch_stats": s}, images,
+                                              train=True, mutable=["batch_stats"]))(params, stats)
+    targets = assign_targets(anchors, batch, matcher)
     return {"terms": terms_seen, "finite": finite_seen, "matches": np.asarray(matches),
-            "stats": (first_stats, stats)}
+            "stats": (first_stats, stats), "outputs": jax.device_get(out),
+            "targets": jax.device_get(targets)}
+
+
+def at_positives(history, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(fitted output, target) of output `name` at the positive anchors: [P, ...] each."""
+    pos = history["targets"]["matches"] >= 0
+    target = {"box_deltas": "box", "distance": "distance"}[name]
+    return np.asarray(history["outputs"][name])[pos], np.asarray(history["targets"][target])[pos]
 
 
 def test_every_object_has_positive_anchors(history) -> None:
@@ -109,6 +133,45 @@ def test_distance_loss_falls(history) -> None:
     assert terms[-1]["distance"] < 0.5 * terms[0]["distance"], [
         round(t["distance"], 3) for t in terms
     ]
+
+
+def test_distance_head_fits_each_object_not_one_constant(history) -> None:
+    pred, target = at_positives(history, "distance")
+    err = float(np.mean(np.abs(pred - target)))
+    # The median is the constant of least mean absolute error: no constant does better.
+    best_constant = float(np.mean(np.abs(np.median(target) - target)))
+    assert best_constant > MAX_DISTANCE_ERR  # so the bound tells a fitted head from a constant
+    assert err < MAX_DISTANCE_ERR, (np.round(pred, 1), target)
+    # Per object (10, 18 and 25 m), the mean prediction of its anchors keeps that order.
+    matches, dist = history["targets"]["matches"], np.asarray(history["outputs"]["distance"])
+    by_object = sorted((d, float(dist[i][matches[i] == j].mean())) for i, j, _, _, d in OBJECTS)
+    means = [m for _, m in by_object]
+    assert means == sorted(means) and len(set(means)) == len(means), by_object
+
+
+def test_box_head_regresses_each_anchor_not_mean_deltas(history) -> None:
+    pred, target = at_positives(history, "box_deltas")  # [P, 4] encoded deltas
+    err = float(np.mean(np.abs(pred - target)))
+    # The per-coordinate median is the best constant (under this error), better than the
+    # head's own mean deltas (what a head that learnt nothing per anchor gives).
+    best_constant = float(np.mean(np.abs(np.median(target, axis=0) - target)))
+    own_mean = float(np.mean(np.abs(pred.mean(axis=0) - target)))
+    assert min(best_constant, own_mean) > MAX_BOX_ERR
+    assert err < MAX_BOX_ERR, (err, best_constant)
+
+
+def test_classifier_tells_objects_and_classes_apart(history) -> None:
+    """Every positive anchor scores its object's class above the other class (a constant
+    output favours one class everywhere, so fails at the other class's anchors), and far
+    above what background anchors score."""
+    labels = history["targets"]["labels"]  # [B, A]: class id, -1 background, -2 ignore
+    scores = 1.0 / (1.0 + np.exp(-np.asarray(history["outputs"]["cls_logits"], np.float64)))
+    pos = labels >= 0
+    own = np.take_along_axis(scores, np.maximum(labels, 0)[..., None], -1)[..., 0][pos]
+    other = np.take_along_axis(scores, (1 - np.maximum(labels, 0))[..., None], -1)[..., 0][pos]
+    assert {int(c) for c in labels[pos]} == {0, 1}
+    assert np.all(own > other), np.round(np.stack([own, other]), 3)
+    assert own.mean() > 5 * scores[labels == -1].mean()
 
 
 def test_batch_norm_running_averages_move_in_training(history) -> None:

@@ -78,10 +78,13 @@ def _expected_shapes(cfg: DataConfig) -> dict[str, tuple[tuple[int, ...], np.dty
         "image_size": ((2,), np.int32),
         "index": ((), np.int32),
         "valid": ((), np.bool_),
-        "boxes_dropped": ((), np.int32),
-        "boxes_to_ignore": ((), np.int32),
-        "ignore_dropped": ((), np.int32),
     }
+
+
+def _denormalize(image: np.ndarray) -> np.ndarray:
+    """Inverse of the ImageNet normalisation: [..., 3] float32 -> uint8 RGB."""
+    x = (image * T.IMAGENET_STD + T.IMAGENET_MEAN) * 255.0
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
 def _assert_batches_equal(a: dict, b: dict) -> None:
@@ -131,7 +134,7 @@ def test_resize_scale_padding_and_undo(frames, cfg):
         ex = P.load_example(frame, cfg, index=i)
         n = int(ex["box_valid"].sum())
         if frame.num_objects <= cfg.max_boxes:
-            assert n == frame.num_objects and int(ex["boxes_dropped"]) == 0
+            assert n == frame.num_objects
             np.testing.assert_allclose(ex["boxes"][:n] / ex["scale"], frame.boxes, atol=1e-3)
             np.testing.assert_array_equal(ex["labels"][:n], frame.labels)
             np.testing.assert_array_equal(ex["distances"][:n], frame.distances)
@@ -153,7 +156,7 @@ def test_normalisation_matches_imagenet_formula(frames, cfg):
     mean = np.array([0.485, 0.456, 0.406], np.float32)
     std = np.array([0.229, 0.224, 0.225], np.float32)
     np.testing.assert_allclose(example["image"][:h, :w], (resized / 255 - mean) / std, atol=1e-5)
-    np.testing.assert_array_equal(T.denormalize(example["image"][:h, :w]), resized)
+    np.testing.assert_array_equal(_denormalize(example["image"][:h, :w]), resized)
     # The uint8 look-up path and the float path (used after photometric jitter) agree.
     np.testing.assert_array_equal(
         T.normalize_into(resized, cfg.canvas),
@@ -213,7 +216,8 @@ def test_photometric_and_scale_jitter(frames, cfg):
 def test_overflow_keeps_largest_and_counts(frames, cfg):
     frame = frames[3]  # 40 objects, 20 ignore regions
     ex = P.load_example(frame, cfg, index=3)
-    assert int(ex["boxes_dropped"]) == 40 - MAX_BOXES and ex["box_valid"].all()
+    sel = P.select_targets(frame, P.PipelineParams.from_config(cfg))
+    assert sel.boxes_dropped == 40 - MAX_BOXES and ex["box_valid"].all()
     area = T.box_areas(frame.boxes)
     keep = np.sort(np.argsort(-area, kind="stable")[:MAX_BOXES])
     np.testing.assert_allclose(ex["boxes"] / ex["scale"], frame.boxes[keep], atol=1e-3)
@@ -226,8 +230,8 @@ def test_overflow_keeps_largest_and_counts(frames, cfg):
     slots = np.sort(np.argsort(-T.box_areas(candidates), kind="stable")[:MAX_IGNORE])
     assert ex["ignore_valid"].all()
     np.testing.assert_allclose(ex["ignore_boxes"] / ex["scale"], candidates[slots], atol=1e-3)
-    assert int(ex["ignore_dropped"]) == 28 - MAX_IGNORE
-    assert int(ex["boxes_to_ignore"]) == int(np.sum(slots >= 20))
+    assert sel.ignore_dropped == 28 - MAX_IGNORE
+    assert sel.boxes_to_ignore == int(np.sum(slots >= 20))
 
     stats = P.overflow_stats(frames, cfg)
     assert stats == P.OverflowStats(
@@ -260,8 +264,8 @@ def test_objects_beyond_max_boxes_are_ignored_never_background(frames):
     )
     cfg1 = DataConfig(max_boxes=1, max_ignore=1)
     ex = P.load_example(frame, cfg1)
-    assert (int(ex["boxes_dropped"]), int(ex["boxes_to_ignore"]), int(ex["ignore_dropped"])) \
-        == (1, 1, 0)
+    sel = P.select_targets(frame, P.PipelineParams.from_config(cfg1))
+    assert (sel.boxes_dropped, sel.boxes_to_ignore, sel.ignore_dropped) == (1, 1, 0)
     np.testing.assert_allclose(ex["boxes"][0] / ex["scale"], big, atol=1e-3)
     np.testing.assert_allclose(ex["ignore_boxes"][0] / ex["scale"], small, atol=1e-3)
     assert ex["ignore_valid"].tolist() == [True]
@@ -271,18 +275,18 @@ def test_objects_beyond_max_boxes_are_ignored_never_background(frames):
     t = assign_targets(anchors.astype(np.float32), batch, Matcher())
     np.testing.assert_array_equal(t["labels"][0], [0, IGNORE, BACKGROUND])
 
-    # No free ignore slot: the object is left out and counted, and the batch summary says so.
+    # No free ignore slot: the object is left out and counted in the training log's note.
     frame2 = dataclasses.replace(frame, ignore_boxes=np.asarray([[0, 0, 400, 300]], np.float32))
     ex2 = P.load_example(frame2, cfg1)
-    assert (int(ex2["boxes_dropped"]), int(ex2["boxes_to_ignore"]), int(ex2["ignore_dropped"])) \
-        == (1, 0, 1)
+    sel2 = P.select_targets(frame2, P.PipelineParams.from_config(cfg1))
+    assert (sel2.boxes_dropped, sel2.boxes_to_ignore, sel2.ignore_dropped) == (1, 0, 1)
     np.testing.assert_allclose(ex2["ignore_boxes"][0] / ex2["scale"], [0, 0, 400, 300],
                                atol=1e-3)
-    summary = P.batch_summary(P.stack_examples([ex, ex2]))
-    assert summary == {"valid": 2, "boxes_dropped": 2, "boxes_to_ignore": 1,
-                       "ignore_dropped": 1}
     stats = P.overflow_stats([frame, frame2], cfg1)
     assert (stats.boxes_dropped, stats.boxes_to_ignore, stats.ignore_dropped) == (2, 1, 1)
+    assert stats.message(cfg1).startswith(
+        "note: in 2 of 2 frames, 2 objects beyond data.max_boxes=1 are not targets (1 of")
+    assert "1 ignore regions do not fit data.max_ignore=1" in stats.message(cfg1)
 
 
 def test_degenerate_boxes_are_kept_and_clipped(tmp_path, frames, cfg):

@@ -1,10 +1,14 @@
 """The evaluation runner: oracle consistency of the two distance paths, and evaluate_run
-end to end on a tiny trained run."""
+end to end on a tiny trained run, checked against an independent scoring of the same
+checkpoint's predictions (predict.py's path), its plots against their inputs and its
+printed tables against results.json."""
 
 from __future__ import annotations
 
 import json
+import re
 
+import cv2
 import jax
 import numpy as np
 import pytest
@@ -102,51 +106,210 @@ def trained_run(tmp_path_factory):
                              train={"max_steps": 2, "log_every": 1, "progress": False})
     workdir = tmp_path_factory.mktemp("runner_run")
     train_and_evaluate(cfg, workdir, log=lambda s: None)
-    return workdir
+    return workdir, root
 
 
 @pytest.fixture(scope="module")
 def evaluated(trained_run):
     from distinajax.evaluation.runner import evaluate_run
 
+    workdir, _ = trained_run
     lines: list[str] = []
-    results = evaluate_run(trained_run, checkpoint="best", split="test", log=lines.append)
-    return trained_run, results, "\n".join(lines)
+    results = evaluate_run(workdir, checkpoint="best", split="test", log=lines.append)
+    saved = json.loads((workdir / "eval_test" / "results.json").read_text())
+    return workdir, results, saved, "\n".join(lines)
 
 
-def test_evaluate_run_writes_results_json(evaluated):
-    workdir, results, _ = evaluated
-    path = workdir / "eval_test" / "results.json"
-    saved = json.loads(path.read_text())
-    for key in ("mAP", "AP", "per_class", "distance", "by_distance_bin", "by_level",
-                "num_images", "num_gt", "num_tp", "settings", "nms_free",
-                "pinhole_baseline", "timing", "run"):
-        assert key in saved, key
-    assert "pr_curves" not in saved  # curves go to the plot only
-    assert saved["num_images"] == saved["run"]["frames"] == 2
-    assert saved["run"]["step"] == 2 and saved["run"]["split"] == "test"
-    assert set(saved["nms_free"]) >= {"MAE", "RMSE", "MRE", "RMSLE", "count", "missed"}
-    assert saved["nms_free"]["count"] + saved["nms_free"]["missed"] > 0
-    assert set(saved["distance"]["pooled"]) >= {"MAE", "RMSE", "MRE", "RMSLE", "count"}
+@pytest.fixture(scope="module")
+def predicted(trained_run):
+    """The test frames (read from the split file) and the best checkpoint's detections of
+    them through predict.py's Predictor: its own preprocessing (`preprocess_image` of the
+    decoded image, not the grain pipeline), forward pass and decode, at the eval thresholds."""
+    from distinajax.data.kitti import read_kitti
+    from distinajax.predict import Predictor
+
+    workdir, root = trained_run
+    config = config_lib.load(workdir / "config.json")
+    ec, dc = config.eval, config.data
+    ids = (root / "test.txt").read_text().split()
+    frames, _ = read_kitti(root, dc.classes, dc.class_map, dc.distance_target, frame_ids=ids)
+    predictor = Predictor(workdir, "best", score_threshold=ec.score_threshold,
+                          nms_iou=ec.nms_iou, max_detections=ec.max_detections)
+    images = [cv2.cvtColor(cv2.imread(f.image_path), cv2.COLOR_BGR2RGB) for f in frames]
+    return config, frames, list(predictor.predict(images)), predictor.step
+
+
+def _box_overlap(box: np.ndarray, others: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(IoU, intersection over the area of `box`) of one box against [N, 4], in float64."""
+    b, o = box.astype(np.float64), others.astype(np.float64).reshape(-1, 4)
+    w = np.clip(np.minimum(b[2], o[:, 2]) - np.maximum(b[0], o[:, 0]), 0, None)
+    h = np.clip(np.minimum(b[3], o[:, 3]) - np.maximum(b[1], o[:, 1]), 0, None)
+    inter = w * h
+    area_b = max(b[2] - b[0], 0) * max(b[3] - b[1], 0)
+    area_o = np.clip(o[:, 2] - o[:, 0], 0, None) * np.clip(o[:, 3] - o[:, 1], 0, None)
+    union = area_b + area_o - inter
+    iou = np.where(union > 0, inter / np.where(union > 0, union, 1), 0)
+    return iou, inter / area_b if area_b > 0 else np.zeros_like(inter)
+
+
+def _score_by_hand(frames, detections, num_classes: int, pinhole_focal_heights):
+    """The paper protocol written out directly, one detection at a time: the VOC rule (the
+    max-IoU GT of the class, a TP when >= 0.5 and still free), a non-TP inside DontCare
+    (>= 0.5 of its own area) dropped, all-point AP per class with GT, distance errors of
+    the TPs (and of the pinhole prior f * H_class / h_box on the same TPs)."""
+    ranked: list[list[tuple[float, bool]]] = [[] for _ in range(num_classes)]
+    pairs, ignored = [], 0  # (predicted, pinhole, GT distance) per TP
+    for frame, det in zip(frames, detections, strict=True):
+        taken: set[int] = set()
+        for k in np.argsort(-det.scores, kind="stable"):
+            c = int(det.labels[k])
+            same = np.flatnonzero(frame.labels == c)
+            iou = _box_overlap(det.boxes[k], frame.boxes[same])[0]
+            j = int(same[np.argmax(iou)]) if same.size else -1
+            if j >= 0 and iou.max() >= 0.5 and j not in taken:
+                taken.add(j)
+                ranked[c].append((float(det.scores[k]), True))
+                h_box = max(float(det.boxes[k, 3] - det.boxes[k, 1]), 1.0)
+                pairs.append((float(det.distances[k]),
+                              pinhole_focal_heights(frame, c) / h_box, float(frame.distances[j])))
+            elif frame.ignore_boxes.size and \
+                    _box_overlap(det.boxes[k], frame.ignore_boxes)[1].max() >= 0.5:
+                ignored += 1
+            else:
+                ranked[c].append((float(det.scores[k]), False))
+    num_gt = np.bincount(np.concatenate([f.labels for f in frames]), minlength=num_classes)
+    ap = {}
+    for c in range(num_classes):
+        if num_gt[c] == 0:
+            continue
+        # Python's sort is stable: equal scores stay in (image, rank in image) order.
+        tp = np.array([t for _, t in sorted(ranked[c], key=lambda x: -x[0])], bool)
+        hits = np.cumsum(tp)
+        precision, recall = hits / np.arange(1, tp.size + 1), hits / num_gt[c]
+        prev, total = 0.0, 0.0
+        for i in range(tp.size):
+            if tp[i]:  # recall rises here: add that step times the best precision to come
+                total += (recall[i] - prev) * precision[i:].max()
+                prev = recall[i]
+        ap[c] = total
+    pred, pinhole, gt = np.array(pairs, np.float64).reshape(-1, 3).T
+    return {
+        "AP": ap, "num_tp": sum(t for r in ranked for _, t in r),
+        "num_fp": sum(not t for r in ranked for _, t in r), "num_ignored": ignored,
+        "num_gt": int(num_gt.sum()),
+        "MAE": np.mean(np.abs(pred - gt)), "RMSE": np.sqrt(np.mean((pred - gt) ** 2)),
+        "MRE": np.mean(np.abs(pred - gt) / gt), "pinhole_MAE": np.mean(np.abs(pinhole - gt)),
+    }  # fmt: skip
+
+
+def test_results_json_equals_an_independent_scoring_of_the_predictions(evaluated, predicted):
+    """results.json holds the numbers a direct scoring of what predict.py finds with the same
+    checkpoint gives: a wrong checkpoint, split, frame order, padding element counted,
+    scale back to original pixels or matching rule in the runner would change them."""
+    from distinajax.evaluation.runner import KITTI_MEAN_HEIGHTS
+
+    _, _, saved, _ = evaluated
+    config, frames, detections, step = predicted
+    names = list(config.data.classes)
+
+    def focal_height(frame, c: int) -> float:
+        return float(frame.calib_p2[0, 0]) * KITTI_MEAN_HEIGHTS[names[c]]
+
+    own = _score_by_hand(frames, detections, len(names), focal_height)
+    assert own["num_tp"] > 0 and own["num_fp"] > 0  # both kinds, so the counts say something
+    assert saved["run"] == {**saved["run"], "step": step, "split": "test", "frames": 2}
+    assert saved["num_images"] == len(frames) == 2
+    assert saved["num_detections"] == sum(len(d) for d in detections)
+    for key in ("num_gt", "num_tp", "num_fp", "num_ignored"):
+        assert saved[key] == own[key], key
+    assert {n: v for n, v in saved["AP"].items() if v is not None} == pytest.approx(
+        {names[c]: v for c, v in own["AP"].items()}, rel=1e-6)
+    assert saved["mAP"] == pytest.approx(np.mean(list(own["AP"].values())), rel=1e-6)
+    pooled = saved["distance"]["pooled"]
+    assert pooled["count"] == own["num_tp"]
+    for key in ("MAE", "RMSE", "MRE"):
+        assert pooled[key] == pytest.approx(own[key], rel=1e-5), key
+    pinhole = saved["pinhole_baseline"]["distance"]["pooled"]
+    assert pinhole["MAE"] == pytest.approx(own["pinhole_MAE"], rel=1e-5)
+    # The NMS-free path sees every test object with a distance: found or missed.
+    with_distance = sum(int(np.sum(f.distances > 0)) for f in frames)
+    assert saved["nms_free"]["count"] + saved["nms_free"]["missed"] == with_distance
+    assert "pr_curves" not in saved  # the curves go to the plot only
 
 
 def test_evaluate_run_timing_present(evaluated):
-    _, results, _ = evaluated
+    _, results, _, _ = evaluated
     t = results["timing"]
     # Two test frames make one batch: the runner times it again once compiled.
     assert t is not None and t["mean_seconds_per_image"] > 0
     assert t["batch_size"] == 2 and t["timed_batches"] == 1
 
 
-def test_evaluate_run_plots_are_png(evaluated):
-    workdir, _, _ = evaluated
-    for name in ("pr_curves.png", "mae_by_distance.png", "mae_by_level.png"):
-        data = (workdir / "eval_test" / name).read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000, name
+def _pixels(path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert image is not None, path
+    return image
 
 
-def test_evaluate_run_prints_the_table(evaluated):
-    _, _, text = evaluated
-    for word in ("mAP", "MAE", "MRE", "RMSE", "RMSLE", "MIT", "NMS-free", "pinhole",
-                 "ms/image", "results.json"):
-        assert word in text, word
+def test_plots_show_the_results_and_change_with_them(evaluated, tmp_path):
+    """Each PNG is the drawing of this evaluation's numbers (redrawn from the returned
+    results it is pixel-identical), and other numbers draw other pixels."""
+    import copy
+
+    from distinajax.evaluation import plots
+
+    workdir, results, _, _ = evaluated
+    first_bin = next(i for i, r in enumerate(results["by_distance_bin"]) if r["count"])
+    level = next(k for k, v in results["by_level"].items() if v["count"])
+    changes = {
+        "pr_curves": lambda r: r["pr_curves"]["Car"].update(
+            precision=[1.0] * len(r["pr_curves"]["Car"]["precision"])),
+        "mae_by_distance": lambda r: r["by_distance_bin"][first_bin].update(
+            MAE=2 * r["by_distance_bin"][first_bin]["MAE"] + 1),
+        "mae_by_level": lambda r: r["by_level"][level].update(
+            MAE=2 * r["by_level"][level]["MAE"] + 1),
+    }
+    for name, change in changes.items():
+        draw = getattr(plots, f"plot_{name}")
+        written = _pixels(workdir / "eval_test" / f"{name}.png")
+        again = _pixels(draw(results, tmp_path / f"{name}.png"))
+        np.testing.assert_array_equal(written, again, err_msg=name)
+        other = copy.deepcopy(results)
+        change(other)
+        changed = _pixels(draw(other, tmp_path / f"{name}_changed.png"))
+        assert changed.shape != written.shape or np.any(changed != written), name
+
+
+def _numbers(line: str) -> list[str]:
+    return re.findall(r"-?\d+\.\d+|-?\d+|n/a", line)
+
+
+def test_printed_tables_hold_the_numbers_of_results_json(evaluated):
+    workdir, _, saved, text = evaluated
+    lines = text.splitlines()
+
+    def row(prefix: str) -> list[str]:
+        (line,) = [x for x in lines if x.startswith(prefix)]
+        return _numbers(line[len(prefix):])
+
+    def value(x, digits: int) -> str:
+        return "n/a" if x is None else f"{x:.{digits}f}"
+
+    pooled = saved["distance"]["pooled"]
+    header = lines.index(next(x for x in lines if x.split()[:2] == ["mAP", "MAE"]))
+    summary = _numbers(lines[header + 2])
+    assert summary == [value(saved["mAP"], 4), *(value(pooled[k], 4) for k in
+                       ("MAE", "MRE", "RMSE", "RMSLE")),
+                       value(saved["timing"]["mean_seconds_per_image"], 4)]  # fmt: skip
+    for name, pc in saved["per_class"].items():
+        assert row(name + " ") == [value(pc["AP"], 4), value(pc["MAE"], 4),
+                                   str(pc["num_tp"]), str(pc["num_gt"])], name
+    for prefix, m in (("model (paper protocol", pooled),
+                      ("pinhole f*H/h", saved["pinhole_baseline"]["distance"]["pooled"]),
+                      ("NMS-free", saved["nms_free"])):
+        got = row(prefix)[-6:]  # the label itself may hold digits
+        want = [value(m[k], 3) for k in ("MAE", "RMSE", "MRE", "RMSLE", "delta1")]
+        assert got == [*want, f"{m['count']:.0f}"], prefix
+    ms = saved["timing"]["mean_seconds_per_image"] * 1000
+    assert f"inference {ms:.1f} ms/image" in text
+    assert f"wrote {workdir / 'eval_test' / 'results.json'}" in text

@@ -30,19 +30,15 @@ Element (numpy dict; a batch adds a leading B axis):
     image_size     [2] int32  original (h, w)
     index          [] int32  position of the frame in `frames` (-1: none / padding)
     valid          [] bool  False for padding elements of the last eval batch
-    boxes_dropped  [] int32  objects beyond max_boxes: no positive targets in this element
-    boxes_to_ignore [] int32  of those, how many became ignore regions
-    ignore_dropped [] int32  ignore regions (DontCare and overflow objects) beyond
-                   max_ignore, left out: their anchors can be trained as background
 
 Overflow: a frame with more than `max_boxes` objects keeps its `max_boxes` largest boxes
 (by area: the small ones are the far, least reliable ones) as targets; the rest become
 ignore regions, so their anchors are ignored, never trained as background. The ignore
 slots then hold the `max_ignore` largest of the frame's ignore regions and those overflow
-objects together (a larger region covers more anchors); what does not fit is counted in
-`ignore_dropped`. Nothing is dropped silently: each element carries its counts (sum them
-in the training loop, `batch_summary`), `overflow_stats(frames, cfg)` gives the totals up
-front without decoding any image, and `strict=True` raises instead.
+objects together (a larger region covers more anchors); what does not fit is left out.
+Nothing is dropped silently: `overflow_stats(frames, cfg)` counts both (objects beyond
+`max_boxes`, ignore regions beyond `max_ignore`) up front without decoding any image, the
+training loop logs its `message`, and `strict=True` raises instead.
 Boxes that become degenerate after resizing or flipping are kept, clipped to the canvas.
 
 Determinism: all per-element randomness comes from grain's `random_map`, which hands the
@@ -55,7 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import cv2
 import grain
@@ -182,9 +178,6 @@ def _targets(
         "box_valid": np.arange(params.max_boxes) < n,
         "ignore_boxes": T.pad_rows(place(sel.ignore), params.max_ignore, 0.0),
         "ignore_valid": np.arange(params.max_ignore) < d,
-        "boxes_dropped": np.asarray(sel.boxes_dropped, np.int32),
-        "boxes_to_ignore": np.asarray(sel.boxes_to_ignore, np.int32),
-        "ignore_dropped": np.asarray(sel.ignore_dropped, np.int32),
     }
 
 
@@ -300,9 +293,6 @@ def padding_example(data_cfg: DataConfig | PipelineParams) -> Example:
         "box_valid": np.zeros((params.max_boxes,), bool),
         "ignore_boxes": np.zeros((params.max_ignore, 4), np.float32),
         "ignore_valid": np.zeros((params.max_ignore,), bool),
-        "boxes_dropped": np.asarray(0, np.int32),
-        "boxes_to_ignore": np.asarray(0, np.int32),
-        "ignore_dropped": np.asarray(0, np.int32),
         "scale": np.asarray(1.0, np.float32),
         "image_size": np.asarray((canvas_h, canvas_w), np.int32),
         "index": np.asarray(-1, np.int32),
@@ -315,8 +305,8 @@ def padding_example(data_cfg: DataConfig | PipelineParams) -> Example:
 
 @dataclasses.dataclass(frozen=True)
 class OverflowStats:
-    """What the fixed target sizes do to a frame list (no image is decoded); the same
-    counts the elements carry, summed."""
+    """What the fixed target sizes do to a frame list (no image is decoded), summed over
+    the frames' `select_targets`."""
 
     frames: int
     frames_over: int  # frames with objects beyond max_boxes or regions beyond max_ignore
@@ -330,14 +320,16 @@ class OverflowStats:
         """One line for the training log, '' when nothing overflows."""
         if not self.frames_over:
             return ""
-        text = (f"note: {self.boxes_dropped} objects beyond data.max_boxes={data_cfg.max_boxes}"
-                f" in {self.frames_over} of {self.frames} frames are not targets;"
-                f" {self.boxes_to_ignore} of them are ignore regions")
+        parts = []
+        if self.boxes_dropped:
+            parts.append(f"{self.boxes_dropped} objects beyond data.max_boxes="
+                         f"{data_cfg.max_boxes} are not targets ({self.boxes_to_ignore} of "
+                         "them are ignore regions)")
         if self.ignore_dropped:
-            text += (f"; {self.ignore_dropped} ignore regions do not fit data.max_ignore="
-                     f"{data_cfg.max_ignore} and their anchors can train as background"
-                     " (raise data.max_ignore to keep them)")
-        return text
+            parts.append(f"{self.ignore_dropped} ignore regions do not fit data.max_ignore="
+                         f"{data_cfg.max_ignore} and their anchors can train as background "
+                         "(raise data.max_ignore to keep them)")
+        return f"note: in {self.frames_over} of {self.frames} frames, " + "; ".join(parts)
 
 
 def overflow_stats(
@@ -397,11 +389,6 @@ class _EvalTransform:
         return load_example(self.frames[index], self.params, index=int(index))
 
 
-def stack_examples(examples: Sequence[Example]) -> Example:
-    """[B] elements -> one batch dict with a leading B axis on every field."""
-    return {key: np.stack([e[key] for e in examples]) for key in examples[0]}
-
-
 def _read_options(threads: int, buffer: int) -> grain.ReadOptions:
     return grain.ReadOptions(num_threads=threads, prefetch_buffer_size=buffer if threads else 0)
 
@@ -447,7 +434,9 @@ def build_train_dataset(
     if shard_count > 1:
         # After random_map, so an element's rng depends on its global position only.
         ds = ds[shard_index::shard_count]
-    ds = ds.batch(batch_size, drop_remainder=True, batch_fn=stack_examples)
+    # grain's own batching: np.stack of every field (all elements share shapes and dtypes:
+    # targets are padded per element), into shared memory when workers prefetch.
+    ds = ds.batch(batch_size, drop_remainder=True)
     # Batching on the MapDataset side means mp_prefetch hands out whole batches
     # (worker w builds batches w::N), so the output does not depend on the worker count.
     return ds.to_iter_dataset(_read_options(read_threads, read_buffer))
@@ -475,7 +464,7 @@ def build_eval_dataset(
     ds = (
         grain.MapDataset.range(padded)
         .map(_EvalTransform(frames, params))
-        .batch(batch_size, drop_remainder=True, batch_fn=stack_examples)
+        .batch(batch_size, drop_remainder=True)
     )
     return ds.to_iter_dataset(_read_options(read_threads, read_buffer))
 
@@ -503,13 +492,3 @@ def make_iterator(
             worker_init_fn=_worker_init,
         )
     return iter(dataset)
-
-
-def batch_summary(batch: Example) -> dict[str, Any]:
-    """Overflow counts and valid elements of one batch (for logging)."""
-    return {
-        "valid": int(np.count_nonzero(batch["valid"])),
-        "boxes_dropped": int(np.sum(batch["boxes_dropped"])),
-        "boxes_to_ignore": int(np.sum(batch["boxes_to_ignore"])),
-        "ignore_dropped": int(np.sum(batch["ignore_dropped"])),
-    }

@@ -1,8 +1,9 @@
 """Pure numpy/OpenCV image and box transforms used by the input pipeline.
 
-Everything here is a plain function of its arguments (no grain, no JAX, no global state
-besides constants), so the same code serves the training pipeline, evaluation and
-single-image prediction. Images are HWC; boxes are [N, 4] float32 x1 y1 x2 y2 in pixels.
+Everything here is a plain numpy/OpenCV function of its arguments (no grain, no JAX
+arrays, no global state besides constants), so the same code serves the training pipeline,
+evaluation and single-image prediction. Images are HWC; boxes are [N, 4] float32 x1 y1 x2
+y2 in pixels; box areas are `distinajax.boxes`' numpy formula.
 
 Conventions:
 - Decoded images stay uint8 until `normalize_into`, which writes float32 straight into the
@@ -18,6 +19,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from distinajax.boxes import box_area_np
 from distinajax.data.records import DataFormatError
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -176,17 +178,9 @@ def normalize_into(image_rgb: np.ndarray, canvas: tuple[int, int]) -> np.ndarray
     return out
 
 
-def denormalize(image: np.ndarray) -> np.ndarray:
-    """Inverse of the normalisation: [..., 3] float32 -> uint8 RGB (for visualisation)."""
-    x = (image - _NORM_ADD) / _NORM_MUL
-    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
-
-
 def box_areas(boxes: np.ndarray) -> np.ndarray:
-    """[N, 4] -> [N] areas, 0 for degenerate boxes."""
-    w = np.clip(boxes[:, 2] - boxes[:, 0], 0.0, None)
-    h = np.clip(boxes[:, 3] - boxes[:, 1], 0.0, None)
-    return w * h
+    """[N, 4] -> [N] areas in the boxes' dtype, 0 for degenerate boxes."""
+    return box_area_np(boxes)
 
 
 def select_largest(boxes: np.ndarray, limit: int) -> np.ndarray:

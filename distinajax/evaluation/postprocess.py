@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from distinajax.evaluation.metrics import Detections
+from distinajax.evaluation.detections import Detections
 
 
 def nms_image(

@@ -19,10 +19,12 @@ from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
 from distinajax.decode import make_decode_fn
 from distinajax.evaluation import plots
-from distinajax.evaluation.metrics import DetectionEvaluator, Detections, GroundTruth, format_table
+from distinajax.evaluation.detections import Detections, GroundTruth
+from distinajax.evaluation.evaluator import DetectionEvaluator
 from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_eval_step
+from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.models.distinanet import has_distance
@@ -202,32 +204,6 @@ def evaluate_run(
     t = results.get("timing") or {}
     log(f"\n{config.name} @ step {step}, split {split} ({len(frames)} frames)")
     log(format_table(results, mit_seconds=t.get("mean_seconds_per_image")))
-    log(_side_by_side(results))
+    log(format_distance_comparison(results))
     log(f"wrote {out / 'results.json'} and plots in {out}")
     return results
-
-
-def _fmt(x: float | None, spec: str = ".3f") -> str:
-    return "n/a" if x is None else format(x, spec)
-
-
-def _side_by_side(results: dict[str, Any]) -> str:
-    """The model's pooled distance metrics next to the NMS-free path and the pinhole prior."""
-    rows = [("model (paper protocol, matched TPs)", results["distance"]["pooled"])]
-    if results.get("pinhole_baseline"):
-        rows.append(("pinhole f*H/h (same TPs)", results["pinhole_baseline"]["distance"]["pooled"]))
-    nf = results.get("nms_free")
-    if nf:
-        rows.append(("NMS-free (best assigned anchor per GT)", nf))
-    lines = ["", f"{'distance metrics':40s} {'MAE':>7s} {'RMSE':>7s} {'MRE':>7s} {'RMSLE':>7s} "
-             f"{'d<1.25':>7s} {'count':>7s}"]
-    for name, m in rows:
-        lines.append(f"{name:40s} {_fmt(m.get('MAE')):>7s} {_fmt(m.get('RMSE')):>7s} "
-                     f"{_fmt(m.get('MRE')):>7s} {_fmt(m.get('RMSLE')):>7s} "
-                     f"{_fmt(m.get('delta1')):>7s} {_fmt(m.get('count'), '.0f'):>7s}")
-    t = results.get("timing")
-    if t:
-        dev = t["platform"] if t["device"] == t["platform"] else f"{t['platform']} {t['device']}"
-        lines.append(f"inference {t['mean_seconds_per_image'] * 1000:.1f} ms/image "
-                     f"(batch {t['batch_size']}, {dev}; {t['what']})")
-    return "\n".join(lines)
