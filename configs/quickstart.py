@@ -27,7 +27,10 @@ def get_config() -> Config:
         model=ModelConfig(depth=18, norm="group", zero_init_residual=True,
                           distance_head="base", fpn_channels=128, head_channels=128,
                           head_convs=2, distance_bias_init=25.0),
-        anchors=AnchorConfig(size_factor=1.75),  # `python -m distinajax.data anchors`: 75 % vs 59 %
+        # `python -m distinajax.data anchors` finds 1.75 best for coverage (75 % of objects
+        # against 59 % at 3.0), but measured end to end 1.75 gave the same mAP and a worse
+        # distance MAE (2.52 m vs 1.80 m, README): 3.0 stays.
+        anchors=AnchorConfig(size_factor=3.0),
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),
         data=DataConfig(dataset="synthetic", cache_dir="cache/synthetic", synthetic_frames=600,
                         min_side=160, max_side=512, canvas=(160, 512), max_boxes=24,

@@ -231,7 +231,7 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         _check_choice("optim", "schedule", self.schedule, SCHEDULES)
-        # clip_norm 0 turns clipping off (training/optim.py); negative values are errors.
+        # clip_norm 0 turns clipping off (distinajax/optim.py); negative values are errors.
         _check_range("optim", self, {"learning_rate": ">0", "warmup_steps": ">=0",
                                      "clip_norm": ">=0", "weight_decay": ">=0"})
 

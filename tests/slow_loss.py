@@ -8,7 +8,7 @@ import jax
 
 from distinajax.losses import huber_loss
 
-SECONDS = 0.5
+SECONDS = 0.3
 
 
 def huber(pred, target):

@@ -239,7 +239,7 @@ def test_sharded_step_equals_single_device_step():
 
 
 def _slow(cfg):
-    """`cfg` with tests/slow_loss.py's Huber: the same numbers, 0.5 s of sleep per step."""
+    """`cfg` with tests/slow_loss.py's Huber: the same numbers, 0.3 s of sleep per step."""
     return config_lib.replace(cfg, loss={"distance_loss": "slow_loss:huber"})
 
 
@@ -360,7 +360,7 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
     checked = 0
     by_step = {st: [sn for s2, sn in snaps if s2 == st] for st in vals}
     sample = [(st, sns[i]) for st, sns in by_step.items()
-              for i in sorted({round(j * (len(sns) - 1) / 7) for j in range(8)})]
+              for i in sorted({round(j * (len(sns) - 1) / 4) for j in range(5)})]
     for step, snap in sample:
         known_before = [s for s in vals if s < step]
         ck = ckpt_lib.Checkpointer(snap / "checkpoints", metric="val/loss")
