@@ -1,9 +1,9 @@
 """Train-step and inference speed of the full DistinaNet, per backbone, canvas, batch and
-convolution implementation (XLA's gradients vs `models.fast_conv`'s matmul weight gradient).
+convolution implementation (XLA's gradients vs `models.conv_impl`'s matmul weight gradient).
 
 For every (depth, canvas, batch, dtype) it builds the model once per `--conv-impl` (the
-implementation is switched by replacing `conv` in the model modules for the duration of the
-build, so the parameter tree is the same), then measures:
+config's `model.conv_impl`: the same parameter tree, only the convolution nn.Conv runs
+differs), then measures:
 
   init      create_train_state (its own compile included)
   compile   lower + compile of make_train_step's step
@@ -30,7 +30,6 @@ every convolution shape of the model alone (forward, input gradient, weight grad
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime as dt
 import gc
 import json
@@ -40,7 +39,7 @@ import resource
 import statistics
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 # Big temporaries go straight to mmap and back to the OS when freed (a fixed threshold turns
@@ -56,53 +55,19 @@ import numpy as np  # noqa: E402
 
 from distinajax import config as config_lib  # noqa: E402
 from distinajax.anchors import AnchorGenerator  # noqa: E402
-from distinajax.decode import make_decode_fn
+from distinajax.decode import make_decode_fn  # noqa: E402
 from distinajax.evaluation.postprocess import to_detections  # noqa: E402
 from distinajax.losses import make_detection_loss  # noqa: E402
 from distinajax.matching import Matcher  # noqa: E402
-from distinajax.models import fast_conv, fpn, heads, layers, resnet  # noqa: E402
+from distinajax.models import conv_impl  # noqa: E402
 from distinajax.optim import make_optimizer  # noqa: E402
 from distinajax.runs.state import create_train_state  # noqa: E402
 from distinajax.training.step import make_train_step  # noqa: E402
 
-IMPLS = ("xla", "matmul_wgrad")
-_XLA_CONV = layers.conv
-_CONV_USERS = (layers, resnet, fpn, heads)
+IMPLS = tuple(conv_impl.CONV_GENERAL_DILATED)  # ("xla", "matmul_wgrad")
 
 
 # ----------------------------------------------------------------------------- helpers
-def make_conv(impl: str, operand_dtype: Any = None) -> Callable[..., Any]:
-    """layers.conv with the same signature, returning FastConv for impl matmul_wgrad."""
-    if impl == "xla":
-        return _XLA_CONV
-
-    def conv(features, kernel, stride=1, *, bias=True, name=None, dtype=jnp.float32,
-             kernel_init=layers.kaiming_fan_out, bias_init=layers.nn.initializers.zeros,
-             padding=None):
-        pad = kernel // 2 if padding is None else padding
-        return fast_conv.FastConv(
-            features, (kernel, kernel), strides=(stride, stride),
-            padding=((pad, pad), (pad, pad)), use_bias=bias, kernel_init=kernel_init,
-            bias_init=bias_init, dtype=dtype, param_dtype=jnp.float32, name=name,
-            operand_dtype=operand_dtype, impl=impl)
-
-    return conv
-
-
-@contextlib.contextmanager
-def conv_impl(impl: str, operand_dtype: Any = None) -> Iterator[None]:
-    """Every module that calls `conv` builds with `impl` inside the block (tracing time)."""
-    fn = make_conv(impl, operand_dtype)
-    saved = [m.conv for m in _CONV_USERS]
-    try:
-        for m in _CONV_USERS:
-            m.conv = fn
-        yield
-    finally:
-        for m, f in zip(_CONV_USERS, saved, strict=True):
-            m.conv = f
-
-
 def _median_time(fn: Callable[[], Any], runs: int, warmup: int = 1) -> list[float]:
     for _ in range(warmup):
         jax.block_until_ready(fn())
@@ -221,37 +186,35 @@ class Setup:
     """Everything one implementation needs for its timed calls."""
 
     def __init__(self, cfg: config_lib.Config, impl: str, batch: dict[str, jax.Array],
-                 operand_dtype: Any, infer: bool, candidates: int,
+                 infer: bool, candidates: int,
                  compiler_options: dict[str, Any] | None = None):
         self.impl = impl
         self.compiler_options = compiler_options or None
         self.rec: dict[str, Any] = {"conv_impl": impl}
+        cfg = config_lib.replace(cfg, model={"conv_impl": impl})
         tx, schedule = make_optimizer(cfg.optim, 1000)
         anchors = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
-        with conv_impl(impl, operand_dtype):
-            t0 = time.perf_counter()
-            model, state = create_train_state(cfg, tx, jax.random.key(16))
-            jax.block_until_ready(state)
-            self.rec["init_s"] = time.perf_counter() - t0
-            step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
-                                   anchors.boxes, Matcher.from_config(cfg.anchors))
-            t0 = time.perf_counter()
-            self.step = step.lower(state, batch).compile(
-                compiler_options=self.compiler_options)
-            self.rec["compile_s"] = time.perf_counter() - t0
-            self.rec["flops"] = cost_flops(self.step)
-            self.rec["xla_memory"] = memory_stats(self.step)
-            self.infer = None
+        t0 = time.perf_counter()
+        model, state = create_train_state(cfg, tx, jax.random.key(16))
+        jax.block_until_ready(state)
+        self.rec["init_s"] = time.perf_counter() - t0
+        step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
+                               anchors.boxes, Matcher.from_config(cfg.anchors))
+        t0 = time.perf_counter()
+        self.step = step.lower(state, batch).compile(compiler_options=self.compiler_options)
+        self.rec["compile_s"] = time.perf_counter() - t0
+        self.rec["flops"] = cost_flops(self.step)
+        self.rec["xla_memory"] = memory_stats(self.step)
+        self.infer = None
         self.state = state
         self.batch = batch
         # Inference is compiled after the train timings (build_infer): with its executables
         # already in the process, the same train step measured up to 30 % slower here.
-        self._infer_args = (cfg, model, anchors, batch, candidates, operand_dtype)
+        self._infer_args = (cfg, model, anchors, batch, candidates)
 
     def build_infer(self) -> None:
-        cfg, model, anchors, batch, candidates, operand_dtype = self._infer_args
-        with conv_impl(self.impl, operand_dtype):
-            self._build_infer(cfg, model, self.state, anchors, batch, candidates)
+        cfg, model, anchors, batch, candidates = self._infer_args
+        self._build_infer(cfg, model, self.state, anchors, batch, candidates)
 
     def _build_infer(self, cfg, model, state, anchors, batch, candidates):
         canvas = cfg.data.canvas
@@ -325,12 +288,11 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
         train={"batch_size": bsz},
     )
     batch = jax.device_put(synthetic_batch(cfg, bsz))
-    operand_dtype = jnp.bfloat16 if dtype == "bfloat16" else None
     setups = []
     for impl in impls:
         log(f"  build {impl} ...")
-        setups.append(Setup(cfg, impl, batch, operand_dtype, not args.no_infer,
-                            args.candidates, parse_options(args.xla_option)))
+        setups.append(Setup(cfg, impl, batch, not args.no_infer, args.candidates,
+                            parse_options(args.xla_option)))
     # First step of each: the same loss from the same parameters (a cheap parity check).
     first = {s.impl: jax.device_get(s.train_once()) for s in setups}
     load0 = loadavg()
@@ -388,7 +350,7 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
         if base is None:
             base = rec
         # The work is the same for every implementation, but cost_analysis counts a scan
-        # (fast_conv's per-offset loop) body once: the FLOPs of the first implementation
+        # (conv_impl's per-offset loop) body once: the FLOPs of the first implementation
         # listed (xla by default) are the step's FLOPs for all.
         model_flops = base.get("flops") or rec.get("flops")
         if model_flops:
@@ -434,21 +396,24 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
     cfg = config_lib.replace(base_config(args), model={"depth": depth},
                              data={"canvas": canvas})
     shapes = collect_conv_shapes(cfg, bsz)
-    od = jnp.bfloat16 if dtype == "bfloat16" else None
+    # Operands in the compute dtype, as nn.Conv's promote_dtype passes them.
+    cdt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
     rows = []
     tot = {impl: {"fwd": 0.0, "dx": 0.0, "dw": 0.0} for impl in IMPLS}
     for e in shapes:
-        x = jax.random.normal(jax.random.key(0), e["x"], jnp.float32)
-        w = jax.random.normal(jax.random.key(1), (e["k"], e["k"], e["x"][-1], e["cout"]))
+        x = jax.random.normal(jax.random.key(0), e["x"], cdt)
+        w = jax.random.normal(jax.random.key(1), (e["k"], e["k"], e["x"][-1], e["cout"]), cdt)
         p = ((e["p"], e["p"]), (e["p"], e["p"]))
-        y_shape = jax.eval_shape(lambda x, w, e=e, p=p: fast_conv.conv2d_xla(
-            x, w, e["s"], p), x, w).shape
-        g = jax.random.normal(jax.random.key(2), y_shape, jnp.float32)
+        strides = (e["s"], e["s"])
+        y_shape = jax.eval_shape(lambda x, w, strides=strides, p=p: jax.lax.conv_general_dilated(
+            x, w, strides, p, dimension_numbers=conv_impl.DIMS), x, w).shape
+        g = jax.random.normal(jax.random.key(2), y_shape, cdt)
         flops = 2.0 * np.prod(y_shape) * e["k"] ** 2 * e["x"][-1]
         rec = dict(e, y=tuple(y_shape), gflop=flops / 1e9)
         for impl in IMPLS:
-            fn = fast_conv.IMPLS[impl]
-            conv = lambda x, w, fn=fn, e=e, p=p: fn(x, w, e["s"], p, operand_dtype=od)  # noqa: E731
+            fn = conv_impl.CONV_GENERAL_DILATED[impl]
+            conv = lambda x, w, fn=fn, strides=strides, p=p: fn(  # noqa: E731
+                x, w, strides, p, dimension_numbers=conv_impl.DIMS)
             f_fwd = jax.jit(conv)
             f_dx = jax.jit(lambda x, w, g, conv=conv: jax.vjp(lambda a: conv(a, w), x)[1](g)[0])
             f_dw = jax.jit(lambda x, w, g, conv=conv: jax.vjp(lambda b: conv(x, b), w)[1](g)[0])

@@ -10,8 +10,10 @@ train   one step: forward, IoU matching of the anchors to a few boxes, focal + s
 infer   eval-mode forward, top-1000 decode and class-wise batched NMS on the same tensors
 
 Median of --runs after --warmup, at torch.set_num_threads(--threads, default: all CPUs: what
-XLA's CPU client uses); --omp-wait-policy sets OpenMP's waiting (see its help). torch is
-imported lazily; without it the script says how to get it.
+XLA's CPU client uses); --omp-wait-policy sets OpenMP's waiting (see its help). --device cuda
+runs on the GPU (cudnn.benchmark on, as XLA autotunes; every timing ends with
+torch.cuda.synchronize), --dtype bfloat16 under torch.autocast. torch is imported lazily;
+without it the script says how to get it.
 It does not import jax or distinajax, so it runs in a separate venv:
 
     python3 -m venv /tmp/torchvenv && /tmp/torchvenv/bin/pip install torch torchvision
@@ -172,6 +174,20 @@ def build(depth: int, torch, torchvision):
     return DistinaNet()
 
 
+def load_candidates(model, image, n: int, torch) -> None:
+    """A fresh init scores every anchor at the prior (0.01, under the 0.05 threshold): small
+    random output kernels and one shift of the class bias so that about `n` (anchor, class)
+    scores per image pass it, loading decode and NMS as benchmarks/bench_model.py does."""
+    with torch.no_grad():
+        for head in (model.classification, model.regression):
+            head.output.weight.normal_(0.0, 0.01)
+        model.eval()
+        cls = model(image)[0].float().reshape(image.shape[0], -1)
+        kth = cls.sort(dim=1, descending=True).values[:, max(n, 1) - 1]
+        thr = 0.05
+        model.classification.output.bias += math.log(thr / (1 - thr)) - float(kth.median())
+
+
 def encode(boxes, anchors, torch):
     aw, ah = anchors[:, 2] - anchors[:, 0], anchors[:, 3] - anchors[:, 1]
     ax, ay = anchors[:, 0] + 0.5 * aw, anchors[:, 1] + 0.5 * ah
@@ -179,14 +195,14 @@ def encode(boxes, anchors, torch):
     h = (boxes[:, 3] - boxes[:, 1]).clamp(min=1.0)
     x, y = 0.5 * (boxes[:, 0] + boxes[:, 2]), 0.5 * (boxes[:, 1] + boxes[:, 3])
     d = torch.stack([(x - ax) / aw, (y - ay) / ah, torch.log(w / aw), torch.log(h / ah)], -1)
-    return d / torch.tensor(BOX_STDS)
+    return d / torch.tensor(BOX_STDS, device=d.device)
 
 
 def loss_fn(outputs, batch, anchors, torch, torchvision):
     """Focal (alpha .25, gamma 2) + smooth L1 (beta 1/9) + Huber distance (delta .5), each
     normalised by the positives; IoU >= .5 positive, < .4 negative, in between ignored."""
     F = torch.nn.functional
-    cls, box, dist = outputs
+    cls, box, dist = (o.float() for o in outputs)  # the loss in float32 under autocast too
     total = 0.0
     for i in range(cls.shape[0]):
         gt, labels, dists = batch["boxes"][i], batch["labels"][i], batch["distances"][i]
@@ -245,13 +261,16 @@ def step_memory(fn) -> dict[str, float]:
             "step_rss_rise_mib": round(peak - before, 1)}
 
 
-def timed(fn, runs, warmup):
+def timed(fn, runs, warmup, sync=lambda: None):
+    """Seconds of each of `runs` calls after `warmup`; `sync` waits for queued GPU work."""
     for _ in range(warmup):
         fn()
+    sync()
     ts = []
     for _ in range(runs):
         t0 = time.perf_counter()
         fn()
+        sync()
         ts.append(time.perf_counter() - t0)
     return ts
 
@@ -273,6 +292,12 @@ def main() -> None:
     p.add_argument("--parts", action="store_true",
                    help="also time the inference stages as benchmarks/profile_inference.py")
     p.add_argument("--parts-only", action="store_true", help="--parts, and nothing else")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--candidates", type=int, default=300,
+                   help="(anchor, class) scores per image above the threshold, about (0: "
+                        "the fresh init's, none)")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
+                   help="bfloat16: forward and loss under torch.autocast")
     p.add_argument("--out", default="")
     args = p.parse_args()
     if args.omp_wait_policy:  # read when torch loads
@@ -281,27 +306,42 @@ def main() -> None:
     threads = args.threads or os.cpu_count()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    dev = torch.device(args.device)
+    cuda = dev.type == "cuda"
+    if cuda:
+        torch.backends.cudnn.benchmark = True  # XLA autotunes its convolutions too
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+
+    def autocast():
+        return torch.autocast(device_type=dev.type, dtype=torch.bfloat16,
+                              enabled=args.dtype == "bfloat16")
+
     rows = []
     meta = {"date": dt.datetime.now().isoformat(timespec="seconds"),
             "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
             "host": platform.node(), "torch": torch.__version__,
             "torchvision": torchvision.__version__, "threads": threads,
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+            "device": args.device, "dtype": args.dtype,
             "load_start": [round(x, 2) for x in os.getloadavg()]}
     for depth in args.depths:
         for cv in args.canvas:
             h, w = (int(v) for v in cv.lower().split("x"))
             for bsz in args.batch:
                 load0 = [round(x, 2) for x in os.getloadavg()]
-                model = build(depth, torch, torchvision)
-                anchors = anchors_for((h, w), torch)
-                batch = synthetic((h, w), bsz, torch)
+                model = build(depth, torch, torchvision).to(dev)
+                anchors = anchors_for((h, w), torch).to(dev)
+                batch = {k: v.to(dev) for k, v in synthetic((h, w), bsz, torch).items()}
+                if args.candidates:
+                    load_candidates(model, batch["image"], args.candidates, torch)
                 opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
                 def train_step(model=model, opt=opt, batch=batch, anchors=anchors):
                     model.train()
                     opt.zero_grad(set_to_none=True)
-                    loss = loss_fn(model(batch["image"]), batch, anchors, torch, torchvision)
+                    with autocast():
+                        loss = loss_fn(model(batch["image"]), batch, anchors, torch,
+                                       torchvision)
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1)
                     opt.step()
@@ -309,14 +349,15 @@ def main() -> None:
 
                 def infer(model=model, batch=batch, anchors=anchors):
                     model.eval()
-                    with torch.inference_mode():
+                    with torch.inference_mode(), autocast():
                         cls, box, dist = model(batch["image"])
+                        cls, box, dist = cls.float(), box.float(), dist.float()
                         b, n, k = cls.shape
                         top, idx = cls.reshape(b, -1).topk(min(1000, n * k), 1)
                         out = []
                         for i in range(b):
                             a_idx, lab = idx[i] // k, idx[i] % k
-                            d = box[i][a_idx] * torch.tensor(BOX_STDS)
+                            d = box[i][a_idx] * torch.tensor(BOX_STDS, device=box.device)
                             an = anchors[a_idx]
                             aw, ah = an[:, 2] - an[:, 0], an[:, 3] - an[:, 1]
                             cx = an[:, 0] + 0.5 * aw + d[:, 0] * aw
@@ -346,7 +387,7 @@ def main() -> None:
                         prev = 0.0
                         print(f"torch ResNet-{depth} {cv} batch {bsz}")
                         for name, fn in stages.items():
-                            t = statistics.median(timed(fn, args.runs, args.warmup))
+                            t = statistics.median(timed(fn, args.runs, args.warmup, sync))
                             parts[name] = t
                             print(f"  {name:28s} {t * 1e3:8.1f} ms  (stage "
                                   f"{1e3 * (t - prev):7.1f} ms)", flush=True)
@@ -355,15 +396,16 @@ def main() -> None:
                     rows.append({"depth": depth, "canvas": cv, "batch": bsz,
                                  "infer_parts_cumulative_s": parts})
                     continue
-                t_train = timed(train_step, args.runs, args.warmup)
+                t_train = timed(train_step, args.runs, args.warmup, sync)
                 mem = step_memory(train_step)  # after warm-up: Adam's state exists
                 rec = {"depth": depth, "canvas": cv, "batch": bsz, "framework": "torch",
+                       "device": args.device, "dtype": args.dtype,
                        "threads": threads, "train_s": statistics.median(t_train),
                        "train_runs": t_train, **mem}
                 if parts:
                     rec["infer_parts_cumulative_s"] = parts
                 if not args.no_infer:
-                    t_inf = timed(infer, args.runs, args.warmup)
+                    t_inf = timed(infer, args.runs, args.warmup, sync)
                     rec.update(infer_s=statistics.median(t_inf), infer_runs=t_inf)
                 rec.update(train_img_s=bsz / rec["train_s"],
                            process_peak_rss_mib=resource.getrusage(

@@ -57,12 +57,20 @@ def train_main(argv: list[str] | None = None) -> int:
     from distinajax.training.loop import train_and_evaluate
 
     summary = train_and_evaluate(cfg, workdir, resume=args.resume, overwrite=args.overwrite)
+    import jax
+
+    if jax.process_index() > 0:  # several processes: process 0 reports
+        return 0
     v = summary.get("last_validation", {})
     best = summary["best"]
     print(f"done: {summary['steps']} steps; last validation mAP {v.get('val/mAP')}, "
           f"MAE {v.get('val/protocol_mae')} m (matched detections); best "
           f"{best.get('best')} at step {best.get('best_step')}")
-    if not args.no_eval:
+    if not args.no_eval and jax.process_count() > 1:
+        # evaluate.py is a one-process tool; the test split is small next to training.
+        print(f"several processes: evaluate the test split with one process: python "
+              f"evaluate.py --workdir {workdir} --checkpoint best --split test")
+    elif not args.no_eval:
         from distinajax.evaluation.runner import evaluate_run
 
         evaluate_run(workdir, checkpoint="best", split="test")

@@ -32,9 +32,12 @@ KITTI_CLASSES = (
 
 DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
-CONV_IMPLS = ("xla", "matmul_wgrad", "auto")  # fast_conv.IMPLS, and "auto"
+CONV_IMPLS = ("xla", "matmul_wgrad", "auto")  # models/conv_impl.CONV_GENERAL_DILATED, and "auto"
 DISTANCE_HEADS = ("base", "deep", "bottleneck", "cbam", "dynamicbranching")
 VARIANTS = ("distinanet", "bboxext", "retinanet")
+# model.distance_uncertainty: the distribution whose log-scale the distance head also predicts
+# (distinajax.losses.DISTANCE_NLLS); "none" is the paper's model.
+DISTANCE_UNCERTAINTIES = ("none", "laplace", "gaussian")
 DTYPES = ("float32", "bfloat16")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
@@ -42,6 +45,8 @@ SCHEDULES = ("constant", "cosine")
 # Names of distinajax.losses.DISTANCE_LOSSES (kept here so configs import no jax; a test
 # checks both lists agree).
 DISTANCE_LOSS_NAMES = ("huber", "l1", "l2", "logcosh", "smoothl1")
+# eval.nms: where NMS runs (distinajax.nms.resolve_nms).
+NMS_SETTINGS = ("auto", "device", "host")
 
 
 class ConfigError(UsageError, ValueError):
@@ -111,10 +116,15 @@ class ModelConfig:
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
     backbone_weights: str = ""
     dtype: str = "float32"  # compute dtype; parameters stay float32
-    # xla | matmul_wgrad (weight gradients as plain matmuls, models/fast_conv.py: the same
+    # xla | matmul_wgrad (weight gradients as plain matmuls, models/conv_impl.py: the same
     # parameters and numerics to round-off, 1.5-1.7x faster training on CPU at 320x1024,
     # docs/performance.md) | auto (matmul_wgrad on CPU, xla elsewhere).
     conv_impl: str = "xla"
+    # none | laplace | gaussian: the distance head also predicts a log-scale per anchor
+    # (sigma in metres) and the distance loss is that distribution's NLL (losses.py).
+    distance_uncertainty: str = "none"
+    # initial sigma (metres) of the log-scale output: its bias is log of this value
+    distance_sigma_init: float = 3.0
 
     def __post_init__(self) -> None:
         _check_choice("model", "depth", self.depth, DEPTHS)
@@ -123,6 +133,13 @@ class ModelConfig:
         _check_choice("model", "variant", self.variant, VARIANTS)
         _check_choice("model", "dtype", self.dtype, DTYPES)
         _check_choice("model", "conv_impl", self.conv_impl, CONV_IMPLS)
+        _check_choice("model", "distance_uncertainty", self.distance_uncertainty,
+                      DISTANCE_UNCERTAINTIES)
+        if self.distance_uncertainty != "none" and self.variant == "retinanet":
+            raise ConfigError(
+                f"model.distance_uncertainty={self.distance_uncertainty!r} needs a distance "
+                "head, which model.variant=retinanet has not; set model.variant=distinanet "
+                "or bboxext, or model.distance_uncertainty=none")
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(
@@ -132,7 +149,8 @@ class ModelConfig:
             raise ConfigError(f"model.levels={levels!r} must be strictly increasing")
         _check_range("model", self, {
             "num_classes": ">=1", "fpn_channels": ">=1", "head_channels": ">=1",
-            "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)"})
+            "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)",
+            "distance_sigma_init": ">0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,8 +300,12 @@ class EvalConfig:
     distance_bin: float = 5.0
     batch_size: int = 4
     max_frames: int = 0  # 0: the whole split
+    # NMS of evaluation and predict: on the device (distinajax.nms), on the host (OpenCV),
+    # or auto: per backend, whichever measured at least as fast (distinajax.nms.AUTO_NMS).
+    nms: str = "auto"
 
     def __post_init__(self) -> None:
+        _check_choice("eval", "nms", self.nms, NMS_SETTINGS)
         _check_range("eval", self, {
             "score_threshold": "[0,1]", "nms_iou": "[0,1]", "max_detections": ">=1",
             "pre_nms_topk": ">=1", "match_iou": "(0,1]", "distance_bin": ">0",

@@ -79,8 +79,8 @@ def _export_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(
         prog=f"{PROG} export",
-        description="Export a run's inference function (forward + top-k decode) with "
-                    "jax.export; NMS stays on the host.")
+        description="Export a run's whole inference (forward, top-k decode, class-wise "
+                    "device NMS at the run's eval thresholds) with jax.export.")
     p.add_argument("--workdir", required=True, help="run folder (train.py or convert)")
     p.add_argument("--out", required=True, help="output file, e.g. model.jaxexport")
     p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
@@ -88,7 +88,8 @@ def _export_parser() -> argparse.ArgumentParser:
                    help="comma-separated jax.export platforms, of "
                         f"{', '.join(EXPORT_PLATFORMS)} (default cpu,cuda)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override an eval field, e.g. eval.pre_nms_topk=500")
+                   help="override an eval field, e.g. eval.pre_nms_topk=500 or "
+                        "eval.score_threshold=0.3 (baked into the export's NMS)")
     return p
 
 
@@ -199,14 +200,16 @@ def export_main(argv: Sequence[str], log=print) -> int:
     try:
         config = config_lib.load(Path(args.workdir) / "config.json")
         config = config_lib.apply_overrides(config, args.set)
-        config, model, state, step = restore_run(args.workdir, args.checkpoint, config)
-        path = export_inference(state.variables(), config, args.out, platforms=platforms,
+        config, model, variables, step = restore_run(args.workdir, args.checkpoint, config)
+        path = export_inference(variables, config, args.out, platforms=platforms,
                                 model=model)
     except (UserError, ConfigError, FileNotFoundError, ValueError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     log(f"exported {args.workdir} step {step} for {list(platforms)} -> {path} "
-        f"(canvas {tuple(config.data.canvas)}, batch size symbolic)")
+        f"(canvas {tuple(config.data.canvas)}, batch size symbolic; device NMS: score > "
+        f"{config.eval.score_threshold}, IoU {config.eval.nms_iou}, "
+        f"{config.eval.max_detections} per image)")
     return 0
 
 

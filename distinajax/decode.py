@@ -1,7 +1,8 @@
 """Decoding on the device: sigmoid, top-k over (anchor, class) and box decode.
 
 Jitted and batched with fixed sizes, so it runs inside an exported function too. What it
-keeps goes to NMS (`evaluation/postprocess.py` on the host).
+keeps goes to NMS (`distinajax.nms` on the device, or `evaluation/postprocess.py` on the
+host).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distinajax.boxes import BoxCoder
+from distinajax.losses import sigma_from_log_scale
 
 
 def make_decode_fn(
@@ -23,7 +25,9 @@ def make_decode_fn(
     pre_nms_topk: int = 1000,
 ) -> Callable[[dict[str, jax.Array]], dict[str, jax.Array]]:
     """-> jitted fn(outputs) -> {boxes [B, T, 4] canvas px, scores [B, T], labels [B, T],
-    distances [B, T], levels [B, T]}, T = min(pre_nms_topk, A * K), sorted by score.
+    distances [B, T], levels [B, T]}, T = min(pre_nms_topk, A * K), sorted by score, and
+    sigmas [B, T] (metres: b for Laplace, s for Gaussian) when the outputs hold
+    distance_log_scale (`model.distance_uncertainty`).
     Outputs without `distance` (a RetinaNet) decode to NaN distances: the metrics leave
     non-finite pairs out (None), predict writes null and paints '? m'."""
     anchors_j = jnp.asarray(anchors)
@@ -44,12 +48,16 @@ def make_decode_fn(
             dist = jnp.take_along_axis(outputs["distance"], anchor_idx, axis=1)
         else:
             dist = jnp.full(anchor_idx.shape, jnp.nan, jnp.float32)
-        return {
+        out = {
             "boxes": boxes,
             "scores": jax.nn.sigmoid(top),
             "labels": label.astype(jnp.int32),
             "distances": dist.astype(jnp.float32),
             "levels": levels_j[anchor_idx],
         }
+        if "distance_log_scale" in outputs:  # the same clamp as the loss: one meaning of sigma
+            log_s = jnp.take_along_axis(outputs["distance_log_scale"], anchor_idx, axis=1)
+            out["sigmas"] = sigma_from_log_scale(log_s.astype(jnp.float32))
+        return out
 
     return decode

@@ -3,12 +3,17 @@
 Distance losses are elementwise `(pred, target) -> loss`, with the same shape as `pred`.
 `DISTANCE_LOSSES` maps config names to them; `resolve_distance_loss` also takes any callable
 or an import path `"package.module:function"`.
+
+With `model.distance_uncertainty` laplace|gaussian the distance term is instead the negative
+log-likelihood of the target under the predicted distribution (`DISTANCE_NLLS`, elementwise
+`(pred, target, log_scale) -> loss`), weighted by the same gamma (`loss.distance_weight`).
 """
 
 from __future__ import annotations
 
 import functools
 import importlib
+import math
 from collections.abc import Callable
 
 import jax
@@ -18,6 +23,45 @@ import optax
 from distinajax.config import ConfigError
 
 DistanceLoss = Callable[[jax.Array, jax.Array], jax.Array]
+DistanceNLL = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+# The predicted log-scale is clamped to [log 0.1 m, log 150 m] in the loss and in the decode
+# (so sigma means the same in both). Below 0.1 m a scale is finer than KITTI's labels are
+# accurate, and the NLL's gradient grows as 1/b (1/s^2): the floor bounds it at 10x (100x) the
+# plain L1 (L2) gradient, so one lucky near-exact anchor cannot blow up a step. 150 m is above
+# every KITTI distance (labels end near 90 m): a wider scale only says "no idea". Outside the
+# range the gradient w.r.t. the log-scale is 0 (a hard clip); the head starts at
+# log(model.distance_sigma_init), inside it.
+LOG_SCALE_MIN = math.log(0.1)
+LOG_SCALE_MAX = math.log(150.0)
+
+
+def clamp_log_scale(log_scale: jax.Array) -> jax.Array:
+    """log-scale (log metres), any shape -> clipped to [LOG_SCALE_MIN, LOG_SCALE_MAX]."""
+    return jnp.clip(log_scale, LOG_SCALE_MIN, LOG_SCALE_MAX)
+
+
+def sigma_from_log_scale(log_scale: jax.Array) -> jax.Array:
+    """log-scale -> sigma in metres (b for Laplace, s for Gaussian), after the clamp."""
+    return jnp.exp(clamp_log_scale(log_scale))
+
+
+def laplace_nll(pred: jax.Array, target: jax.Array, log_scale: jax.Array) -> jax.Array:
+    """|d - d*| / b + log b, b = exp(clamped log_scale); the constant log 2 is dropped.
+    Its gradient w.r.t. log b, 1 - |d - d*| / b, is 0 at b = |d - d*|."""
+    s = clamp_log_scale(log_scale)
+    return jnp.abs(pred - target) * jnp.exp(-s) + s
+
+
+def gaussian_nll(pred: jax.Array, target: jax.Array, log_scale: jax.Array) -> jax.Array:
+    """(d - d*)^2 / (2 s^2) + log s, s = exp(clamped log_scale); the constant
+    0.5 log(2 pi) is dropped. Its gradient w.r.t. log s, 1 - (d - d*)^2 / s^2, is 0 at
+    s^2 = (d - d*)^2."""
+    s = clamp_log_scale(log_scale)
+    return 0.5 * jnp.square(pred - target) * jnp.exp(-2.0 * s) + s
+
+
+DISTANCE_NLLS: dict[str, DistanceNLL] = {"laplace": laplace_nll, "gaussian": gaussian_nll}
 
 
 def l1_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
@@ -96,6 +140,7 @@ def detection_loss(
     focal_alpha: float = 0.25,
     focal_gamma: float = 2.0,
     box_beta: float = 1.0 / 9.0,
+    distance_nll: DistanceNLL | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The DistinaNet loss L_cls + L_box + gamma * L_dist over a batch.
 
@@ -108,6 +153,8 @@ def detection_loss(
     the distance loss averaged over positives. Batch: cls and box averaged over images, the
     distance over images that have positives. An image without objects gives box and
     distance terms of exactly 0.
+    With `distance_nll` (DISTANCE_NLLS) the outputs must hold distance_log_scale [B, A] and
+    the distance term is that NLL in place of `distance_loss`, averaged the same way.
     """
     logits = outputs["cls_logits"].astype(jnp.float32)
     labels = targets["labels"]
@@ -132,7 +179,18 @@ def detection_loss(
         # cannot produce NaN there: a NaN times a zero weight would still poison the gradient.
         pred_d = jnp.where(pos, outputs["distance"].astype(jnp.float32), 1.0)
         tgt_d = jnp.where(pos, targets["distance"], 1.0)
-        dist_err = distance_loss(pred_d, tgt_d)
+        has_scale = "distance_log_scale" in outputs
+        if has_scale != (distance_nll is not None):
+            raise ValueError(
+                "the model predicts a distance log-scale but the loss has no distance_nll"
+                if has_scale else "distance_nll is set but the outputs have no "
+                "distance_log_scale; build both from one config (make_detection_loss("
+                "loss_cfg, uncertainty=config.model.distance_uncertainty))")
+        if distance_nll is not None:
+            log_s = jnp.where(pos, outputs["distance_log_scale"].astype(jnp.float32), 0.0)
+            dist_err = distance_nll(pred_d, tgt_d, log_s)
+        else:
+            dist_err = distance_loss(pred_d, tgt_d)
         dist_per_image = jnp.sum(dist_err * posf, axis=1) / denom
         has_pos = (num_pos > 0).astype(jnp.float32)
         dist = jnp.sum(dist_per_image * has_pos) / jnp.maximum(jnp.sum(has_pos), 1.0)
@@ -145,8 +203,15 @@ def detection_loss(
     return total, terms
 
 
-def make_detection_loss(loss_cfg, distance_loss: str | DistanceLoss | None = None):
-    """Binds a LossConfig (and optionally a distance-loss override) into `detection_loss`."""
+def make_detection_loss(
+    loss_cfg, distance_loss: str | DistanceLoss | None = None, *, uncertainty: str = "none"
+):
+    """Binds a LossConfig (and optionally a distance-loss override) into `detection_loss`.
+    `uncertainty` (model.distance_uncertainty): "none", or a DISTANCE_NLLS name whose NLL
+    then replaces the distance loss (which is still resolved, so a bad name fails early)."""
+    if uncertainty != "none" and uncertainty not in DISTANCE_NLLS:
+        raise ConfigError(f"model.distance_uncertainty={uncertainty!r} is not valid; choose "
+                          f"one of {['none', *DISTANCE_NLLS]}")
     fn = resolve_distance_loss(
         distance_loss if distance_loss is not None else loss_cfg.distance_loss,
         huber_delta=loss_cfg.huber_delta,
@@ -159,4 +224,5 @@ def make_detection_loss(loss_cfg, distance_loss: str | DistanceLoss | None = Non
         focal_alpha=loss_cfg.focal_alpha,
         focal_gamma=loss_cfg.focal_gamma,
         box_beta=loss_cfg.box_beta,
+        distance_nll=DISTANCE_NLLS.get(uncertainty),
     )

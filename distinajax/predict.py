@@ -1,8 +1,8 @@
 """Run a trained model on images, folders, globs or videos; paint and log the detections.
 
     python -m distinajax.predict --workdir RUN [--checkpoint best] INPUTS... --out DIR
-        [--score 0.3] [--nms-iou 0.5] [--max-detections 100] [--batch N] [--show-gt]
-        [--max-frames N] [--jsonl predictions.jsonl]
+        [--score 0.3] [--nms-iou 0.5] [--max-detections 100] [--nms auto|device|host]
+        [--batch N] [--show-gt] [--max-frames N] [--jsonl predictions.jsonl]
 
 INPUTS are image files, folders (their images and videos, not recursive), glob patterns
 ("frames/*.png", quoted) or video files (.mp4, .avi, .mov, .mkv). For each image an
@@ -13,14 +13,17 @@ object per image or video frame:
     {"source": path, "kind": "image" | "video", "frame": index (0 for images),
      "height": h, "width": w, "output": annotated file,
      "detections": [{"box": [x1, y1, x2, y2] original px, "class": name, "label": id,
-                     "score": s, "distance": metres, "level": FPN level}, ...],
+                     "score": s, "distance": metres, "level": FPN level,
+                     "sigma": metres (only with model.distance_uncertainty: the Laplace
+                     scale b or the Gaussian s)}, ...],
      "ground_truth": [...]  (with --show-gt, when ../label_2/<stem>.txt exists)}
 
 The network sees exactly what evaluation feeds it: `pipeline.preprocess_image` (resize,
 ImageNet normalisation, zero padding to the run's canvas) on RGB pixels, video frames
 included. Images go through the jitted model in batches of the run's eval batch size (the
-last batch padded), then the device decode (`make_decode_fn`) and host NMS (`to_detections`)
-that `evaluate.py` uses. Nothing opens a window.
+last batch padded), then the device decode (`make_decode_fn`) and the NMS that `evaluate.py`
+uses: on the device (`distinajax.nms`) or on the host (`to_detections`), as eval.nms or
+--nms says. Nothing opens a window.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distinajax.anchors import AnchorGenerator
+from distinajax.config import NMS_SETTINGS
 from distinajax.data.pipeline import preprocess_image
 from distinajax.decode import make_decode_fn
 from distinajax.errors import cli_entry
@@ -47,6 +51,7 @@ from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
 from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_predict_fn
+from distinajax.nms import resolve_nms, with_device_nms
 from distinajax.runs.folder import restore_run
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -159,8 +164,9 @@ class Predictor:
         nms_iou: float = 0.5,
         max_detections: int = 100,
         batch_size: int | None = None,
+        nms: str | None = None,
     ):
-        self.config, model, state, self.step = restore_run(workdir, checkpoint)
+        self.config, model, variables, self.step = restore_run(workdir, checkpoint)
         self.checkpoint = checkpoint
         self.class_names = list(self.config.data.classes)
         self.canvas = tuple(self.config.data.canvas)
@@ -172,10 +178,16 @@ class Predictor:
         self.max_detections = int(max_detections)
         anchors = AnchorGenerator.from_config(self.config.anchors, self.config.model.levels)(
             self.canvas)
-        self._variables = state.variables()
+        self._variables = variables
         self._forward = make_predict_fn(model)
         self._decode = make_decode_fn(anchors.boxes, anchors.levels, self.canvas,
                                       pre_nms_topk=self.config.eval.pre_nms_topk)
+        # nms: 'auto' | 'device' | 'host', default the run's eval.nms (distinajax.nms).
+        self.nms = resolve_nms(nms or self.config.eval.nms)
+        if self.nms == "device":
+            self._decode = with_device_nms(
+                self._decode, score_threshold=self.score_threshold,
+                iou_threshold=self.nms_iou, max_detections=self.max_detections)
 
     def preprocess(self, image_rgb: np.ndarray) -> tuple[np.ndarray, float]:
         """[h, w, 3] uint8 RGB -> ([H, W, 3] float32 canvas, scale): the eval transform."""
@@ -245,6 +257,8 @@ def detection_records(det: Detections, class_names: Sequence[str]) -> list[dict[
             "distance": _r(det.distances[i], 3),
             "level": int(det.levels[i]),
         })  # fmt: skip
+        if det.sigmas is not None:  # model.distance_uncertainty: b (Laplace) / s (Gaussian)
+            out[-1]["sigma"] = _r(det.sigmas[i], 3)
     return out
 
 
@@ -384,6 +398,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nms-iou", type=float, default=0.5, help="NMS IoU threshold (default 0.5)")
     p.add_argument("--max-detections", type=int, default=100,
                    help="detections kept per image after NMS (default 100)")
+    p.add_argument("--nms", choices=NMS_SETTINGS, default=None,
+                   help="where NMS runs (default: the run's eval.nms; auto: per backend, "
+                        "whichever measured faster)")
     p.add_argument("--batch", type=int, default=None,
                    help="images per forward pass (default: the run's eval.batch_size)")
     p.add_argument("--max-frames", type=int, default=0,
@@ -410,7 +427,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         predictor = Predictor(args.workdir, checkpoint, score_threshold=args.score,
                               nms_iou=args.nms_iou, max_detections=args.max_detections,
-                              batch_size=args.batch)
+                              batch_size=args.batch, nms=args.nms)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

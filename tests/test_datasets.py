@@ -141,7 +141,8 @@ def test_truncated_real_png_is_skipped(shared_data, tmp_path):
             shutil.copyfile(sample / sub / f"{i}{ext}", root / sub / f"{i}{ext}")
     path = root / "image_2" / f"{ids[1]}.png"
     path.write_bytes(path.read_bytes()[:-4096])  # the last 4 KB of pixel data missing
-    from distinajax.data.kitti import read_image_size, read_kitti
+    from distinajax.data.images import read_image_size
+    from distinajax.data.kitti import read_kitti
 
     assert read_image_size(path) == (375, 1242)  # the header alone looks fine
     frames, summary = read_kitti(root, on_error="collect")

@@ -1,4 +1,5 @@
-"""jax.export of the inference function: same outputs as the model path, symbolic batch."""
+"""jax.export of the whole inference (forward, decode, device NMS): the same detections as the
+model path and the host NMS, symbolic batch, cpu and cuda lowered, the format checked."""
 
 from __future__ import annotations
 
@@ -21,19 +22,23 @@ def _config() -> config_lib.Config:
                                      head_channels=16, head_convs=1, num_classes=3,
                                      distance_head="base"),
         data=config_lib.DataConfig(canvas=(64, 64), classes=("a", "b", "c")),
-        eval=config_lib.EvalConfig(pre_nms_topk=50),
+        # Score threshold 0: random weights score near 0.5 or anywhere, and NMS must have
+        # candidates; D = 20 < T = 50, so the NMS truncates.
+        eval=config_lib.EvalConfig(pre_nms_topk=50, max_detections=20, score_threshold=0.0),
     )
 
 
 def _variables(cfg, seed=0):
+    """The model's own random init, with the zero-initialised output convolutions of the
+    classification and box heads drawn at random too: scores spread over (0, 1) and boxes
+    move off the anchors, so NMS keeps some candidates and suppresses others."""
     rng = np.random.default_rng(seed)
-
-    def one(path, s):
-        if path[-1].key == "var":
-            return rng.uniform(0.5, 1.5, s.shape).astype(np.float32)
-        return rng.normal(0, 0.3, s.shape).astype(np.float32)
-
-    return jax.tree_util.tree_map_with_path(one, model_variables(cfg, abstract=True))
+    variables = jax.device_get(model_variables(cfg, jax.random.key(seed)))
+    for head, std in (("classification", 0.3), ("regression", 0.1)):
+        out = variables["params"][head]["output"]
+        out["kernel"] = rng.normal(0, std, out["kernel"].shape).astype(np.float32)
+        out["bias"] = rng.normal(0, 0.5, out["bias"].shape).astype(np.float32)
+    return variables
 
 
 @pytest.fixture(scope="module")
@@ -51,13 +56,14 @@ def test_exported_matches_model_path(exported):
     ref = jax.device_get(jax.jit(make_inference_fn(cfg))(variables, images))
     out2 = jax.device_get(model(images))
     out1 = jax.device_get(model(images[:1]))  # the same export, another batch size
-    assert set(out2) == {"boxes", "scores", "labels", "distances", "levels"}
+    assert set(out2) == {"boxes", "scores", "labels", "distances", "levels", "valid"}
     for k in out2:
         assert out2[k].shape[0] == 2 and out1[k].shape[0] == 1
-        assert out2[k].shape[1] == 50
+        assert out2[k].shape[1] == 20
         np.testing.assert_allclose(out2[k], ref[k], rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(out1[k], ref[k][:1], rtol=1e-5, atol=1e-5)
-    assert out2["labels"].dtype == np.int32
+    assert out2["labels"].dtype == np.int32 and out2["valid"].dtype == bool
+    assert out2["valid"].all()  # 50 candidates at threshold 0: 20 kept per image
     assert set(np.unique(out2["levels"])) <= {3, 4}
 
 
@@ -68,19 +74,68 @@ def test_export_metadata_and_checks(exported):
     assert model.config == cfg
     batch_dim = model.exported.in_avals[-1].shape[0]
     assert jax.export.is_symbolic_dim(batch_dim)
-    assert model.meta["outputs"]["boxes"] == "float32[b,50,4]"
+    assert model.meta["outputs"]["boxes"] == "float32[b,20,4]"
+    assert model.meta["outputs"]["valid"] == "bool[b,20]"
+    assert model.meta["format"] == "distinajax.jaxexport/2"
+    assert model.meta["nms"]["max_detections"] == 20
     with pytest.raises(ValueError, match=r"\[B, 64, 64, 3\]"):
         model(images[:, :32])
 
 
-def test_host_nms_after_export(exported):
+def test_exported_detections_equal_the_host_nms_path(exported):
+    """The reloaded artifact (device NMS inside) gives the detections of the Python path
+    with the OpenCV host NMS: forward, decode, `to_detections` at the same thresholds."""
+    from distinajax.anchors import AnchorGenerator
+    from distinajax.decode import make_decode_fn
     from distinajax.evaluation.postprocess import to_detections
+    from distinajax.models import build_model
 
-    _, _, _, model, images = exported
-    decoded = jax.device_get(model(images))
-    dets = to_detections(decoded, np.ones(2), np.full((2, 2), 64), score_threshold=0.0,
-                         max_detections=10)
-    assert len(dets) == 2 and all(0 < len(d) <= 10 for d in dets)
+    cfg, variables, _, model, images = exported
+    ec = cfg.eval
+    anchors = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
+    decode = make_decode_fn(anchors.boxes, anchors.levels, cfg.data.canvas,
+                            pre_nms_topk=ec.pre_nms_topk)
+    net = build_model(cfg.model, cfg.anchors.num_anchors)
+    forward = jax.jit(lambda v, x: net.apply(v, x, train=False))
+    decoded = jax.device_get(decode(forward(variables, images)))
+    scales, sizes = np.array([1.0, 0.5]), np.array([[64, 64], [128, 100]])
+    host = to_detections(decoded, scales, sizes, score_threshold=ec.score_threshold,
+                         iou_threshold=ec.nms_iou, max_detections=ec.max_detections)
+    device = to_detections(jax.device_get(model(images)), scales, sizes)
+    for h, d in zip(host, device, strict=True):
+        assert len(h) == len(d) == ec.max_detections
+        np.testing.assert_array_equal(d.labels, h.labels)
+        np.testing.assert_array_equal(d.levels, h.levels)
+        np.testing.assert_allclose(d.scores, h.scores, rtol=1e-6)
+        np.testing.assert_allclose(d.boxes, h.boxes, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(d.distances, h.distances, rtol=1e-5, atol=1e-5)
+
+
+def test_cuda_lowering_carries_the_nms(exported):
+    """The cuda half of the artifact lowers here without a GPU and holds the NMS loop."""
+    _, _, _, model, _ = exported
+    assert "cuda" in model.exported.platforms
+    assert "stablehlo.while" in model.exported.mlir_module()
+
+
+def test_old_format_is_a_clear_one_line_error(exported, tmp_path):
+    """A /1 file (no NMS inside) is refused in one line that says how to re-export."""
+    import json
+
+    _, _, path, _, _ = exported
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays["__meta__"].tobytes().decode())
+    for fmt, expect in (("distinajax.jaxexport/1", "no longer read; re-export"),
+                        ("something/9", "unknown export format")):
+        meta["format"] = fmt
+        arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+        old = tmp_path / f"{fmt.replace('/', '_')}.jaxexport"
+        with open(old, "wb") as f:
+            np.savez(f, **arrays)
+        with pytest.raises(ValueError, match=expect) as e:
+            load_exported(old)
+        assert str(old) in str(e.value) and "\n" not in str(e.value)
 
 
 def test_cli_export_from_run_folder(exported, tmp_path, monkeypatch):

@@ -767,7 +767,7 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
                                 "frozen"], log=logs.append) == 0
     assert "variant=retinanet" in logs[0]
     plain_cfg, _, plain_state, _ = restore_run(plain, "best")
-    assert plain_cfg.model.variant == "retinanet" and "distance" not in plain_state.params
+    assert plain_cfg.model.variant == "retinanet" and "distance" not in plain_state["params"]
     logs.clear()
     argv = [str(src), "--out", str(out), "--config", "tiny", "--norm", "frozen",
             "--variant", "distinanet"]
@@ -783,7 +783,7 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     init = init_variables_from(out, config, tmpl, log=msgs.append)
     np.testing.assert_array_equal(init["params"]["fpn"]["P5_1"]["kernel"],
                                   sd["fpn.P5_1.weight"].transpose(2, 3, 1, 0))
-    assert same_tree(init["params"]["backbone"], state.params["backbone"])
+    assert same_tree(init["params"]["backbone"], state["params"]["backbone"])
     assert same_tree(init["params"]["distance"], tmpl["params"]["distance"])
     assert "plain RetinaNet" in msgs[0]
     run_cfg = config
@@ -812,7 +812,7 @@ def test_cli_takes_an_imagenet_checkpoint_without_backbone_only(narrow, tmp_path
     assert convert.import_main(argv, log=logs.append) == 0
     assert any("backbone-only" in line for line in logs)
     _, _, state, _ = restore_run(out, "best")
-    np.testing.assert_array_equal(state.params["backbone"]["conv1"]["kernel"],
+    np.testing.assert_array_equal(state["params"]["backbone"]["conv1"]["kernel"],
                                   imagenet["conv1.weight"].transpose(2, 3, 1, 0))
     full = [str(src), "--out", str(tmp_path / "full"), "--config", "tiny", "--norm",
             "frozen", "--mode", "full"]

@@ -93,6 +93,10 @@ def test_real_sample_counts_and_values(shared_data):
         np.testing.assert_allclose(frame.boxes, [[float(v) for v in f[4:8]] for f in kept])
         np.testing.assert_allclose(frame.distances, [float(f[13]) for f in kept], rtol=1e-6)
         assert [KITTI_CLASSES[i] for i in frame.labels] == [f[0] for f in kept]
+        # Kept for KITTI's difficulty levels, exactly as written (float64, int32).
+        assert frame.truncation.dtype == np.float64 and frame.occlusion.dtype == np.int32
+        assert frame.truncation.tolist() == [float(f[1]) for f in kept]
+        assert frame.occlusion.tolist() == [int(f[2]) for f in kept]
         assert frame.ignore_boxes.shape == (len(objs) - len(kept), 4)
         assert frame.calib_p2 is not None and frame.calib_p2.shape == (3, 4)
         assert frame.calib_p2.dtype == np.float64
@@ -337,6 +341,29 @@ def test_clipping_is_applied_and_counted():
     # Without an image size nothing is clipped.
     boxes, *_ = parse_label_text(text, "x.txt")
     assert boxes[0, 0] == -5.5
+
+
+def test_truncation_and_occlusion_are_kept_per_object(tmp_path):
+    objects = [
+        "Car 0.15 0 -0.2 10 5 50 30 1.5 1.6 3.9 1 1.5 20 0.01",
+        "DontCare -1 -1 -10 60 5 70 30 -1 -1 -1 -1000 -1000 -1000 -10",
+        "Van 0.50 3 -0.2 10 5 50 30 1.5 1.6 3.9 1 1.5 20 0.01",
+        "Car nan 1.0 -0.2 10 5 50 30 1.5 1.6 3.9 1 1.5 20 0.01",  # truncation not finite
+        "Car 0.00 1.5 -0.2 10 5 50 30 1.5 1.6 3.9 1 1.5 20 0.01",  # occlusion not whole
+        "Car -1 -1 -0.2 10 5 50 30 1.5 1.6 3.9 1 1.5 20 0.01",  # as written, as the devkit
+        "Car 0.0 1e40 -0.2 10 5 50 30 1.5 1.6 3.9 1 1.5 20 0.01",  # beyond int32
+    ]
+    root = make_root(tmp_path, {"000000": "\n".join(objects)})
+    (frame,), summary = read_kitti(root)
+    assert summary.ok and frame.num_objects == 6 and frame.ignore_boxes.shape == (1, 4)
+    np.testing.assert_array_equal(frame.truncation, [0.15, 0.5, np.nan, 0.0, -1.0, 0.0])
+    assert frame.occlusion.tolist() == [0, 3, 1, 3, -1, 3]
+    # In collect mode a rejected object leaves no entry: the arrays stay aligned with boxes.
+    bad = objects[0].replace(" 20 ", " -4 ")  # z <= 0
+    root2 = make_root(tmp_path / "b", {"000000": "\n".join([bad, objects[2]])})
+    (frame,), summary = read_kitti(root2, on_error="collect")
+    assert frame.num_objects == 1 and frame.truncation.tolist() == [0.5]
+    assert frame.occlusion.tolist() == [3]
 
 
 def test_euclidean_versus_z():

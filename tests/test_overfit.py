@@ -215,7 +215,8 @@ def test_retinanet_trains_and_evaluates_without_distance(tiny_config) -> None:
     assert m["distance"] == 0.0
     assert m["loss"] == pytest.approx(m["cls"] + m["box"], rel=1e-6)
 
-    results = evaluate_frames(cfg, model, state, frames, timing=False, log=lambda _: None)
+    results = evaluate_frames(cfg, model, state.variables(), frames, timing=False,
+                              log=lambda _: None)
     assert results["mAP"] is not None
     assert results["distance_applicable"] is False
     assert "retinanet has no distance head" in results["distance_note"]

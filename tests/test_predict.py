@@ -44,7 +44,7 @@ def make_run(workdir: Path) -> Path:
     ckpt = Checkpointer(workdir / "checkpoints", metric=cfg.train.early_stop_metric,
                         mode=cfg.train.early_stop_mode)
     try:
-        ckpt.save(0, state, {}, {"step": 0}, metrics={cfg.train.early_stop_metric: 1.0})
+        ckpt.save(0, state, {"step": 0}, metrics={cfg.train.early_stop_metric: 1.0})
     finally:
         ckpt.close()
     return workdir

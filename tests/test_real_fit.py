@@ -2,7 +2,7 @@
 
 Two frames of ../shared/data/kitti_sample (000021: 8 objects at 3-32 m, three classes, two
 DontCare regions; 000002: 2 objects at 9 and 34 m) at a 128x416 canvas, ResNet-18 with group
-norm from scratch, 32-channel FPN and heads; 100 Adam steps on the real train pipeline and
+norm from scratch, 32-channel FPN and heads; 70 Adam steps on the real train pipeline and
 train step (reader, resize, anchors, matcher, losses). Then the real inference path: jitted
 forward, device decode, host NMS at the eval config's thresholds, mapped back to original
 pixels, matched by the paper protocol's VOC rule and scored by its evaluator.
@@ -21,10 +21,12 @@ objects; with 16 px, all 10 objects of these two frames have an anchor.
 
 The train step is compiled with XLA's backend optimisations (tests/conftest.py turns them
 off for the suite): 0.5 s instead of 1.3 s a step on the 2-core development machine.
-Measured there (pytest wall time for this module, CPU, 2026-12-15): 71 s with an empty
-compilation cache, 57 s with a warm one (100 steps take ~48 s of it). Over initialisation
-seeds 1, 2, 3 and 16: recall 1.0, median IoU 0.91-0.96, median relative distance error
-2-5 %, mAP 0.95-1.0.
+Measured there (CPU, 2026-12-15, other jobs running): 67-80 s of pytest wall time for
+this module. Over initialisation seeds 1, 2 and 16 at 70 steps: recall 1.0, median IoU
+0.79-0.89, median relative distance error 4.5-6.1 %, mAP 0.94-0.96, final loss 0.13x the
+first. At 50 steps the same checks fail (mAP 0.72 at seed 16, loss 0.23x): 70 is the
+shortest run measured to pass with a margin; at 100 steps (the earlier setting) median IoU
+was 0.91-0.96.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.real_data]
 
 FRAME_IDS = ("000021", "000002")
 CANVAS = (128, 416)
-STEPS = 100
+STEPS = 70
 MIN_RECALL = 0.8  # share of labelled objects with a true-positive detection (IoU >= 0.5)
 MIN_MEDIAN_IOU = 0.75  # of those detections with their objects
 MAX_MEDIAN_REL_ERR = 0.15  # |d_hat - d| / d over the true positives
@@ -94,8 +96,8 @@ def fitted():
     batches = pipeline.make_iterator(pipeline.build_train_dataset(
         frames, cfg.data, seed=cfg.train.seed, batch_size=cfg.train.batch_size))
     batch = {k: jnp.asarray(v) for k, v in next(batches).items() if k in DEVICE_KEYS}
-    # conftest.py compiles the suite without backend optimisations; this loop runs 100
-    # steps, where they pay for themselves 2.5 times over.
+    # conftest.py compiles the suite without backend optimisations; this loop runs 70
+    # steps, where they still pay for themselves (0.5 s instead of 1.3 s a step).
     step = step.lower(state, batch).compile(
         compiler_options={"xla_backend_optimization_level": 3})
     history = []

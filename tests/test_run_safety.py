@@ -13,7 +13,7 @@ from distinajax import config as config_lib
 from distinajax.cli import evaluate_main, train_main
 from distinajax.config import ConfigError
 from distinajax.errors import cli_entry
-from distinajax.training.loop import RunExistsError, prepare_workdir
+from distinajax.training.workdir import RunExistsError, prepare_workdir
 
 
 def _fake_run(folder: Path, cfg) -> Path:
@@ -82,6 +82,11 @@ def test_resume_with_a_different_config_names_the_fields(tiny_config, tiny_prese
     code = train_main(["--workdir", str(run), "--resume", "--config", "quickstart"])
     line = _one_error_line(capsys)
     assert code == 2 and "name" in line
+    # the iterator state is per worker: another worker count cannot restore it
+    code = train_main(["--workdir", str(run), "--resume", "--config", str(tiny_preset),
+                       "--set", "data.workers=2"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "data.workers" in line
     # fields documented as safe are applied
     longer = config_lib.replace(tiny_config, train={"epochs": 7})
     got = prepare_workdir(run, longer, resume=True, overwrite=False, log=lambda s: None)

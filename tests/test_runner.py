@@ -286,10 +286,14 @@ def _numbers(line: str) -> list[str]:
 
 def test_printed_tables_hold_the_numbers_of_results_json(evaluated):
     workdir, _, saved, text = evaluated
-    lines = text.splitlines()
+    everything = text.splitlines()
+    # the KITTI-level block comes after the paper protocol's tables and repeats class names
+    assert saved["difficulty"]["available"], saved["difficulty"]
+    cut = next(i for i, x in enumerate(everything) if x.startswith("KITTI level"))
+    lines, level_lines = everything[:cut], everything[cut:]
 
-    def row(prefix: str) -> list[str]:
-        (line,) = [x for x in lines if x.startswith(prefix)]
+    def row(prefix: str, where: list[str] | None = None) -> list[str]:
+        (line,) = [x for x in (lines if where is None else where) if x.startswith(prefix)]
         return _numbers(line[len(prefix):])
 
     def value(x, digits: int) -> str:
@@ -307,9 +311,14 @@ def test_printed_tables_hold_the_numbers_of_results_json(evaluated):
     for prefix, m in (("model (paper protocol", pooled),
                       ("pinhole f*H/h", saved["pinhole_baseline"]["distance"]["pooled"]),
                       ("NMS-free", saved["nms_free"])):
-        got = row(prefix)[-6:]  # the label itself may hold digits
+        got = row(prefix, everything)[-6:]  # the label itself may hold digits
         want = [value(m[k], 3) for k in ("MAE", "RMSE", "MRE", "RMSLE", "delta1")]
         assert got == [*want, f"{m['count']:.0f}"], prefix
+    for name, lv in [("all (paper)", saved), *saved["difficulty"]["levels"].items()]:
+        lp = lv["distance"]["pooled"]
+        assert row(name + " ", level_lines) == [
+            value(lv["mAP"], 4), *(value(lp[k], 4) for k in ("MAE", "MRE", "RMSE", "RMSLE")),
+            str(lv["num_tp"]), str(lv["num_gt"]), str(lv.get("num_gt_outside", 0))], name
     ms = saved["timing"]["mean_seconds_per_image"] * 1000
     assert f"inference {ms:.1f} ms/image" in text
     assert f"wrote {workdir / 'eval_test' / 'results.json'}" in text

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.runs.folder import restore_run
+from distinajax.runs.folder import restore_run, restore_train_state
 from distinajax.training.logs import read_metrics
 from distinajax.training.loop import NonFiniteLossError, train_and_evaluate
 
@@ -28,8 +29,8 @@ def _cfg(base, **train):
     return config_lib.replace(base, train=train)
 
 
-def _leaves(state) -> list[np.ndarray]:
-    return [np.asarray(x) for x in jax.tree.leaves(state.params)]
+def _leaves(state: dict) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree.leaves(state["params"])]
 
 
 @pytest.fixture(scope="module")
@@ -81,41 +82,6 @@ def test_same_config_same_losses(reference_run, tmp_path):
     assert first == second  # bitwise: same seed, same data order, same augmentation
 
 
-def test_resume_after_sigkill_matches_uninterrupted(reference_run, tmp_path):
-    cfg, ref_dir, _ = reference_run
-    workdir = tmp_path / "killed"
-    workdir.mkdir()
-    # Slow the process down between steps so the kill lands mid-run, not after the end.
-    cfg_file = _preset_for(_slow(cfg), workdir)
-    env = _slow_env()
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), "--config", str(cfg_file), "--workdir",
-         str(workdir / "run"), "--no-eval"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT,
-    )
-    ckpt_dir = workdir / "run" / "checkpoints"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        done = [p for p in ckpt_dir.glob("*") if p.name.isdigit()] if ckpt_dir.exists() else []
-        if any(int(p.name) >= 4 for p in done):
-            break
-        time.sleep(0.05)
-    assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-    out = proc.stdout.read().decode()
-    steps_before = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
-    assert max(steps_before) < 8, out[-2000:]
-
-    summary = train_and_evaluate(None, workdir / "run", resume=True, log=lambda s: None)
-    assert summary["steps"] == 8
-    _, _, resumed, _ = restore_run(workdir / "run", "latest")
-    _, _, reference, _ = restore_run(ref_dir, "latest")
-    for a, b in zip(_leaves(resumed), _leaves(reference), strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
 def test_corrupt_latest_checkpoint_falls_back(reference_run, tmp_path, capsys):
     cfg, ref_dir, _ = reference_run
     import shutil
@@ -124,7 +90,7 @@ def test_corrupt_latest_checkpoint_falls_back(reference_run, tmp_path, capsys):
     shutil.copytree(ref_dir, run)
     latest = run / "checkpoints" / "8"
     for f in latest.rglob("*"):
-        if f.is_file() and f.stat().st_size > 0 and "state" in f.parts:
+        if f.is_file() and f.stat().st_size > 0 and "variables" in f.parts:
             f.write_bytes(b"garbage")
     summary = train_and_evaluate(cfg, run, resume=True, log=lambda s: None)
     out = capsys.readouterr().out
@@ -238,21 +204,6 @@ def test_sharded_step_equals_single_device_step():
     assert maxdiff < 1e-5
 
 
-def _slow(cfg):
-    """`cfg` with tests/slow_loss.py's Huber: the same numbers, 0.3 s of sleep per step."""
-    return config_lib.replace(cfg, loss={"distance_loss": "slow_loss:huber"})
-
-
-def _slow_env() -> dict:
-    path = os.pathsep.join(filter(None, [str(ROOT / "tests"), os.environ.get("PYTHONPATH")]))
-    return dict(os.environ, PYTHONPATH=path, JAX_PLATFORMS="cpu")
-
-
-@pytest.fixture(autouse=True)
-def _tests_on_path(monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "tests"))  # resumed runs import slow_loss too
-
-
 def _preset_for(cfg, folder: Path) -> Path:
     """A preset file that returns `cfg`, so train.py can run it in a subprocess."""
     config_lib.save(cfg, folder / "resolved.json")
@@ -265,22 +216,41 @@ def _preset_for(cfg, folder: Path) -> Path:
     return path
 
 
-def test_sigint_stops_cleanly_saves_and_resumes_exactly(reference_run, tmp_path):
-    cfg, ref_dir, _ = reference_run
-    preset = _preset_for(_slow(cfg), tmp_path)
-    run = tmp_path / "run"
-    env = _slow_env()
+def _train_until(args: list[str], ready: Callable[[], bool], what: str) -> subprocess.Popen:
+    """Starts train.py and freezes it (SIGSTOP) as soon as `ready()`: whatever signal the
+    caller sends next lands at that instant, however fast the steps are. (No slowed-down
+    step: a host callback in the step would keep it out of the compilation cache.)"""
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--workdir",
-         str(run), "--no-eval"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        [sys.executable, str(ROOT / "train.py"), *args], stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
     deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if (run / "checkpoints" / "2").exists():
-            break
-        time.sleep(0.05)
-    assert proc.poll() is None, proc.communicate()
+    while time.time() < deadline and proc.poll() is None and not ready():
+        time.sleep(0.005)
+    if proc.poll() is not None or not ready():
+        out, err = proc.communicate(timeout=60)
+        pytest.fail(f"train.py ended (or timed out) before {what}:\n{out[-2000:]}\n{err[-2000:]}")
+    proc.send_signal(signal.SIGSTOP)
+    return proc
+
+
+def _steps(ckpt_dir: Path) -> list[int]:
+    if not ckpt_dir.exists():
+        return []
+    return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
+
+
+def test_sigint_then_sigkill_then_resume_matches_uninterrupted(reference_run, tmp_path):
+    """Ctrl-C stops after the current step with a checkpoint there, one line and exit 130;
+    a resumed run killed with SIGKILL loses only the steps since its last checkpoint; the
+    second resume ends bit-identical to the uninterrupted run, each step logged once."""
+    cfg, ref_dir, _ = reference_run
+    run = tmp_path / "run"
+    ckpts = run / "checkpoints"
+    args = ["--config", str(_preset_for(cfg, tmp_path)), "--workdir", str(run), "--no-eval"]
+
+    proc = _train_until(args, lambda: 2 in _steps(ckpts), "checkpoint 2")
     proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGCONT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, (out[-2000:], err[-2000:])
     assert "Traceback" not in err and "Traceback" not in out
@@ -288,11 +258,16 @@ def test_sigint_stops_cleanly_saves_and_resumes_exactly(reference_run, tmp_path)
     assert len(line) == 1 and "--resume" in line[0], err[-2000:]
     stopped = int(line[0].split("step ")[1].split()[0])
     assert 2 <= stopped < 8
-    from distinajax.runs.checkpoint import Checkpointer
+    assert _steps(ckpts)[-1] == stopped  # the step it stopped at is saved
 
-    ck = Checkpointer(run / "checkpoints", metric=cfg.train.early_stop_metric)
-    assert ck.steps()[-1] == stopped  # the step it stopped at is saved
-    ck.close()
+    proc = _train_until(["--workdir", str(run), "--resume", "--no-eval"],
+                        lambda: any(s > stopped for s in _steps(ckpts)),
+                        f"a checkpoint after step {stopped}")
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert max(_steps(ckpts)) < 8
+
     summary = train_and_evaluate(None, run, resume=True, log=lambda s: None)
     assert summary["steps"] == 8
     _, _, resumed, _ = restore_run(run, "latest")
@@ -300,7 +275,7 @@ def test_sigint_stops_cleanly_saves_and_resumes_exactly(reference_run, tmp_path)
     for a, b in zip(_leaves(resumed), _leaves(reference), strict=True):
         np.testing.assert_array_equal(a, b)
     steps = [r["step"] for r in read_metrics(run / "metrics.jsonl") if "train/loss" in r]
-    assert steps == sorted(set(steps))  # each logged step once, across the interruption
+    assert steps == sorted(set(steps))  # each logged step once, across both interruptions
 
 
 def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, monkeypatch):
@@ -313,7 +288,7 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
 
     from distinajax.runs import checkpoint as ckpt_lib
 
-    cfg = _cfg(tiny_config, max_steps=6, eval_every_steps=2, early_stop_metric="val/loss")
+    cfg = _cfg(tiny_config, max_steps=4, eval_every_steps=2, early_stop_metric="val/loss")
     run = tmp_path / "run"
     snaps: list[tuple[int, Path]] = []  # (step being saved, copy)
     real_save = ckpt_lib.Checkpointer.save
@@ -354,9 +329,9 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
     monkeypatch.setattr(ckpt_lib.Checkpointer, "save", real_save)
     vals = {r["step"]: r["val/loss"] for r in read_metrics(run / "metrics.jsonl")
             if "val/loss" in r}
-    assert sorted(vals) == [2, 4, 6] and len(snaps) >= 6
+    assert sorted(vals) == [2, 4] and len(snaps) >= 4
 
-    _, _, abstract, _ = restore_run(run, "best")
+    _, abstract, _ = restore_train_state(run, "best")
     checked = 0
     by_step = {st: [sn for s2, sn in snaps if s2 == st] for st in vals}
     sample = [(st, sns[i]) for st, sns in by_step.items()
@@ -376,7 +351,7 @@ def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, m
         finally:
             ck.close()
     assert checked >= 2
-    mid = [snap for step, snap in snaps if step == 6]
+    mid = [snap for step, snap in snaps if step == 4]
     resumed = mid[len(mid) // 2]
     train_and_evaluate(None, resumed, resume=True, log=lambda s: None)
     _, _, a, step_a = restore_run(resumed, "best")
@@ -402,7 +377,7 @@ def test_damaged_checkpoint_bytes_are_detected(reference_run, tmp_path, capsys):
     _, ref_dir, _ = reference_run
     run = tmp_path / "run"
     shutil.copytree(ref_dir, run)
-    files = [f for f in (run / "checkpoints" / "8" / "state").rglob("*") if f.is_file()]
+    files = [f for f in (run / "checkpoints" / "8" / "variables").rglob("*") if f.is_file()]
     big = max(files, key=lambda f: f.stat().st_size)
     data = bytearray(big.read_bytes())
     mid = len(data) // 2

@@ -4,13 +4,12 @@ Light on purpose: numpy only; cv2 is imported when an image is actually decoded.
 """
 
 from distinajax.data.csv_format import read_class_list, read_csv_dataset, write_csv_dataset
+from distinajax.data.images import decode_image, read_image_size
 from distinajax.data.kitti import (
     LabelParser,
-    decode_image,
     list_frame_ids,
     parse_label_text,
     read_calib_p2,
-    read_image_size,
     read_kitti,
     resolve_classes,
 )

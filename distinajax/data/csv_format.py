@@ -24,13 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
+from distinajax.data.images import checked_image_size, map_images
 from distinajax.data.kitti import (
     DONTCARE,
     check_box,
     check_distance,
     check_on_error,
-    checked_image_size,
-    map_images,
     parse_number,
 )
 from distinajax.data.records import DataFormatError, FrameAnnotation

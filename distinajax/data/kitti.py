@@ -6,6 +6,13 @@
                               type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y
     ROOT/calib/XXXXXX.txt     optional; the P2 line becomes a [3, 4] matrix
 
+Each kept object also keeps `truncated` and `occluded` (`FrameAnnotation.truncation` and
+`.occlusion`), which with the box height place it in KITTI's difficulty levels
+(`distinajax.evaluation.matching.KITTI_LEVELS`). They are read as written, as the devkit
+reads them; a truncation that is not finite becomes NaN and an occlusion that is not a whole
+number KITTI's 3 ("unknown"), so such an object belongs to no level. Neither is an error:
+the paper protocol and training do not use them.
+
 Every problem is a `DataFormatError` naming file, 1-based line and field. With
 `on_error="collect"` the bad object (or frame) is rejected, counted and recorded in the
 `ReadSummary`, and reading goes on; a bad calib file costs only the frame's calibration
@@ -16,16 +23,18 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import re
-import struct
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from distinajax.config import DISTANCE_TARGETS, KITTI_CLASSES, ConfigError
+from distinajax.data.images import (
+    checked_image_size,
+    map_images,
+)
 from distinajax.data.records import DataFormatError, FrameAnnotation
 from distinajax.data.summary import ReadSummary
 
@@ -38,15 +47,13 @@ IGNORE = "ignore"
 DROP = "drop"
 ON_ERROR = ("raise", "collect")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+OCCLUSION_UNKNOWN = 3  # KITTI's own code for "unknown"; outside every difficulty level
 
 # ASCII decimal only: float() would also take "1_000", " 7", and non-ASCII digits.
 _NUMBER = re.compile(
     r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?:nan|inf|infinity)",
     re.IGNORECASE,
 )
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_JPEG_SOI, _JPEG_SOS, _JPEG_EOI = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
-_DAMAGED = "replace the file, or leave its frame out of the split"
 
 
 def _show(token: str, limit: int = 40) -> str:
@@ -165,6 +172,29 @@ def _boxes(rows: list[tuple[float, float, float, float]]) -> np.ndarray:
     return np.asarray(rows, np.float32).reshape(-1, 4)
 
 
+def difficulty_fields(truncated: float, occluded: float) -> tuple[float, int]:
+    """KITTI's `truncated` and `occluded` as the difficulty levels use them.
+
+    Values stay as written (the devkit compares them as read); a truncation that is not
+    finite becomes NaN and an occlusion that is not a whole number (or beyond int32)
+    OCCLUSION_UNKNOWN, so the object is outside every level.
+    """
+    truncation = truncated if math.isfinite(truncated) else math.nan
+    whole = math.isfinite(occluded) and occluded.is_integer() and abs(occluded) < 2**31
+    return truncation, int(occluded) if whole else OCCLUSION_UNKNOWN
+
+
+class LabelObjects(NamedTuple):
+    """What one label file holds (M kept objects, D ignore regions)."""
+
+    boxes: np.ndarray  # [M, 4] float32 x1 y1 x2 y2, pixels of the original image
+    labels: np.ndarray  # [M] int32
+    distances: np.ndarray  # [M] float32 metres
+    ignore_boxes: np.ndarray  # [D, 4] float32
+    truncation: np.ndarray  # [M] float64 (see difficulty_fields)
+    occlusion: np.ndarray  # [M] int32
+
+
 # ---------------------------------------------------------------------------------------------
 # Label files
 
@@ -203,12 +233,26 @@ class LabelParser:
         on_error: str = "raise",
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Returns boxes [M, 4] f32, labels [M] i32, distances [M] f32, ignore_boxes [D, 4] f32."""
+        objects = self.parse_objects(text, path, image_size, summary, on_error)
+        return objects.boxes, objects.labels, objects.distances, objects.ignore_boxes
+
+    def parse_objects(
+        self,
+        text: str | bytes,
+        path: str | Path,
+        image_size: tuple[int, int] | None = None,
+        summary: ReadSummary | None = None,
+        on_error: str = "raise",
+    ) -> LabelObjects:
+        """`parse`, plus each kept object's truncation and occlusion."""
         check_on_error(on_error)
         path = str(path)
         summary = summary if summary is not None else ReadSummary(classes=self.classes)
         boxes: list[tuple[float, float, float, float]] = []
         labels: list[int] = []
         distances: list[float] = []
+        truncation: list[float] = []
+        occlusion: list[int] = []
         ignore: list[tuple[float, float, float, float]] = []
         for line, raw in enumerate(_split_lines(text), start=1):
             tokens: list[str] = []
@@ -221,7 +265,9 @@ class LabelParser:
                 tokens = raw.split()
                 if not tokens:
                     continue  # blank lines (e.g. the one after a final newline) hold no object
-                kind, box, distance, clipped = self._parse_line(tokens, path, line, image_size)
+                kind, box, distance, clipped, difficulty = self._parse_line(
+                    tokens, path, line, image_size
+                )
             except DataFormatError as e:
                 if on_error == "raise":
                     raise
@@ -240,6 +286,8 @@ class LabelParser:
                 boxes.append(box)
                 labels.append(kind)
                 distances.append(distance)
+                truncation.append(difficulty[0])
+                occlusion.append(difficulty[1])
                 summary.kept[self.classes[kind]] += 1
                 summary.distances.append(distance)
             elif kind == DONTCARE:
@@ -250,11 +298,13 @@ class LabelParser:
                 summary.ignored[source] += 1
             else:
                 summary.dropped[source] += 1
-        return (
+        return LabelObjects(
             _boxes(boxes),
             np.asarray(labels, np.int32),
             np.asarray(distances, np.float32),
             _boxes(ignore),
+            np.asarray(truncation, np.float64),
+            np.asarray(occlusion, np.int32),
         )
 
     @staticmethod
@@ -274,8 +324,9 @@ class LabelParser:
 
     def _parse_line(
         self, tokens: list[str], path: str, line: int, image_size: tuple[int, int] | None
-    ) -> tuple[int | str, tuple[float, float, float, float], float, bool]:
-        """One object line -> (label index or IGNORE/DROP/DONTCARE, box, distance, clipped)."""
+    ) -> tuple[int | str, tuple[float, float, float, float], float, bool, tuple[float, int]]:
+        """One object line -> (label index or IGNORE/DROP/DONTCARE, box, distance, clipped,
+        (truncation, occlusion))."""
         if len(tokens) not in (15, 16):
             # Too few: name the first missing field; too many: no field is to blame.
             field = LABEL_FIELDS[len(tokens)] if len(tokens) < 15 else "fields"
@@ -305,7 +356,7 @@ class LabelParser:
                     if not math.isfinite(value):
                         raise DataFormatError(path, line, field, f"location {value} not finite")
                 distance = check_distance(math.hypot(x, y, z), path, line, "z")
-        return kind, box, distance, clipped
+        return kind, box, distance, clipped, difficulty_fields(values[0], values[1])
 
 
 def parse_label_text(
@@ -351,119 +402,6 @@ def read_calib_p2(path: str | Path) -> np.ndarray:
             raise DataFormatError(name, line, "P2", "P2 has a non-finite entry")
         return np.asarray(values, np.float64).reshape(3, 4)
     raise DataFormatError(name, 0, "P2", "no 'P2:' line")
-
-
-def _png_header_size(path: Path, head: bytes) -> tuple[int, int]:
-    if len(head) < 24 or head[12:16] != b"IHDR":
-        raise DataFormatError(str(path), 0, "image", "PNG without an IHDR header")
-    width, height = struct.unpack(">II", head[16:24])
-    if width == 0 or height == 0:
-        raise DataFormatError(str(path), 0, "image", f"PNG header says {width}x{height}")
-    return int(height), int(width)
-
-
-def _read_head(path: Path) -> bytes:
-    try:
-        with path.open("rb") as f:
-            return f.read(24)
-    except OSError as e:
-        raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
-
-
-def read_image_size(path: str | Path) -> tuple[int, int]:
-    """(height, width) of an image: from the PNG IHDR header, else by decoding with cv2."""
-    path = Path(path)
-    head = _read_head(path)
-    if head.startswith(_PNG_SIGNATURE):
-        return _png_header_size(path, head)
-    image = decode_image(path)
-    return int(image.shape[0]), int(image.shape[1])
-
-
-def decode_image(path: str | Path) -> np.ndarray:
-    """Fully decodes an image with cv2: [H, W, C] or [H, W] uint8; DataFormatError if it fails.
-
-    A truncated or damaged PNG fails in libpng (CRC or missing data); a JPEG must also end
-    with its end-of-image marker, since some libjpeg builds fill a cut-off JPEG with grey.
-    """
-    import cv2  # lazy: cv2 is slow to import and most reads never decode
-
-    path = Path(path)
-    try:
-        raw = path.read_bytes()  # not cv2.imread: it mishandles non-ASCII paths
-    except OSError as e:
-        raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
-    if raw.startswith(_JPEG_SOI) and raw.rfind(_JPEG_EOI) < raw.rfind(_JPEG_SOS):
-        # In entropy-coded data 0xFF is always followed by 0x00 or a restart marker, so no
-        # end-of-image marker after the last start-of-scan means the file was cut.
-        raise DataFormatError(str(path), 0, "image",
-                              f"JPEG data ends before its end-of-image marker (truncated "
-                              f"file): {_DAMAGED}")  # fmt: skip
-    data = np.frombuffer(raw, np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if image is None or image.ndim < 2 or 0 in image.shape[:2]:
-        raise DataFormatError(str(path), 0, "image",
-                              f"image cannot be decoded (empty, truncated or damaged file): "
-                              f"{_DAMAGED}")  # fmt: skip
-    return image
-
-
-def verify_image(path: str | Path, image_size: tuple[int, int]) -> None:
-    """Decodes the image and checks that its size matches `image_size` (h, w) from the header."""
-    image = decode_image(path)
-    if tuple(image.shape[:2]) != tuple(image_size):
-        raise DataFormatError(
-            str(path), 0, "image",
-            f"decoded size {image.shape[1]}x{image.shape[0]} differs from header "
-            f"{image_size[1]}x{image_size[0]}: {_DAMAGED}",
-        )  # fmt: skip
-
-
-def checked_image_size(path: str | Path, verify: bool = True) -> tuple[int, int]:
-    """(height, width) of an image; with `verify` the whole image is decoded once (a PNG's
-    header size must match the decoded one), so a truncated file is caught here."""
-    path = Path(path)
-    head = _read_head(path)
-    if not head.startswith(_PNG_SIGNATURE):
-        image = decode_image(path)  # the size needs a decode anyway: that is the check
-        return int(image.shape[0]), int(image.shape[1])
-    size = _png_header_size(path, head)
-    if verify:
-        verify_image(path, size)
-    return size
-
-
-def _io_threads() -> int:
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(8, cores))
-
-
-def map_images(
-    fn: Callable[[Path], tuple[int, int]], paths: Sequence[Path]
-) -> Iterator[tuple[int, int] | DataFormatError]:
-    """fn over paths on a thread pool (cv2 and file reads release the GIL), in order; a
-    DataFormatError is yielded in place of its result, so the caller decides per frame."""
-
-    def safe(path: Path) -> tuple[int, int] | DataFormatError:
-        try:
-            return fn(path)
-        except DataFormatError as e:
-            return e
-
-    threads = _io_threads()
-    if threads == 1 or len(paths) < 2:
-        yield from map(safe, paths)
-        return
-    pool = ThreadPoolExecutor(threads, thread_name_prefix="decode")
-    try:
-        futures = [pool.submit(safe, path) for path in paths]
-        for future in futures:
-            yield future.result()
-    finally:  # closed early (a strict read that raised): drop the decodes not started
-        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def find_image(image_dir: Path, frame_id: str) -> Path | None:
@@ -583,16 +521,18 @@ def _read_frame(
             ))  # fmt: skip
             summary.calib_problems += 1
     # Frame-level checks are done: from here a bad line rejects only its object.
-    boxes, labels, distances, ignore = parser.parse(
+    objects = parser.parse_objects(
         text, label_path, image_size=image_size, summary=summary, on_error=on_error
     )
     return FrameAnnotation(
         frame_id=frame_id,
         image_path=str(image_path),
         image_size=image_size,
-        boxes=boxes,
-        labels=labels,
-        distances=distances,
-        ignore_boxes=ignore,
+        boxes=objects.boxes,
+        labels=objects.labels,
+        distances=objects.distances,
+        ignore_boxes=objects.ignore_boxes,
         calib_p2=calib,
+        truncation=objects.truncation,
+        occlusion=objects.occlusion,
     )

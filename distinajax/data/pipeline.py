@@ -1,7 +1,8 @@
 """Deterministic grain input pipeline with one fixed canvas shape per run.
 
 Training: range(len(frames)) -> seed -> shuffle -> repeat (forever, reshuffled each epoch)
--> random_map(load + augment) -> shard slice -> batch (drop remainder) -> IterDataset.
+-> random_map(load + augment) -> batch (drop remainder) -> every N-th batch (N processes)
+-> IterDataset.
 Evaluation: range(padded length) -> map(load, or a padding element) -> batch -> IterDataset.
 
 The source is the frame *index*, not the FrameAnnotation, so every element carries the
@@ -411,10 +412,12 @@ def build_train_dataset(
     """Infinite, shuffled (reshuffled every epoch), augmented, batched training stream.
 
     Every batch is full (drop_remainder; the stream never ends, epochs run together). With
-    shard_count > 1, process `shard_index` reads elements shard_index::shard_count of the
-    one global shuffled stream (so shards are disjoint within an epoch and their
-    augmentations are keyed by the global position). read_threads/read_buffer: thread
-    prefetch per process, counted in batches.
+    shard_count > 1 (one shard per process), `batch_size` is the per-process size b and
+    batch k of shard s holds elements (k * shard_count + s) * b ... + b - 1 of the one
+    global shuffled stream: the shards' batches k, stacked in shard order, are exactly
+    batch k of a single process with batch_size b * shard_count (rows, order and
+    augmentations, which are keyed by the global position). read_threads/read_buffer:
+    thread prefetch per process, counted in batches.
     """
     if not frames:
         raise ValueError("build_train_dataset: the frame list is empty")
@@ -431,12 +434,14 @@ def build_train_dataset(
         .repeat()  # reseed_each_epoch: new order and new augmentations every epoch
         .random_map(_TrainTransform(frames, params))
     )
-    if shard_count > 1:
-        # After random_map, so an element's rng depends on its global position only.
-        ds = ds[shard_index::shard_count]
     # grain's own batching: np.stack of every field (all elements share shapes and dtypes:
     # targets are padded per element), into shared memory when workers prefetch.
     ds = ds.batch(batch_size, drop_remainder=True)
+    if shard_count > 1:
+        # Every shard_count-th batch: consecutive rows per process, so the global batch is
+        # the single-process batch in the same order (and the stream is infinite, so the
+        # batches never run out unevenly).
+        ds = ds[shard_index::shard_count]
     # Batching on the MapDataset side means mp_prefetch hands out whole batches
     # (worker w builds batches w::N), so the output does not depend on the worker count.
     return ds.to_iter_dataset(_read_options(read_threads, read_buffer))

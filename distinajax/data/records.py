@@ -35,6 +35,12 @@ class FrameAnnotation:
     ignore_boxes: [D, 4] float32, DontCare regions and classes mapped to "ignore".
     image_size:   (height, width) of the original image, pixels.
     calib_p2:     [3, 4] float64 camera projection matrix, or None.
+    truncation:   [M] float64, KITTI's `truncated` (0 = inside the image .. 1 = outside) as
+                  written; NaN where the value is not a finite number. None: the format has
+                  no truncation (the CSV format), so KITTI's difficulty levels are unknown.
+    occlusion:    [M] int32, KITTI's `occluded` (0 fully visible, 1 partly, 2 largely, 3
+                  unknown) as written; 3 where the value is not a whole number. None: the
+                  format has none. The box height that the levels also need is in `boxes`.
     """
 
     frame_id: str
@@ -45,6 +51,8 @@ class FrameAnnotation:
     distances: np.ndarray
     ignore_boxes: np.ndarray
     calib_p2: np.ndarray | None = None
+    truncation: np.ndarray | None = None
+    occlusion: np.ndarray | None = None
 
     @property
     def num_objects(self) -> int:

@@ -37,14 +37,29 @@ def class_color(label: int) -> tuple[int, int, int]:
     return PALETTE[int(label) % len(PALETTE)]
 
 
-def format_distance(metres: float) -> str:
-    """12.34 -> '12.3 m' (non-finite -> '? m')."""
-    return f"{metres:.1f} m" if np.isfinite(metres) else "? m"
+PLUS_MINUS = "\u00b1"
 
 
-def detection_text(name: str, score: float, metres: float) -> str:
-    """The label painted above a detection: 'Car 0.87 12.3 m'."""
-    return f"{name} {score:.2f} {format_distance(metres)}"
+def format_distance(metres: float, sigma: float | None = None) -> str:
+    """12.34 -> '12.3 m' (non-finite -> '? m'); with a sigma 1.06 -> '12.3 ± 1.1 m' (a
+    non-finite sigma is left out)."""
+    if not np.isfinite(metres):
+        return "? m"
+    if sigma is None or not np.isfinite(sigma):
+        return f"{metres:.1f} m"
+    return f"{metres:.1f} {PLUS_MINUS} {sigma:.1f} m"
+
+
+def detection_text(name: str, score: float, metres: float, sigma: float | None = None) -> str:
+    """The label painted above a detection: 'Car 0.87 12.3 m', or with the predicted
+    sigma (model.distance_uncertainty) 'Car 0.87 12.3 ± 1.1 m'."""
+    return f"{name} {score:.2f} {format_distance(metres, sigma)}"
+
+
+def _ascii(text: str) -> str:
+    # OpenCV's Hershey fonts are ASCII only ("±" would paint as "??"): measure and write a
+    # "+", and _paint_label underlines it into a "±".
+    return text.replace(PLUS_MINUS, "+")
 
 
 def _style(image_shape: tuple[int, ...]) -> tuple[float, int, int]:
@@ -70,7 +85,7 @@ def _label_rect(
     """(x1, y1, x2, y2) of the filled label box attached at `anchor` (see `put_label`),
     moved `shift` label heights into the box, kept inside the image."""
     h, w = image_shape[:2]
-    (tw, th), base = cv2.getTextSize(text, FONT, font_scale, thickness)
+    (tw, th), base = cv2.getTextSize(_ascii(text), FONT, font_scale, thickness)
     pad = max(1, thickness)
     box_w, box_h = tw + 2 * pad, th + base + 2 * pad
     x, y = int(anchor[0]), int(anchor[1])
@@ -92,11 +107,21 @@ def _overlaps(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> boo
 def _paint_label(image: np.ndarray, text: str, rect: tuple[int, int, int, int],
                  color: tuple[int, int, int], font_scale: float, thickness: int) -> None:
     x1, y1, x2, y2 = rect
-    (_, th), _ = cv2.getTextSize(text, FONT, font_scale, thickness)
+    plain = _ascii(text)
+    (_, th), _ = cv2.getTextSize(plain, FONT, font_scale, thickness)
     pad = max(1, thickness)
     cv2.rectangle(image, (x1, y1), (x2 - 1, y2 - 1), color, cv2.FILLED)
-    cv2.putText(image, text, (x1 + pad, y1 + pad + th), FONT, font_scale, _text_color(color),
+    base_y = y1 + pad + th
+    cv2.putText(image, plain, (x1 + pad, base_y), FONT, font_scale, _text_color(color),
                 thickness, cv2.LINE_AA)
+    at = text.find(PLUS_MINUS)
+    while at >= 0:  # the bar under each "+" that stands for a "±"
+        (start, _), _ = cv2.getTextSize(plain[:at], FONT, font_scale, thickness)
+        (end, _), _ = cv2.getTextSize(plain[:at + 1], FONT, font_scale, thickness)
+        inset = max(1, (end - start) // 5)  # the glyph's side bearings
+        cv2.line(image, (x1 + pad + start + inset, base_y), (x1 + pad + end - inset, base_y),
+                 _text_color(color), thickness, cv2.LINE_AA)
+        at = text.find(PLUS_MINUS, at + 1)
 
 
 def put_label(
@@ -187,7 +212,8 @@ def draw_detections(
     *,
     ground_truth: GroundTruth | None = None,
 ) -> np.ndarray:
-    """A copy of the image with every detection's box and 'Class score distance' label.
+    """A copy of the image with every detection's box and 'Class score distance' label
+    ('Car 0.87 12.3 ± 1.1 m' when the detections carry sigmas).
 
     image_bgr: [h, w, 3] uint8, original pixels (the space of `detections.boxes`).
     All boxes are drawn before any label, so no line crosses a label; labels avoid each
@@ -208,8 +234,9 @@ def draw_detections(
     for i in order:
         x1, y1 = (round(float(v)) for v in detections.boxes[i][:2])
         label = int(detections.labels[i])
+        sigma = None if detections.sigmas is None else float(detections.sigmas[i])
         text = detection_text(_name(class_names, label), float(detections.scores[i]),
-                              float(detections.distances[i]))
+                              float(detections.distances[i]), sigma)
         labels.place(text, (x1 - bt // 2, y1 - bt // 2), class_color(label), font_scale=fs,
                      thickness=tt)
     if ground_truth is not None:

@@ -115,3 +115,37 @@ def plot_mae_by_level(results: dict[str, Any], path: str | os.PathLike[str]) -> 
     ax.set_title("Distance MAE by FPN level")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_reliability(results: dict[str, Any], path: str | os.PathLike[str]) -> str:
+    """Reliability of the predicted distance sigmas: nominal coverage of the central
+    interval (0.1..0.9) against the share of matched objects inside it, with the diagonal
+    of a calibrated model. Needs ``results['calibration']`` (an evaluator with
+    ``distance_uncertainty``). Returns the path written."""
+    cal = results.get("calibration")
+    if not cal:
+        raise ValueError("results have no 'calibration'; evaluate a model with "
+                         "model.distance_uncertainty=laplace|gaussian")
+    rel = cal["reliability"]
+    fig = Figure(figsize=(4.8, 4.8))
+    ax = fig.add_subplot()
+    ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="calibrated")
+    pairs = [(n, o) for n, o in zip(rel["nominal"], rel["observed"], strict=True)
+             if o is not None]
+    if pairs:
+        ax.plot([n for n, _ in pairs], [o for _, o in pairs], marker="o", color="tab:blue",
+                label=f"{cal['distribution']} (n={cal['count']})")
+    else:
+        ax.text(0.5, 0.5, "no matched objects with a sigma", ha="center",
+                transform=ax.transAxes)
+    rho = cal.get("spearman")
+    ax.set_title("Distance interval coverage" + ("" if rho is None else
+                                                 f" (Spearman sigma-|err| {rho:.2f})"))
+    ax.set_xlabel("nominal coverage of the central interval")
+    ax.set_ylabel("observed share of matched objects inside")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -27,9 +27,9 @@ from distinajax.evaluation.steps import make_eval_step
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
-from distinajax.models.distinanet import has_distance
+from distinajax.models.distinanet import has_distance, has_uncertainty
+from distinajax.nms import resolve_nms, with_device_nms
 from distinajax.runs.folder import restore_run
-from distinajax.runs.state import TrainState
 
 # Mean 3D height per KITTI class (metres), measured on all 40,570 KITTI training objects:
 # the pinhole baseline's prior, d = f * H_class / h_box.
@@ -49,13 +49,20 @@ def pinhole_distances(det: Detections, class_names: Sequence[str], focal: float)
 
 def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
                           ) -> tuple[Callable, Callable]:
-    """-> (jitted eval step returning losses, NMS-free sums and top-k, jitted decode).
+    """-> (jitted eval step returning losses, NMS-free sums and detections, jitted decode).
+    With eval.nms resolving to 'device' the decode includes the device NMS (padded, with
+    `valid`), else it is the top-k that `to_detections` runs the host NMS on.
     Build once per run and pass to `evaluate_frames(steps=...)` to compile once."""
-    dc = config.data
+    dc, ec = config.data, config.eval
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(dc.canvas)
     decode = make_decode_fn(anchors.boxes, anchors.levels, dc.canvas,
-                            pre_nms_topk=config.eval.pre_nms_topk)
-    step = make_eval_step(model, loss_fn or make_detection_loss(config.loss), anchors.boxes,
+                            pre_nms_topk=ec.pre_nms_topk)
+    if resolve_nms(ec.nms) == "device":
+        decode = with_device_nms(decode, score_threshold=ec.score_threshold,
+                                 iou_threshold=ec.nms_iou, max_detections=ec.max_detections)
+    loss_fn = loss_fn or make_detection_loss(
+        config.loss, uncertainty=config.model.distance_uncertainty)
+    step = make_eval_step(model, loss_fn, anchors.boxes,
                           Matcher.from_config(config.anchors), decode_fn=decode)
     return step, decode
 
@@ -63,7 +70,7 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
 def evaluate_frames(
     config: Config,
     model,
-    state: TrainState,
+    variables: dict,
     frames,
     *,
     timing: bool = True,
@@ -85,14 +92,17 @@ def evaluate_frames(
     names = list(dc.classes)
     kw = dict(num_classes=len(names), class_names=names, iou_threshold=ec.match_iou,
               distance_bin=ec.distance_bin, levels=tuple(config.model.levels))
-    evaluator = DetectionEvaluator(**kw)
-    baseline = DetectionEvaluator(**kw) if pinhole else None
+    # sigma calibration for the model's own detections (the pinhole baseline has no sigma)
+    uncertainty = config.model.distance_uncertainty if has_uncertainty(config.model) else "none"
+    evaluator = DetectionEvaluator(**kw, distance_uncertainty=uncertainty)
+    # the pinhole comparison is the paper protocol only: no difficulty levels for it
+    baseline = DetectionEvaluator(**kw, difficulties=()) if pinhole else None
     sums = stats = None
     timed_batches: list[dict] = []
     ds = pipeline.build_eval_dataset(frames, dc, batch_size=ec.batch_size)
     for batch in pipeline.make_iterator(ds, workers=0):
         dev = shard_batch(batch, mesh)
-        s, st, decoded = step(state, dev)
+        s, st, decoded = step(variables, dev)
         sums, stats = add_stats(sums, s), add_stats(stats, st)
         if timing and len(timed_batches) <= timing_batches and np.all(batch["valid"]):
             timed_batches.append(dev)
@@ -133,21 +143,21 @@ def evaluate_frames(
         b = baseline.compute(include_curves=False)
         results["pinhole_baseline"] = {"distance": b["distance"],
                                        "note": "f * H_class / h_box on the same detections"}
-    results["timing"] = _time_inference(model, state, decode, timed_batches, config) \
+    results["timing"] = _time_inference(model, variables, decode, timed_batches, config) \
         if timing else None
     return results
 
 
-def _time_inference(model, state, decode, batches: list[dict], config: Config) -> dict | None:
-    """Mean seconds per image of forward + device decode + host NMS, after a warm-up batch;
-    the batches are already on the device, so data loading is excluded."""
+def _time_inference(model, variables: dict, decode, batches: list[dict],
+                    config: Config) -> dict | None:
+    """Mean seconds per image of forward + device decode + NMS (where eval.nms puts it), after
+    a warm-up batch; the batches are already on the device, so data loading is excluded."""
     if not batches:
         return None
     if len(batches) == 1:  # a split of one full batch: time that batch again once compiled
         batches = batches * 2
     ec = config.eval
     predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
-    variables = state.variables()
     times = []
     for i, dev in enumerate(batches):
         t0 = time.perf_counter()
@@ -166,7 +176,8 @@ def _time_inference(model, state, decode, batches: list[dict], config: Config) -
         "device": str(d.device_kind),
         "platform": d.platform,
         "timed_batches": len(times),
-        "what": "jitted forward + device decode + host NMS, after warm-up",
+        "nms": "device" if "valid" in decoded else "host",
+        "what": "jitted forward + device decode + NMS, after warm-up",
     }
 
 
@@ -186,11 +197,11 @@ def evaluate_run(
     if data_root:
         config = config_lib.replace(config, data={"root": data_root})
     config = config_lib.apply_overrides(config, overrides)
-    config, model, state, step = restore_run(workdir, checkpoint, config)
+    config, model, variables, step = restore_run(workdir, checkpoint, config)
     splits, _ = load_splits(config.data, seed=config.train.seed, splits=(split,),
                             split_out=workdir, on_error="collect", log=log)
     frames = splits[split]
-    results = evaluate_frames(config, model, state, frames, log=log)
+    results = evaluate_frames(config, model, variables, frames, log=log)
     results["run"] = {"workdir": str(workdir), "checkpoint": str(checkpoint), "step": step,
                       "split": split, "frames": len(frames), "config": config.name}
     out = Path(out_dir) if out_dir else workdir / f"eval_{split}"
@@ -201,6 +212,8 @@ def evaluate_run(
     plots.plot_pr_curves(results, out / "pr_curves.png")
     plots.plot_mae_by_distance(results, out / "mae_by_distance.png")
     plots.plot_mae_by_level(results, out / "mae_by_level.png")
+    if results.get("calibration"):
+        plots.plot_reliability(results, out / "reliability.png")
     t = results.get("timing") or {}
     log(f"\n{config.name} @ step {step}, split {split} ({len(frames)} frames)")
     log(format_table(results, mit_seconds=t.get("mean_seconds_per_image")))

@@ -11,13 +11,12 @@ import jax.numpy as jnp
 from distinajax.boxes import BoxCoder
 from distinajax.evaluation.nms_free import distance_stats
 from distinajax.matching import Matcher, assign_targets
-from distinajax.runs.state import TrainState
 
 
 def make_eval_step(
     model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher,
     decode_fn: Callable | None = None,
-) -> Callable[[TrainState, dict], tuple]:
+) -> Callable[[dict, dict], tuple]:
     """Jitted validation step: per-image losses (padding images weighted 0) and the sums of
     the NMS-free distance metrics -> (loss sums, distance sums[, decoded]). Divide loss sums
     by `images`, reduce distance sums with `nms_free.reduce_stats`. With `decode_fn`
@@ -25,8 +24,8 @@ def make_eval_step(
     anchors = jnp.asarray(anchors)
     coder = BoxCoder()
 
-    def step(state: TrainState, batch: dict) -> tuple[dict, dict]:
-        outputs = model.apply(state.variables(), batch["image"], train=False)
+    def step(variables: dict, batch: dict) -> tuple[dict, dict]:
+        outputs = model.apply(variables, batch["image"], train=False)
         targets = assign_targets(anchors, batch, matcher, coder)
 
         def per_image(out, tgt):

@@ -1,5 +1,6 @@
-"""The text report of an evaluation result: the paper's summary row, a per-class table and
-the model's distance errors beside the NMS-free path and the pinhole prior."""
+"""The text report of an evaluation result: the paper's summary row, a per-class table,
+KITTI's difficulty levels beside them, and the model's distance errors beside the NMS-free
+path and the pinhole prior."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def format_table(results: dict[str, Any], mit_seconds: float | None = None) -> str:
-    """The paper's summary row (mAP, MAE, MRE, RMSE, RMSLE, MIT) and a per-class table.
+    """The paper's summary row (mAP, MAE, MRE, RMSE, RMSLE, MIT), a per-class table and
+    KITTI's difficulty levels (`format_difficulty_table`).
 
     MAE and RMSE are in metres, MRE and RMSLE unitless, MIT in seconds per image ("n/a" when
     not given). Undefined values print as "n/a".
@@ -44,7 +46,62 @@ def format_table(results: dict[str, Any], mit_seconds: float | None = None) -> s
         notes = "\nleft out of mAP (no GT): " + ", ".join(results["classes_without_gt"])
     if results.get("distance_note"):  # e.g. a RetinaNet: no distance output at all
         notes += f"\ndistance metrics {results['distance_note']}"
-    return f"{summary}\n\n{per_class}{notes}"
+    difficulty = format_difficulty_table(results)
+    calibration = format_calibration(results)
+    return (f"{summary}\n\n{per_class}{notes}" + (f"\n\n{difficulty}" if difficulty else "")
+            + (f"\n\n{calibration}" if calibration else ""))
+
+
+def format_calibration(results: dict[str, Any]) -> str:
+    """The distance sigmas' calibration on the matched objects: coverage of the central
+    50 % and 90 % intervals (nominal beside), Spearman(sigma, |error|), mean and median sigma.
+    "" for a result without ``calibration`` (a model without distance uncertainty)."""
+    cal = results.get("calibration")
+    if not cal:
+        return ""
+    cov = cal["coverage"]
+    row = [cal["distribution"], _fmt(cov.get("50"), 3), _fmt(cov.get("90"), 3),
+           _fmt(cal.get("spearman"), 3), _fmt(cal.get("mean_sigma"), 2),
+           _fmt(cal.get("median_sigma"), 2), str(cal["count"])]
+    header = ["distance sigma", "in 50% int.", "in 90% int.", "Spearman(sigma,|err|)",
+              "mean sigma", "median sigma", "TPs"]
+    return (_table(header, [row]) + "\nshare of matched objects whose |error| lies inside "
+            "the predicted central interval (calibrated: 0.500 / 0.900); sigma in metres")
+
+
+def format_difficulty_table(results: dict[str, Any]) -> str:
+    """KITTI's easy / moderate / hard beside the paper protocol ("all"): one row each with
+    mAP, the distance metrics on its TPs, TPs and GTs, then AP per class and level.
+
+    "" for a result without a ``difficulty`` entry (one computed before levels existed);
+    one line with the reason when the levels are not available.
+    """
+    info = results.get("difficulty")
+    if not info:
+        return ""
+    if not info.get("available"):
+        return f"KITTI difficulty levels: n/a ({info.get('note')})"
+    levels = info["levels"]
+    protocols = [("all (paper)", results), *levels.items()]
+    rows = []
+    for name, r in protocols:
+        pooled = r["distance"]["pooled"]
+        rows.append([
+            name, _fmt(r["mAP"]), _fmt(pooled["MAE"]), _fmt(pooled["MRE"]), _fmt(pooled["RMSE"]),
+            _fmt(pooled["RMSLE"]), str(r["num_tp"]), str(r["num_gt"]),
+            str(r.get("num_gt_outside", 0)),
+        ])  # fmt: skip
+    header = ["KITTI level", "mAP", "MAE", "MRE", "RMSE", "RMSLE", "TPs", "GT", "GT ignored"]
+    by_level = _table(header, rows)
+    names = list(results["per_class"])
+    ap_rows = [[c, *(_fmt(r["AP"][c]) for _, r in protocols)] for c in names]
+    per_class = _table(["class", *(name for name, _ in protocols)], ap_rows)
+    join = lambda key, spec: "/".join(format(v[key], spec) for v in levels.values())  # noqa: E731
+    rule = (f"{'/'.join(levels)}: min box height {join('min_height', 'g')} px (original "
+            f"image), max occlusion {join('max_occlusion', 'd')}, max truncation "
+            f"{join('max_truncation', '.2f')};\nGTs outside a level, and detections lower than "
+            "its min height that match no GT, are neither TP nor FP for it")  # fmt: skip
+    return f"{by_level}\n{rule}\n\nAP by KITTI level\n{per_class}"
 
 
 def _fmt_short(x: float | None, spec: str = ".3f") -> str:

@@ -1,11 +1,13 @@
-"""`jax.export` of the inference function: images -> decoded top-k detections, no model code.
+"""`jax.export` of the whole inference: images -> detections after NMS, no model code.
 
-The exported function is `(variables, images [b, H, W, 3] float32) -> {boxes [b, T, 4]
-canvas px, scores [b, T], labels [b, T] int32, distances [b, T] metres, levels [b, T]}`:
-the forward pass plus the device-side decode of `distinajax.decode.make_decode_fn`
-(sigmoid, top-k T = min(pre_nms_topk, anchors * classes), box decode). The batch size `b`
-is symbolic; the canvas (H, W) is fixed, because the anchors are computed for it. NMS is
-left to the host (`postprocess.to_detections`, or any NMS).
+The exported function is `(variables, images [b, H, W, 3] float32) -> {boxes [b, D, 4]
+canvas px, scores [b, D], labels [b, D] int32, distances [b, D] metres, levels [b, D]
+int32, valid [b, D] bool, and sigmas [b, D] metres with model.distance_uncertainty}`,
+D = eval.max_detections: the forward pass, the device decode
+of `distinajax.decode.make_decode_fn` (sigmoid, top-k T = min(pre_nms_topk, anchors *
+classes), box decode) and the class-wise device NMS of `distinajax.nms` (eval.score_threshold,
+eval.nms_iou), highest score first, padded where `valid` is False. The batch size `b` is
+symbolic; the canvas (H, W) is fixed, because the anchors are computed for it.
 
 File format (one `.npz` zip, read with `allow_pickle=False`): `__exported__` the
 serialised `jax.export.Exported` (uint8), `__meta__` a JSON description (uint8), and the
@@ -28,28 +30,46 @@ from flax import traverse_util
 from distinajax import config as config_lib
 from distinajax.config import Config
 
-FORMAT = "distinajax.jaxexport/1"
+# /2: the exported function includes the device NMS (outputs [b, D] with `valid`);
+# /1 stopped at the top-k decode ([b, T]) and is no longer read.
+FORMAT = "distinajax.jaxexport/2"
+OLD_FORMATS = ("distinajax.jaxexport/1",)
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")  # what jax.export lowers for
-OUTPUTS = ("boxes", "scores", "labels", "distances", "levels")
+OUTPUTS = ("boxes", "scores", "labels", "distances", "levels", "valid")
+# and with model.distance_uncertainty laplace|gaussian, sigma per detection (metres)
+UNCERTAINTY_OUTPUTS = ("sigmas",)
 # jax.default_backend() -> jax.export platform name.
 _BACKEND_TO_PLATFORM = {"cpu": "cpu", "gpu": "cuda", "cuda": "cuda", "rocm": "rocm",
                         "tpu": "tpu"}
 
 
+def output_names(config: Config) -> tuple[str, ...]:
+    """The keys the exported function returns for this config (OUTPUTS, plus `sigmas` with
+    model.distance_uncertainty)."""
+    from distinajax.models.distinanet import has_uncertainty
+
+    return OUTPUTS + (UNCERTAINTY_OUTPUTS if has_uncertainty(config.model) else ())
+
+
 def make_inference_fn(config: Config, model: Any = None):
-    """-> fn(variables, images [B, H, W, 3]) -> decoded dict (see the module docstring)."""
+    """-> fn(variables, images [B, H, W, 3]) -> detections after the device NMS (see the
+    module docstring)."""
     from distinajax.anchors import AnchorGenerator
     from distinajax.decode import make_decode_fn
     from distinajax.models import build_model
+    from distinajax.nms import apply_nms
 
     model = model or build_model(config.model, config.anchors.num_anchors)
     canvas = tuple(config.data.canvas)
+    ec = config.eval
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(canvas)
     decode = make_decode_fn(anchors.boxes, anchors.levels, canvas,
-                            pre_nms_topk=config.eval.pre_nms_topk)
+                            pre_nms_topk=ec.pre_nms_topk)
 
     def infer(variables, images):
-        return decode(model.apply(variables, images, train=False))
+        return apply_nms(decode(model.apply(variables, images, train=False)),
+                         score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
+                         max_detections=ec.max_detections)
 
     return infer
 
@@ -90,9 +110,14 @@ def export_inference(
         "input": "images [b, H, W, 3] float32 RGB, (x / 255 - ImageNet mean) / std, "
                  "padded bottom/right with 0",
         "outputs": {k: str(v) for k, v in zip(
-            sorted(OUTPUTS), [a.str_short() for a in exp.out_avals], strict=True)},
+            sorted(output_names(config)), [a.str_short() for a in exp.out_avals],
+            strict=True)},
         "class_names": list(config.data.classes),
         "pre_nms_topk": config.eval.pre_nms_topk,
+        "nms": {"where": "device", "class_wise": True,
+                "score_threshold": config.eval.score_threshold,
+                "iou_threshold": config.eval.nms_iou,
+                "max_detections": config.eval.max_detections},
         "eval": config_lib.to_dict(config)["eval"],
         "config": config_lib.to_dict(config),
         "jax_version": jax.__version__,
@@ -117,7 +142,8 @@ def _require_flatbuffers() -> None:
 
 
 class ExportedInference:
-    """A loaded export: `model(images)` -> dict of jax arrays, no model code involved."""
+    """A loaded export: `model(images)` -> detections (dict of jax arrays, [B, D] with
+    `valid`), no model code involved."""
 
     def __init__(self, exported: jax.export.Exported, variables: dict, meta: dict):
         self.exported = exported
@@ -138,7 +164,7 @@ class ExportedInference:
         return config_lib.from_dict(self.meta["config"])
 
     def __call__(self, images: Any) -> dict[str, jax.Array]:
-        """images [B, H, W, 3] float32 (normalised, on the canvas) -> decoded dict."""
+        """images [B, H, W, 3] float32 (normalised, on the canvas) -> detections dict."""
         shape = tuple(np.shape(images))
         if len(shape) != 4 or shape[1:] != (*self.canvas, 3):
             raise ValueError(f"images must be [B, {self.canvas[0]}, {self.canvas[1]}, 3], "
@@ -156,7 +182,13 @@ def load_exported(path: str | Path) -> ExportedInference:
         blob = bytearray(z["__exported__"].tobytes())
         meta = json.loads(z["__meta__"].tobytes().decode())
         flat = {tuple(k.split("/")): z[k] for k in z.files if not k.startswith("__")}
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: unknown export format {meta.get('format')!r}")
+    fmt = meta.get("format")
+    if fmt in OLD_FORMATS:
+        raise ValueError(f"{path}: export format {fmt} (without NMS) is no longer read; "
+                         "re-export it: python -m distinajax.convert export --workdir RUN "
+                         f"--out {path.name}")
+    if fmt != FORMAT:
+        raise ValueError(f"{path}: unknown export format {fmt!r} (this version reads "
+                         f"{FORMAT}); re-export it with this version")
     exported = jax.export.deserialize(blob)
     return ExportedInference(exported, traverse_util.unflatten_dict(flat), meta)

@@ -3,30 +3,27 @@
 
 from __future__ import annotations
 
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from distinajax.config import ModelConfig
+from distinajax.models.conv_impl import resolve_conv_impl
 from distinajax.models.fpn import FPN
 from distinajax.models.heads import ClassificationHead, RegressionHead, make_distance_head
-from distinajax.models.layers import conv_impl
 from distinajax.models.resnet import ResNet
 
 COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
-def resolve_conv_impl(impl: str) -> str:
-    """"auto" -> the measured-faster implementation for the default backend."""
-    if impl == "auto":
-        return "matmul_wgrad" if jax.default_backend() == "cpu" else "xla"
-    return impl
-
-
 class DistinaNet(nn.Module):
     """images [B, H, W, 3] (normalised) -> dict of per-anchor outputs over the chosen levels:
 
-    cls_logits [B, N, K], box_deltas [B, N, 4], distance [B, N] (metres), all float32,
+    cls_logits [B, N, K], box_deltas [B, N, 4], distance [B, N] (metres), all float32, and
+    with `model.distance_uncertainty` laplace|gaussian distance_log_scale [B, N] (log metres,
+    unclamped: losses.clamp_log_scale bounds it; a sixth box channel for BBoxExt),
     N = sum over levels of H_l * W_l * A, ordered level (lowest first), position, anchor.
     Variant `bboxext` has no distance head: its box head emits 5 values per anchor
     `[tx, ty, tw, th, d]`, split here into `box_deltas` and `distance`.
@@ -34,19 +31,18 @@ class DistinaNet(nn.Module):
     `distance` at all: losses, steps and evaluation treat the absent key as "no distance"
     (distance loss 0, distance metrics None), and its parameter tree is the reference
     RetinaNet's (backbone, fpn, classification, regression).
+    `config.conv_impl` ("auto" resolved here, at trace time, for the default backend) is
+    passed to every submodule as its `conv_impl` field.
     """
 
     config: ModelConfig
     num_anchors: int = 9
 
-    def __call__(self, images: jax.Array, train: bool = False) -> dict[str, jax.Array]:
-        with conv_impl(resolve_conv_impl(self.config.conv_impl)):  # every `conv` below
-            return self.forward(images, train)
-
     @nn.compact
-    def forward(self, images: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+    def __call__(self, images: jax.Array, train: bool = False) -> dict[str, jax.Array]:
         cfg = self.config
         dtype = COMPUTE_DTYPES[cfg.dtype]
+        impl = resolve_conv_impl(cfg.conv_impl)
         feats = ResNet(
             depth=cfg.depth,
             norm_kind=cfg.norm,
@@ -54,24 +50,29 @@ class DistinaNet(nn.Module):
             groups=cfg.group_norm_groups,
             zero_init_residual=cfg.zero_init_residual,
             dtype=dtype,
+            conv_impl=impl,
             name="backbone",
         )(images, train)
-        pyramid = FPN(cfg.levels, cfg.fpn_channels, dtype, name="fpn")(feats)
+        pyramid = FPN(cfg.levels, cfg.fpn_channels, dtype, impl, name="fpn")(feats)
         a, ch, depth = self.num_anchors, cfg.head_channels, cfg.head_convs
         cls_head = ClassificationHead(
-            a, cfg.num_classes, ch, depth, cfg.prior_prob, dtype, name="classification"
+            a, cfg.num_classes, ch, depth, cfg.prior_prob, dtype, impl, name="classification"
         )
-        box_outputs = 5 if cfg.variant == "bboxext" else 4
+        uncertain = has_uncertainty(cfg)
+        log_scale_init = math.log(cfg.distance_sigma_init) if uncertain else None
+        box_outputs = (6 if uncertain else 5) if cfg.variant == "bboxext" else 4
         box_head = RegressionHead(
-            a, box_outputs, ch, depth, cfg.distance_bias_init, dtype, name="regression"
+            a, box_outputs, ch, depth, cfg.distance_bias_init, dtype, impl,
+            log_scale_init or 0.0, name="regression",
         )
         dist_head = None
         if cfg.variant == "distinanet":
             dist_head = make_distance_head(
                 cfg.distance_head, a, channels=ch, norm_kind=cfg.norm,
-                bias_init=cfg.distance_bias_init, dtype=dtype, name="distance",
+                bias_init=cfg.distance_bias_init, dtype=dtype, conv_impl=impl,
+                log_scale_init=log_scale_init, name="distance",
             )
-        cls, box, dist = [], [], []
+        cls, box, dist, log_scale = [], [], [], []
         for key in pyramid:  # heads share weights across levels
             p = pyramid[key]
             cls.append(cls_head(p))
@@ -79,20 +80,33 @@ class DistinaNet(nn.Module):
             box.append(reg[..., :4])
             if cfg.variant == "bboxext":
                 dist.append(reg[..., 4])
+                if uncertain:
+                    log_scale.append(reg[..., 5])
             elif dist_head is not None:
-                dist.append(dist_head(p, train).astype(jnp.float32))
+                d = dist_head(p, train)
+                if uncertain:
+                    d, s = d
+                    log_scale.append(s.astype(jnp.float32))
+                dist.append(d.astype(jnp.float32))
         out = {
             "cls_logits": jnp.concatenate(cls, axis=1),
             "box_deltas": jnp.concatenate(box, axis=1),
         }
         if dist:
             out["distance"] = jnp.concatenate(dist, axis=1)
+        if log_scale:
+            out["distance_log_scale"] = jnp.concatenate(log_scale, axis=1)
         return out
 
 
 def has_distance(config: ModelConfig) -> bool:
     """Whether the variant predicts distances (every variant but `retinanet`)."""
     return config.variant != "retinanet"
+
+
+def has_uncertainty(config: ModelConfig) -> bool:
+    """Whether the distance head also predicts a log-scale (`model.distance_uncertainty`)."""
+    return has_distance(config) and config.distance_uncertainty != "none"
 
 
 def build_model(config: ModelConfig, num_anchors: int = 9) -> DistinaNet:

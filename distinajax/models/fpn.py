@@ -36,13 +36,15 @@ class FPN(nn.Module):
     levels: Sequence[int] = (3, 4, 5, 6, 7)
     channels: int = 256
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
     def __call__(self, feats: dict[str, jax.Array]) -> dict[str, jax.Array]:
         levels = set(self.levels)
         c = self.channels
         mk = lambda k, s, name: conv(  # noqa: E731
-            c, k, s, name=name, dtype=self.dtype, kernel_init=torch_default_init
+            c, k, s, name=name, dtype=self.dtype, kernel_init=torch_default_init,
+            conv_impl=self.conv_impl,
         )
         out: dict[str, jax.Array] = {}
         need4 = bool(levels & {3, 4})

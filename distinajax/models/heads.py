@@ -30,11 +30,13 @@ class ConvTrunk(nn.Module):
     depth: int = 4
     channels: int = 256
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for i in range(self.depth):
-            x = nn.relu(conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype)(x))
+            x = nn.relu(conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype,
+                             conv_impl=self.conv_impl)(x))
         return x
 
 
@@ -47,20 +49,23 @@ class ClassificationHead(nn.Module):
     depth: int = 4
     prior_prob: float = 0.01
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = ConvTrunk(self.depth, self.channels, self.dtype, name="trunk")(x)
+        x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
         bias = -math.log((1.0 - self.prior_prob) / self.prior_prob)
         x = conv(
             self.num_anchors * self.num_classes, 3, name="output", dtype=self.dtype,
             kernel_init=zeros, bias_init=nn.initializers.constant(bias),
+            conv_impl=self.conv_impl,
         )(x)
         return _flatten(x, self.num_classes)
 
 
 class RegressionHead(nn.Module):
-    """[B, H, W, C] -> [B, H*W*A, D]; D = 4 box deltas, or 5 = deltas + distance (BBoxExt)."""
+    """[B, H, W, C] -> [B, H*W*A, D]; D = 4 box deltas, 5 = deltas + distance (BBoxExt), or
+    6 = deltas + distance + log-scale (BBoxExt with `model.distance_uncertainty`)."""
 
     num_anchors: int
     outputs: int = 4
@@ -68,38 +73,62 @@ class RegressionHead(nn.Module):
     depth: int = 4
     distance_bias_init: float = 0.0
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
+    log_scale_init: float = 0.0  # bias of the sixth channel (outputs == 6)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = ConvTrunk(self.depth, self.channels, self.dtype, name="trunk")(x)
+        x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
         bias = jnp.zeros((self.outputs,), jnp.float32)
-        if self.outputs == 5:  # the fifth channel of every anchor is the distance
+        if self.outputs >= 5:  # the fifth channel of every anchor is the distance
             bias = bias.at[4].set(self.distance_bias_init)
+        if self.outputs == 6:  # the sixth, its log-scale
+            bias = bias.at[5].set(self.log_scale_init)
         bias_init = lambda key, shape, dtype=jnp.float32: jnp.tile(  # noqa: E731
             bias, shape[0] // self.outputs
         ).astype(dtype)
         x = conv(
             self.num_anchors * self.outputs, 3, name="output", dtype=self.dtype,
-            kernel_init=zeros, bias_init=bias_init,
+            kernel_init=zeros, bias_init=bias_init, conv_impl=self.conv_impl,
         )(x)
         return _flatten(x, self.outputs)
 
 
+DistanceOut = jax.Array | tuple[jax.Array, jax.Array]
+
+
 class _DistanceOutput(nn.Module):
-    """The shared last layer of all distance heads: 3x3 conv to A values, metres."""
+    """The shared last layer of all distance heads: 3x3 conv to A values, metres.
+
+    With `log_scale_init` (a float, `model.distance_uncertainty` on) a sibling 3x3 conv
+    `log_scale` beside `output` gives A log-scales (log metres) from the same features, and
+    the call returns (distance [B, N], log_scale [B, N]). A sibling rather than an extra
+    channel of `output`: `output` keeps the paper's shape, so weights of a plain model
+    (a reference .pth, a run folder) still load into it, and the log-scale gets its own
+    initialisation (kernel 0, bias log(sigma_init): every anchor starts at sigma_init).
+    """
 
     num_anchors: int
     bias_init: float = 0.0
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
+    log_scale_init: float | None = None  # None: no log-scale output (the paper)
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        x = conv(
+    def __call__(self, x: jax.Array) -> DistanceOut:
+        d = conv(
             self.num_anchors, 3, name="output", dtype=self.dtype,
             kernel_init=nn.initializers.normal(0.01),
-            bias_init=nn.initializers.constant(self.bias_init),
+            bias_init=nn.initializers.constant(self.bias_init), conv_impl=self.conv_impl,
         )(x)
-        return _flatten(x, 1)[..., 0]
+        d = _flatten(d, 1)[..., 0]
+        if self.log_scale_init is None:
+            return d
+        s = conv(
+            self.num_anchors, 3, name="log_scale", dtype=self.dtype, kernel_init=zeros,
+            bias_init=nn.initializers.constant(self.log_scale_init), conv_impl=self.conv_impl,
+        )(x)
+        return d, _flatten(s, 1)[..., 0]
 
 
 class BaseConvDistanceHead(nn.Module):
@@ -110,11 +139,14 @@ class BaseConvDistanceHead(nn.Module):
     depth: int = 4
     bias_init: float = 0.0
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
+    log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        x = ConvTrunk(self.depth, self.channels, self.dtype, name="trunk")(x)
-        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
+    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
+        x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
+                               self.log_scale_init, name="head")(x)
 
 
 class BottleneckDistanceHead(nn.Module):
@@ -128,16 +160,20 @@ class BottleneckDistanceHead(nn.Module):
     norm_kind: str = "batch"
     bias_init: float = 0.0
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
+    log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        x = nn.relu(conv(128, 1, name="reduce", dtype=self.dtype)(x))
+    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
+        x = nn.relu(conv(128, 1, name="reduce", dtype=self.dtype, conv_impl=self.conv_impl)(x))
         for i in range(3):
-            x = conv(self.channels, 3, bias=False, name=f"conv{i + 1}", dtype=self.dtype)(x)
+            x = conv(self.channels, 3, bias=False, name=f"conv{i + 1}", dtype=self.dtype,
+                     conv_impl=self.conv_impl)(x)
             x = norm(self.norm_kind, train, name=f"bn{i + 1}", channels=self.channels,
                      dtype=self.dtype)(x)
             x = nn.relu(x)
-        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
+                               self.log_scale_init, name="head")(x)
 
 
 class CBAM(nn.Module):
@@ -145,6 +181,7 @@ class CBAM(nn.Module):
 
     reduced: int = 16
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -160,7 +197,7 @@ class CBAM(nn.Module):
             [jnp.mean(x, axis=-1, keepdims=True), jnp.max(x, axis=-1, keepdims=True)], axis=-1
         )
         att = conv(1, 7, bias=False, name="spatial", dtype=self.dtype,
-                   kernel_init=kaiming_fan_out)(desc)
+                   kernel_init=kaiming_fan_out, conv_impl=self.conv_impl)(desc)
         return x * nn.sigmoid(att)
 
 
@@ -173,13 +210,17 @@ class CBAMDistanceHead(nn.Module):
     depth: int = 4
     bias_init: float = 0.0
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
+    log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
         for i in range(self.depth):
-            x = conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype)(x)
-            x = CBAM(dtype=self.dtype, name=f"cbam{i + 1}")(x)
-        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(x)
+            x = conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype,
+                     conv_impl=self.conv_impl)(x)
+            x = CBAM(dtype=self.dtype, conv_impl=self.conv_impl, name=f"cbam{i + 1}")(x)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
+                               self.log_scale_init, name="head")(x)
 
 
 class DynamicBranchingDistanceHead(nn.Module):
@@ -190,12 +231,16 @@ class DynamicBranchingDistanceHead(nn.Module):
     channels: int = 256
     bias_init: float = 0.0
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
+    log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
         c = self.channels
-        local = nn.relu(conv(c, 3, name="local1", dtype=self.dtype)(x))
-        local = nn.relu(conv(c, 3, name="local2", dtype=self.dtype)(local))
+        local = nn.relu(conv(c, 3, name="local1", dtype=self.dtype,
+                             conv_impl=self.conv_impl)(x))
+        local = nn.relu(conv(c, 3, name="local2", dtype=self.dtype,
+                             conv_impl=self.conv_impl)(local))
         pooled = jnp.mean(x, axis=(1, 2))  # [B, C_in]
         glob = nn.relu(nn.Dense(128, dtype=self.dtype, name="global_fc1")(pooled))
         glob = nn.Dense(c, dtype=self.dtype, name="global_fc2")(glob)  # [B, C]
@@ -203,7 +248,8 @@ class DynamicBranchingDistanceHead(nn.Module):
         mixed = (
             gate[:, None, None, 0:1] * local + gate[:, None, None, 1:2] * glob[:, None, None, :]
         )
-        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, name="head")(mixed)
+        return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
+                               self.log_scale_init, name="head")(mixed)
 
 
 def make_distance_head(
@@ -214,21 +260,25 @@ def make_distance_head(
     norm_kind: str = "batch",
     bias_init: float = 0.0,
     dtype: Any = jnp.float32,
+    conv_impl: str = "xla",
+    log_scale_init: float | None = None,
     name: str = "distance_head",
 ) -> nn.Module:
-    """Builds one of the five distance heads by its config name."""
+    """Builds one of the five distance heads by its config name. With `log_scale_init` the
+    head returns (distance, log_scale), both [B, N] (see _DistanceOutput)."""
+    kw: dict[str, Any] = dict(dtype=dtype, conv_impl=conv_impl, log_scale_init=log_scale_init,
+                              name=name)
     if kind == "base":
-        return BaseConvDistanceHead(num_anchors, channels, 4, bias_init, dtype, name=name)
+        return BaseConvDistanceHead(num_anchors, channels, 4, bias_init, **kw)
     if kind == "deep":
-        return BaseConvDistanceHead(num_anchors, channels, 7, bias_init, dtype, name=name)
+        return BaseConvDistanceHead(num_anchors, channels, 7, bias_init, **kw)
     if kind == "bottleneck":
         head_norm = "group" if norm_kind == "group" else "batch"
-        return BottleneckDistanceHead(num_anchors, channels, head_norm, bias_init, dtype,
-                                      name=name)
+        return BottleneckDistanceHead(num_anchors, channels, head_norm, bias_init, **kw)
     if kind == "cbam":
-        return CBAMDistanceHead(num_anchors, channels, 4, bias_init, dtype, name=name)
+        return CBAMDistanceHead(num_anchors, channels, 4, bias_init, **kw)
     if kind == "dynamicbranching":
-        return DynamicBranchingDistanceHead(num_anchors, channels, bias_init, dtype, name=name)
+        return DynamicBranchingDistanceHead(num_anchors, channels, bias_init, **kw)
     raise ValueError(
         f"unknown distance head {kind!r}; valid: "
         "['base', 'deep', 'bottleneck', 'cbam', 'dynamicbranching']"

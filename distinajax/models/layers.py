@@ -7,36 +7,18 @@ feature by half a pixel and silently breaks imported torchvision weights.
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
-from collections.abc import Iterator
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from distinajax.models.fast_conv import FastConv
+from distinajax.models.conv_impl import conv_general_dilated_for
 
 Dtype = Any
 
 # torchvision initialises conv kernels with kaiming_normal_(mode="fan_out", relu).
 kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
-
-
-# Which convolution `conv` builds. Read while modules are constructed (at trace time), so a
-# jitted function is built for one implementation; DistinaNet sets it from its config.
-_CONV_IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("conv_impl", default="xla")
-
-
-@contextlib.contextmanager
-def conv_impl(impl: str) -> Iterator[None]:
-    """Inside the block, `conv` builds `impl` ("xla": nn.Conv; "matmul_wgrad": FastConv)."""
-    token = _CONV_IMPL.set(impl)
-    try:
-        yield
-    finally:
-        _CONV_IMPL.reset(token)
 
 
 def conv(
@@ -50,15 +32,14 @@ def conv(
     kernel_init: Any = kaiming_fan_out,
     bias_init: Any = nn.initializers.zeros,
     padding: int | None = None,
-) -> nn.Module:
-    """A k x k convolution with PyTorch's symmetric padding; parameters stay float32."""
+    conv_impl: str = "xla",
+) -> nn.Conv:
+    """A k x k `nn.Conv` with PyTorch's symmetric padding; parameters stay float32.
+
+    `conv_impl` names the convolution it runs (models/conv_impl.py: "xla", "matmul_wgrad",
+    "auto"); only the gradients differ, the parameters (names, shapes, init) are the same.
+    """
     pad = kernel // 2 if padding is None else padding
-    if _CONV_IMPL.get() == "matmul_wgrad":  # same parameter tree as nn.Conv
-        return FastConv(
-            features, (kernel, kernel), strides=(stride, stride),
-            padding=((pad, pad), (pad, pad)), use_bias=bias, kernel_init=kernel_init,
-            bias_init=bias_init, dtype=dtype, param_dtype=jnp.float32, name=name,
-        )
     return nn.Conv(
         features,
         (kernel, kernel),
@@ -69,6 +50,7 @@ def conv(
         bias_init=bias_init,
         dtype=dtype,
         param_dtype=jnp.float32,
+        conv_general_dilated=conv_general_dilated_for(conv_impl),
         name=name,
     )
 

@@ -34,14 +34,17 @@ class BasicBlock(nn.Module):
     zero_init_residual: bool = False
     dtype: Any = jnp.float32
     expansion: int = 1
+    conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         kw = dict(trainable_affine=self.trainable_affine, groups=self.groups, dtype=self.dtype)
-        out = conv(self.planes, 3, self.stride, bias=False, name="conv1", dtype=self.dtype)(x)
+        out = conv(self.planes, 3, self.stride, bias=False, name="conv1", dtype=self.dtype,
+                   conv_impl=self.conv_impl)(x)
         out = norm(self.norm_kind, train, name="bn1", channels=self.planes, **kw)(out)
         out = nn.relu(out)
-        out = conv(self.planes, 3, 1, bias=False, name="conv2", dtype=self.dtype)(out)
+        out = conv(self.planes, 3, 1, bias=False, name="conv2", dtype=self.dtype,
+                   conv_impl=self.conv_impl)(out)
         out = norm(
             self.norm_kind, train, name="bn2", channels=self.planes,
             zero_init=self.zero_init_residual, **kw,
@@ -50,7 +53,7 @@ class BasicBlock(nn.Module):
         if self.stride != 1 or x.shape[-1] != self.planes * self.expansion:
             shortcut = conv(
                 self.planes * self.expansion, 1, self.stride, bias=False,
-                name="downsample_0", dtype=self.dtype,
+                name="downsample_0", dtype=self.dtype, conv_impl=self.conv_impl,
             )(x)
             shortcut = norm(
                 self.norm_kind, train, name="downsample_1",
@@ -70,16 +73,20 @@ class Bottleneck(nn.Module):
     zero_init_residual: bool = False
     dtype: Any = jnp.float32
     expansion: int = 4
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         kw = dict(trainable_affine=self.trainable_affine, groups=self.groups, dtype=self.dtype)
         width, out_ch = self.planes, self.planes * self.expansion
-        out = conv(width, 1, 1, bias=False, name="conv1", dtype=self.dtype)(x)
+        out = conv(width, 1, 1, bias=False, name="conv1", dtype=self.dtype,
+                   conv_impl=self.conv_impl)(x)
         out = nn.relu(norm(self.norm_kind, train, name="bn1", channels=width, **kw)(out))
-        out = conv(width, 3, self.stride, bias=False, name="conv2", dtype=self.dtype)(out)
+        out = conv(width, 3, self.stride, bias=False, name="conv2", dtype=self.dtype,
+                   conv_impl=self.conv_impl)(out)
         out = nn.relu(norm(self.norm_kind, train, name="bn2", channels=width, **kw)(out))
-        out = conv(out_ch, 1, 1, bias=False, name="conv3", dtype=self.dtype)(out)
+        out = conv(out_ch, 1, 1, bias=False, name="conv3", dtype=self.dtype,
+                   conv_impl=self.conv_impl)(out)
         out = norm(
             self.norm_kind, train, name="bn3", channels=out_ch,
             zero_init=self.zero_init_residual, **kw,
@@ -87,7 +94,8 @@ class Bottleneck(nn.Module):
         shortcut = x
         if self.stride != 1 or x.shape[-1] != out_ch:
             shortcut = conv(
-                out_ch, 1, self.stride, bias=False, name="downsample_0", dtype=self.dtype
+                out_ch, 1, self.stride, bias=False, name="downsample_0", dtype=self.dtype,
+                conv_impl=self.conv_impl,
             )(x)
             shortcut = norm(
                 self.norm_kind, train, name="downsample_1", channels=out_ch, **kw
@@ -104,6 +112,7 @@ class ResNet(nn.Module):
     groups: int = 32
     zero_init_residual: bool = False
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"  # which convolution every conv runs (models/conv_impl.py)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
@@ -112,7 +121,8 @@ class ResNet(nn.Module):
         kind, counts = RESNET_SPECS[self.depth]
         block_cls = BasicBlock if kind == "basic" else Bottleneck
         x = x.astype(self.dtype)
-        x = conv(64, 7, 2, bias=False, name="conv1", dtype=self.dtype)(x)
+        x = conv(64, 7, 2, bias=False, name="conv1", dtype=self.dtype,
+                 conv_impl=self.conv_impl)(x)
         x = norm(
             self.norm_kind, train, name="bn1", channels=64,
             trainable_affine=self.trainable_affine, groups=self.groups, dtype=self.dtype,
@@ -132,6 +142,7 @@ class ResNet(nn.Module):
                     groups=self.groups,
                     zero_init_residual=self.zero_init_residual,
                     dtype=self.dtype,
+                    conv_impl=self.conv_impl,
                     name=f"layer{stage + 1}_{b}",
                 )(x, train)
             if stage >= 1:

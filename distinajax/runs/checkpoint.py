@@ -1,4 +1,11 @@
-"""Orbax checkpoints: train state, data-iterator state and loop bookkeeping, latest + best.
+"""Orbax checkpoints: model variables, optimiser state, data-iterator state and loop
+bookkeeping, latest + best.
+
+Each step folder holds four items: `variables` (params and batch_stats: all that inference
+reads), `train` (step counter and optimiser state: only a resumed training reads it),
+`data` (the grain iterator's state, one file per process, written by grain's own orbax
+handler) and `meta` (bookkeeping and digests). Inference restores `variables` alone, so it
+never builds an optimiser or reads Adam's moments.
 
 The best checkpoint is orbax's own record: each validated step stores its metrics inside
 the step folder, which orbax finalises atomically with the state, and the best step is
@@ -8,20 +15,26 @@ between two writes could leave pointing at nothing.
 `max_to_keep` with `best_fn` alone can delete the newest checkpoint when it is not among
 the best; a preservation policy that is the union of LatestN and BestN keeps both.
 
-Every checkpoint's meta carries a SHA-256 digest of the state's bytes, computed before the
-write and verified after each restore: damaged bytes that still decode (a flipped block
-of a float array loads as NaNs or noise) are detected, not trained or evaluated on.
+Every checkpoint's meta carries a SHA-256 digest of each restored item's bytes, computed
+before the write and verified after each restore: damaged bytes that still decode (a
+flipped block of a float array loads as NaNs or noise) are detected, not trained or
+evaluated on.
+
+Checkpoints of the earlier layout (one `state` item holding the whole TrainState) still
+restore, for inference and for resuming.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import shutil
 import time
 from pathlib import Path
 from typing import Any
 
+import grain.checkpoint
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
@@ -29,10 +42,14 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 from distinajax.config import metric_mode
 from distinajax.errors import UserError
+from distinajax.runs.state import TrainState
 
 log = logging.getLogger(__name__)
 
-DIGEST_KEY = "state_sha256"
+# meta keys of the digests; LEGACY_DIGEST_KEY is the earlier layout's (one `state` item).
+DIGEST_KEYS = {"variables": "variables_sha256", "train": "train_sha256"}
+LEGACY_DIGEST_KEY = "state_sha256"
+ITEMS = ("variables", "train", "data", "meta")
 
 
 class CheckpointError(UserError, RuntimeError):
@@ -75,22 +92,25 @@ class Checkpointer:
             enable_async_checkpointing=async_save,
             create=True,
         )
+        # "state": the earlier layout's one item, read only
         self.manager = ocp.CheckpointManager(
-            self.directory, options=options, item_names=("state", "data", "meta")
-        )
+            self.directory, options=options, item_names=(*ITEMS, "state"))
 
-    def save(self, step: int, state: Any, data_state: dict, meta: dict,
+    def save(self, step: int, state: TrainState, meta: dict, *, iterator: Any = None,
              metrics: dict | None = None) -> None:
-        meta = {**meta, DIGEST_KEY: state_digest(state)}
-        args = ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            data=ocp.args.JsonSave(data_state),
-            meta=ocp.args.JsonSave(meta),
-        )
+        """Writes step `step`: the state's variables and optimiser state, the data iterator's
+        position (when given: a grain iterator, saved by grain's orbax handler, one file per
+        process) and `meta`, plus `metrics` for the best-checkpoint record."""
+        items = split_state(state)
+        meta = {**meta, **{DIGEST_KEYS[k]: state_digest(v) for k, v in items.items()}}
+        args = {k: ocp.args.StandardSave(v) for k, v in items.items()}
+        args["meta"] = ocp.args.JsonSave(meta)
+        if iterator is not None:
+            args["data"] = grain.checkpoint.CheckpointSave(iterator)
         clean = None
         if metrics is not None and metrics.get(self.metric) is not None:
             clean = {self.metric: float(metrics[self.metric])}
-        self.manager.save(step, args=args, metrics=clean, force=True)
+        self.manager.save(step, args=ocp.args.Composite(**args), metrics=clean, force=True)
         self.manager.wait_until_finished()
 
     def best(self) -> dict | None:
@@ -137,45 +157,93 @@ class Checkpointer:
             raise CheckpointError(f"checkpoint step {step} not in {self.directory}: {steps}")
         return step
 
-    def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict, dict]:
-        """-> (state, data state, meta); CheckpointError when the step is damaged."""
-        where = self.directory / str(step)
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-        try:
-            out = self.manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract),
-                data=ocp.args.JsonRestore(),
-                meta=ocp.args.JsonRestore(),
-            ))
-        except Exception as e:  # noqa: BLE001 - the storage layers raise many types
-            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
-            raise CheckpointError(
-                f"checkpoint {where} cannot be read ({type(e).__name__}: {first}); it is "
-                "damaged or incomplete: use another step (--checkpoint latest|best|STEP)"
-            ) from e
-        state, meta = out["state"], out["meta"] or {}
-        expected = meta.get(DIGEST_KEY)
-        if expected is None:
-            log.warning("checkpoint %s has no state digest (written by an older version); "
-                        "not verified", where)
-        elif state_digest(state) != expected:
-            raise CheckpointError(
-                f"checkpoint {where} is damaged: its state does not match the SHA-256 "
-                "written with it; use another step (--checkpoint latest|best|STEP)")
-        return state, out["data"], meta
+    def restore(self, step: int, abstract_state: TrainState, *,
+                iterator: Any = None) -> tuple[TrainState, dict]:
+        """-> (state, meta) for resuming training; `iterator` (a fresh grain iterator) is
+        moved to the saved position in place. CheckpointError when the step is damaged."""
+        if self._is_legacy(step):
+            return self._restore_legacy(step, abstract_state, iterator)
+        abstract = split_state(abstract_state)
+        args = {k: ocp.args.StandardRestore(_shapes(v)) for k, v in abstract.items()}
+        args["meta"] = ocp.args.JsonRestore()
+        if iterator is not None and not _restore_other_process_count(
+                self.directory / str(step), iterator):
+            args["data"] = grain.checkpoint.CheckpointRestore(iterator)
+        out = self._read(step, args)
+        meta = out["meta"] or {}
+        for key in abstract:
+            self._verify(step, key, out[key], meta.get(DIGEST_KEYS[key]))
+        return join_state(out["variables"], out["train"]), meta
 
-    def restore_latest_good(self, abstract_state: Any) -> tuple[int, Any, dict, dict] | None:
+    def restore_variables(self, step: int, abstract_variables: dict) -> tuple[dict, dict]:
+        """-> ({'params', 'batch_stats'}, meta) for inference: the optimiser state and the
+        data position are not read. CheckpointError when the step is damaged."""
+        variables = {"params": abstract_variables["params"],
+                     "batch_stats": abstract_variables.get("batch_stats", {})}
+        if self._is_legacy(step):
+            return self._restore_legacy_variables(step, variables)
+        out = self._read(step, {"variables": ocp.args.StandardRestore(_shapes(variables)),
+                                "meta": ocp.args.JsonRestore()})
+        meta = out["meta"] or {}
+        self._verify(step, "variables", out["variables"], meta.get(DIGEST_KEYS["variables"]))
+        return out["variables"], meta
+
+    def restore_latest_good(self, abstract_state: TrainState, *, iterator: Any = None
+                            ) -> tuple[int, TrainState, dict] | None:
         """Newest checkpoint that restores and verifies; a damaged one is reported, moved
         aside (kept for inspection) and the previous one tried."""
         for step in reversed(self.steps()):
             try:
-                state, data, meta = self.restore(step, abstract_state)
-                return step, state, data, meta
+                state, meta = self.restore(step, abstract_state, iterator=iterator)
+                return step, state, meta
             except CheckpointError as e:
                 aside = self._move_aside(step)
                 print(f"WARNING: checkpoint step {step} is corrupt or partial ({e}); moved to "
                       f"{aside}; using the previous one")
         return None
+
+    def _read(self, step: int, args: dict) -> dict:
+        try:
+            return self.manager.restore(step, args=ocp.args.Composite(**args))
+        except Exception as e:  # noqa: BLE001 - the storage layers raise many types
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+            raise CheckpointError(
+                f"checkpoint {self.directory / str(step)} cannot be read "
+                f"({type(e).__name__}: {first}); it is damaged or incomplete: use another "
+                "step (--checkpoint latest|best|STEP)") from e
+
+    def _verify(self, step: int, item: str, value: Any, expected: str | None) -> None:
+        where = self.directory / str(step)
+        if expected is None:
+            log.warning("checkpoint %s has no digest for %s (written by an older version); "
+                        "not verified", where, item)
+        elif state_digest(value) != expected:
+            raise CheckpointError(
+                f"checkpoint {where} is damaged: its {item} do not match the SHA-256 "
+                "written with them; use another step (--checkpoint latest|best|STEP)")
+
+    def _is_legacy(self, step: int) -> bool:
+        return (self.directory / str(step) / "state").is_dir()
+
+    def _restore_legacy(self, step: int, abstract_state: TrainState, iterator: Any
+                        ) -> tuple[TrainState, dict]:
+        """The earlier layout: one `state` item (the whole TrainState) and the iterator
+        state as JSON with bytes as {'__bytes__': latin-1 text}."""
+        out = self._read(step, {"state": ocp.args.StandardRestore(_shapes(abstract_state)),
+                                "data": ocp.args.JsonRestore(), "meta": ocp.args.JsonRestore()})
+        meta = out["meta"] or {}
+        self._verify(step, "state", out["state"], meta.get(LEGACY_DIGEST_KEY))
+        if iterator is not None and out["data"]:
+            iterator.set_state(_legacy_decode(out["data"]))
+        return out["state"], meta
+
+    def _restore_legacy_variables(self, step: int, variables: dict) -> tuple[dict, dict]:
+        # The legacy item is one tree: its optimiser state has to be read too, shaped by
+        # whatever optimiser wrote it, so it is restored without a target (as saved).
+        out = self._read(step, {"state": ocp.args.StandardRestore(),
+                                "meta": ocp.args.JsonRestore()})
+        meta, saved = out["meta"] or {}, out["state"]
+        return {"params": saved["params"], "batch_stats": saved.get("batch_stats") or {}}, meta
 
     def _move_aside(self, step: int) -> Path:
         """Moves a bad step out of the manager's folder (kept for inspection, never reused),
@@ -190,3 +258,56 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+def split_state(state: TrainState) -> dict[str, dict]:
+    """TrainState -> the checkpoint's `variables` and `train` items."""
+    return {"variables": {"params": state.params, "batch_stats": state.batch_stats},
+            "train": {"step": state.step, "opt_state": state.opt_state}}
+
+
+def join_state(variables: dict, train: dict) -> TrainState:
+    return TrainState(step=train["step"], params=variables["params"],
+                      batch_stats=variables.get("batch_stats") or {},
+                      opt_state=train["opt_state"])
+
+
+def _shapes(tree: Any) -> Any:
+    # A target leaf without a sharding (an eval_shape tree) restores onto this process's
+    # first device: orbax would otherwise use the saved sharding, which names devices of
+    # other processes when several processes wrote the checkpoint.
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def one(x: Any) -> Any:
+        s = ocp.utils.to_shape_dtype_struct(x)
+        if isinstance(s, jax.ShapeDtypeStruct) and s.sharding is None:
+            return jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=here)
+        return s
+
+    return jax.tree.map(one, tree)
+
+
+def _restore_other_process_count(step_dir: Path, iterator: Any) -> bool:
+    """A checkpoint of N processes resumed by M != N: grain keeps one file per process
+    (`process_<i>-of-<N>.json`) and looks only for its own count's. Every process's state
+    is the same here (the shards advance together, one batch each per step:
+    data/pipeline.py), so process 0's sets the iterator. False when this count's file
+    exists (grain's handler reads it) or there is none to use."""
+    folder = step_dir / "data"
+    own = folder / f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+    saved = sorted(folder.glob("process_0-of-*.json"))
+    if own.exists() or not saved:
+        return False
+    iterator.set_state(json.loads(saved[0].read_text()))
+    return True
+
+
+def _legacy_decode(state: Any) -> Any:
+    """The earlier layout's JSON iterator state -> grain's (bytes were latin-1 text)."""
+    if isinstance(state, dict):
+        if set(state) == {"__bytes__"}:
+            return state["__bytes__"].encode("latin-1")
+        return {k: _legacy_decode(v) for k, v in state.items()}
+    if isinstance(state, list):
+        return [_legacy_decode(v) for v in state]
+    return state

@@ -30,36 +30,53 @@ from distinajax.interop.torch_import import (
     load_state_dict,
     variables_to_state_dict,
 )
+from distinajax.models import build_model
 from distinajax.optim import make_optimizer
 from distinajax.runs.checkpoint import Checkpointer
 from distinajax.runs.state import TrainState, create_train_state
 
 
 def restore_run(workdir: str | Path, checkpoint: str | int = "best",
-                config: Config | None = None) -> tuple[Config, Any, TrainState, int]:
-    """-> (config, model, state, step) of a train.py run directory."""
+                config: Config | None = None) -> tuple[Config, Any, dict, int]:
+    """-> (config, model, variables {'params', 'batch_stats'}, step) of a train.py run (or
+    converted) folder, for inference: the optimiser state is never read."""
     workdir = Path(workdir)
     cfg_path = workdir / "config.json"
     if not cfg_path.exists():
         raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
     config = config or config_lib.load(cfg_path)
+    model = build_model(config.model, config.anchors.num_anchors)
+    dummy = jax.ShapeDtypeStruct((1, *config.data.canvas, 3), jnp.float32)
+    # shapes only: no init compute
+    abstract = jax.eval_shape(lambda k, x: model.init(k, x, train=False), jax.random.key(0),
+                              dummy)
     ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
                         mode=config.train.early_stop_mode)
     try:
         step = ckpt.resolve(checkpoint)
-        tx, _ = make_optimizer(config.optim, 1)
-        holder: dict[str, Any] = {}
-
-        def build(rng):
-            model, state = create_train_state(config, tx, rng)
-            holder["model"] = model
-            return state
-
-        abstract = jax.eval_shape(build, jax.random.key(0))  # shapes only: no init compute
-        state, _, _ = ckpt.restore(step, abstract)
+        variables, _ = ckpt.restore_variables(step, abstract)
     finally:
         ckpt.close()
-    return config, holder["model"], state, step
+    if not variables.get("batch_stats"):
+        variables = {"params": variables["params"]}  # as model.init gives for such models
+    return config, model, variables, step
+
+
+def restore_train_state(workdir: str | Path, checkpoint: str | int = "latest",
+                        config: Config | None = None) -> tuple[Config, TrainState, int]:
+    """-> (config, full train state incl. optimiser state, step) of a train.py run."""
+    workdir = Path(workdir)
+    config = config or config_lib.load(workdir / "config.json")
+    tx, _ = make_optimizer(config.optim, 1)
+    abstract = jax.eval_shape(lambda k: create_train_state(config, tx, k)[1], jax.random.key(0))
+    ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
+                        mode=config.train.early_stop_mode)
+    try:
+        step = ckpt.resolve(checkpoint)
+        state, _ = ckpt.restore(step, abstract)
+    finally:
+        ckpt.close()
+    return config, state, step
 
 
 def save_converted(directory: str | Path, variables: Mapping[str, Any], config: Any,
@@ -73,7 +90,7 @@ def save_converted(directory: str | Path, variables: Mapping[str, Any], config: 
                               "(or pass --overwrite to the CLI)")
     directory.mkdir(parents=True, exist_ok=True)
     config_lib.save(config, directory / "config.json")
-    # The optimizer only shapes opt_state; it must be the one restore_run rebuilds.
+    # The optimizer shapes opt_state; it must be the one a resumed fine-tune rebuilds.
     tx, _ = make_optimizer(config.optim, 1)
     params = variables["params"]
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params,
@@ -86,7 +103,7 @@ def save_converted(directory: str | Path, variables: Mapping[str, Any], config: 
     meta = {"step": 0, "config_name": config.name, "converted_from": rep.get("source", ""),
             "import_mode": rep.get("mode", "")}
     try:
-        ckpt.save(0, state, {}, meta, metrics={tc.early_stop_metric: worst})
+        ckpt.save(0, state, meta, metrics={tc.early_stop_metric: worst})
     finally:
         ckpt.close()
     (directory / IMPORT_FILE).write_text(json.dumps(rep, indent=1) + "\n")
@@ -106,12 +123,12 @@ def load_converted(directory: str | Path, checkpoint: str | int = "best") -> dic
         raise FileNotFoundError(f"{directory} is not a converted/run folder (needs config.json "
                                 "and checkpoints/)")
     try:
-        _, _, state, _ = restore_run(directory, checkpoint)
+        _, _, variables, _ = restore_run(directory, checkpoint)
     except FileNotFoundError:
         if checkpoint != "best":
             raise
-        _, _, state, _ = restore_run(directory, "latest")  # a run that never validated
-    return state.variables()
+        _, _, variables, _ = restore_run(directory, "latest")  # a run that never validated
+    return variables
 
 
 def read_import_report(directory: str | Path) -> ImportReport | None:

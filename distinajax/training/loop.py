@@ -2,14 +2,18 @@
 
 One jitted step over a fixed canvas; data parallel over every visible device with a
 `jax.make_mesh` mesh (batch split over "data", parameters replicated) and plain `jax.jit`;
-validation with the NMS-free distance metrics (and the paper protocol when enabled),
-early stopping, orbax checkpoints (latest + best) that resume exactly.
+validation with the NMS-free distance metrics and the paper protocol, early stopping,
+orbax checkpoints (latest + best) that resume exactly.
+
+Read top to bottom: `setup_run` (config, data, model, state, steps: everything that can
+fail does so before the first step), `restore_run_state` (a resume), `run_steps` (the loop:
+train, log, validate, checkpoint, stop), `write_summary`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import shutil
 import signal
 import threading
 import time
@@ -27,28 +31,31 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config, ConfigError
 from distinajax.data import pipeline
 from distinajax.data.datasets import classes_from_data, load_splits
-from distinajax.errors import UsageError, UserError
+from distinajax.errors import UserError
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.optim import make_optimizer
 from distinajax.parallel import (
+    any_process,
     check_batch_divides,
+    is_main_process,
+    main_process_first,
+    main_process_value,
     make_mesh,
     maybe_initialize_distributed,
+    process_local,
     shard_batch,
+    to_process_local,
 )
 from distinajax.runs.checkpoint import Checkpointer
 from distinajax.runs.state import TrainState, create_train_state
 from distinajax.training.logs import MetricsLogger, plot_training_curves
 from distinajax.training.step import LOSS_TERMS, make_train_step
+from distinajax.training.workdir import prepare_workdir, truncate_metrics
 
 
 class NonFiniteLossError(UserError, FloatingPointError):
     """A loss term or the gradient norm went NaN/inf; names the step and the term."""
-
-
-class RunExistsError(UsageError, RuntimeError):
-    """The workdir already holds a run and neither resume nor overwrite was asked for."""
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -59,96 +66,6 @@ class TrainingInterrupted(KeyboardInterrupt):
         where = f"checkpoint saved at step {step}" if saved else f"stopped at step {step}"
         super().__init__(f"interrupted: {where} in {workdir}; continue with: "
                          f"python train.py --workdir {workdir} --resume")
-
-
-# Fields that may differ between a run's config.json and the config given with --resume:
-# they change how long or how verbosely the run goes on, not what it trains. Changing the
-# length recomputes the learning-rate schedule for the new total (logged).
-SAFE_ON_RESUME = (
-    "train.epochs", "train.max_steps", "train.patience", "train.progress", "train.log_every",
-    "data.workers", "data.worker_buffer", "eval.batch_size",
-)
-
-
-def config_differences(saved: Config, given: Config) -> list[str]:
-    """'section.key' of every field that differs (and 'name')."""
-    a, b = config_lib.to_dict(saved), config_lib.to_dict(given)
-    out = ["name"] if a.get("name") != b.get("name") else []
-    for section in config_lib.SECTIONS:
-        for key in sorted(set(a[section]) | set(b[section])):
-            if a[section].get(key) != b[section].get(key):
-                out.append(f"{section}.{key}")
-    return out
-
-
-def run_exists(workdir: Path) -> bool:
-    """A train.py run lives here: its config, its metrics or any checkpoint step."""
-    ckpt = workdir / "checkpoints"
-    return ((workdir / "config.json").exists() or (workdir / "metrics.jsonl").exists()
-            or (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())))
-
-
-def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overwrite: bool,
-                    log: Callable[[str], None]) -> Config:
-    """Guards a run folder and returns the config to train with.
-
-    - a new run never writes into a folder holding another run (RunExistsError), unless
-      `overwrite`, which moves the old run aside to `<workdir>.replaced-<time>`;
-    - `resume` needs a run (ConfigError otherwise: a mistyped path must not start afresh)
-      and trains the run's own config; a given config may differ only in SAFE_ON_RESUME.
-    """
-    cfg_path = workdir / "config.json"
-    if resume:
-        if not cfg_path.exists():
-            raise ConfigError(f"--resume: {workdir} holds no run (no config.json); check the "
-                              "path, or drop --resume to start a new run there")
-        saved = config_lib.load(cfg_path)
-        if config is None:
-            return saved
-        diff = config_differences(saved, config)
-        unsafe = [k for k in diff if k not in SAFE_ON_RESUME]
-        if unsafe:
-            raise ConfigError(
-                f"--resume: the given config differs from the run's ({cfg_path}) in "
-                f"{', '.join(unsafe)}; resume without --config/--set to continue the run as it "
-                f"was, or start a new --workdir. Changeable on resume: {', '.join(SAFE_ON_RESUME)}")
-        if diff:
-            log(f"resuming with changed {', '.join(diff)} (the learning-rate schedule follows "
-                "the new length)")
-        return config
-    if config is None:
-        raise ConfigError("no config given for a new run")
-    if run_exists(workdir):
-        if not overwrite:
-            raise RunExistsError(
-                f"{workdir} already holds a run; continue it with --resume, train into another "
-                "--workdir, or pass --overwrite to move the old run aside (nothing is deleted)")
-        aside = workdir.with_name(f"{workdir.name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}")
-        n = 1
-        while aside.exists():
-            aside = aside.with_name(f"{aside.name}-{n}")
-            n += 1
-        shutil.move(str(workdir), str(aside))
-        log(f"--overwrite: moved the previous run to {aside}")
-    return config
-
-
-def _truncate_metrics(path: Path, last_step: int) -> None:
-    """After a resume at `last_step`, drop the records of steps that will be trained again
-    (and a line cut by a kill), so metrics.jsonl holds each step once."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if int(rec.get("step", 0)) <= last_step:
-            keep.append(line)
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(k + "\n" for k in keep))
-    tmp.replace(path)
 
 
 class _SigintFlag:
@@ -222,9 +139,13 @@ def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable
     and the paper protocol (`val/mAP`, `val/protocol_mae`...), from one forward pass."""
     from distinajax.evaluation.runner import evaluate_frames
 
-    check_batch_divides(config.eval.batch_size, "eval.batch_size")
-    r = evaluate_frames(config, model, state, frames, timing=False, pinhole=False,
-                        loss_fn=loss_fn, steps=steps)
+    # Several processes: each validates the whole split on its own devices (no detections
+    # cross machines); the numbers agree and process 0's decide (main_process_value).
+    with process_local():
+        check_batch_divides(config.eval.batch_size, "eval.batch_size")
+        r = evaluate_frames(config, model, to_process_local(state.variables()), frames,
+                            timing=False,
+                            pinhole=False, loss_fn=loss_fn, steps=steps)
     out: dict[str, Any] = {f"val/{k}": v for k, v in r["losses"].items()}
     for k, v in (r["nms_free"] or {}).items():
         out[f"val/{k.lower()}" if k in ("MAE", "RMSE", "MRE", "RMSLE") else f"val/{k}"] = v
@@ -254,226 +175,354 @@ def train_and_evaluate(
     stop_after_steps: end the process-local loop early (tests simulate an interruption).
     SIGINT stops after the current step with a checkpoint (TrainingInterrupted).
     """
+    run = setup_run(config, workdir, resume=resume, overwrite=overwrite,
+                    distance_loss=distance_loss, log=log)
+    try:
+        start_step = restore_run_state(run) if resume else 0
+        if run.main:
+            truncate_metrics(run.workdir / "metrics.jsonl", start_step)
+        run.log(run.describe())
+        result = run_steps(run, start_step, stop_after_steps=stop_after_steps)
+    finally:
+        run.close()
+    return write_summary(run, result)
+
+
+@dataclasses.dataclass
+class Run:
+    """Everything a training run holds between setup and summary."""
+
+    config: Config
+    workdir: Path
+    log: Callable[[str], None]
+    main: bool  # process 0: logs and writes the run's files; every process trains
+    model: Any
+    state: TrainState
+    mesh: Any
+    loss_fn: Callable
+    train_step: Callable
+    eval_steps: tuple
+    train_frames: list
+    val_frames: list
+    ckpt: Checkpointer
+    stopper: EarlyStopping
+    iterator: Any
+    steps_per_epoch: int
+    total_steps: int
+    init_seconds: float
+    skipped: int = 0
+
+    def describe(self) -> str:
+        c, tc = self.config, self.config.train
+        return (f"training {c.name}: ResNet-{c.model.depth} {c.model.variant} "
+                f"({c.model.distance_head} head), {len(self.train_frames)} train / "
+                f"{len(self.val_frames)} val frames, {self.total_steps} steps "
+                f"({self.steps_per_epoch}/epoch), batch {tc.batch_size} on "
+                f"{jax.device_count()} {jax.devices()[0].platform} device(s); "
+                f"init {self.init_seconds:.1f} s")
+
+    def meta(self, step: int) -> dict:
+        """The bookkeeping saved with each checkpoint."""
+        return {"step": step, "epoch": step / self.steps_per_epoch,
+                "early_stopping": self.stopper.state(), "skipped_steps": self.skipped,
+                "config_name": self.config.name}
+
+    def save(self, step: int, metrics: dict | None = None) -> None:
+        self.ckpt.save(step, self.state, self.meta(step), iterator=self.iterator,
+                       metrics=metrics)
+
+    def close(self) -> None:
+        self.ckpt.close()
+        if hasattr(self.iterator, "close"):
+            self.iterator.close()
+
+
+def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overwrite: bool,
+              distance_loss: str | Callable | None, log: Callable[[str], None]) -> Run:
+    """Config, data, model, initial state, jitted steps, checkpointer and data iterator.
+    Everything that can fail on the config alone fails first, before data or compile time;
+    config.json is written once data, model and loss have loaded."""
     maybe_initialize_distributed()
+    main = is_main_process()
+    if not main:
+        log = _silent
     workdir = Path(workdir)
-    config = prepare_workdir(workdir, config, resume=resume, overwrite=overwrite, log=log)
+    with main_process_first("prepare_workdir"):
+        config = prepare_workdir(workdir, config, resume=resume, overwrite=overwrite, log=log)
     if not resume:
         config = classes_from_data(config)
         config_lib.validate_for_training(config)
     tc = config.train
-
-    # Everything that can fail on the config alone fails here, before data or compile time.
-    loss_fn = make_detection_loss(config.loss, distance_loss)
+    loss_fn = make_detection_loss(config.loss, distance_loss,
+                                  uncertainty=config.model.distance_uncertainty)
     mesh = make_mesh()
     check_batch_divides(tc.batch_size, "train.batch_size")
+
     # Collect mode: a bad object is counted, reported and kept as an ignore region when its
     # box is readable; a strict read (`python -m distinajax.data check`) lists every problem.
     workdir.mkdir(parents=True, exist_ok=True)
-    splits, info = load_splits(config.data, seed=tc.seed, split_out=workdir,
-                               splits=("train", "val"), on_error="collect", log=log)
+    with main_process_first("load_splits"):  # generated data and split files: made once
+        splits, info = load_splits(config.data, seed=tc.seed, split_out=workdir,
+                                   splits=("train", "val"), on_error="collect", log=log)
     for name, summary in info["summaries"].items():
         if not summary.ok:
             log(f"data problems in split {name}:\n{summary.format()}")
     train_frames, val_frames = splits["train"], splits["val"]
-    overflow = pipeline.overflow_stats(train_frames, config.data)
-    note = overflow.message(config.data)
+    note = pipeline.overflow_stats(train_frames, config.data).message(config.data)
     if note:
         log(note)
     steps_per_epoch = tc.steps_per_epoch or max(len(train_frames) // tc.batch_size, 1)
     total_steps = tc.max_steps or tc.epochs * steps_per_epoch
 
-    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
-        config.data.canvas)
-    matcher = Matcher.from_config(config.anchors)
+    t0 = time.time()
     tx, schedule = make_optimizer(config.optim, total_steps)
     run_seed = tc.seed if tc.init_seed is None else tc.init_seed
-    rng = jax.random.key(run_seed)
-    t0 = time.time()
-    model, state = create_train_state(config, tx, rng)
-    if config.model.backbone_weights and not resume:
-        # A converted folder, a run folder or a weights file (ImageNet or a detector);
-        # what does not fit starts fresh and is reported (docs/interop.md).
-        from distinajax.runs.folder import init_variables_from
-
-        variables = init_variables_from(config.model.backbone_weights, config,
-                                        state.variables(), log=log)
-        state = state.replace(
-            params=variables["params"],
-            batch_stats=variables.get("batch_stats", state.batch_stats),
-            opt_state=tx.init(variables["params"]),
-        )
-    replicated = NamedSharding(mesh, P())
-    state = jax.device_put(state, replicated)
+    model, state = _initial_state(config, tx, run_seed, from_weights=not resume, log=log)
+    state = jax.device_put(state, NamedSharding(mesh, P()))
     jax.block_until_ready(state)
-    init_time = time.time() - t0
+    init_seconds = time.time() - t0
     # config.json marks the folder as a run (prepare_workdir): written once data, model and
     # loss are known to work, so a start that failed on any of them can simply be rerun.
-    config_lib.save(config, workdir / "config.json")
+    if main:
+        config_lib.save(config, workdir / "config.json")
 
-    train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes, matcher,
+    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
+        config.data.canvas)
+    train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes,
+                                 Matcher.from_config(config.anchors),
                                  skip_nonfinite=tc.skip_nonfinite)
-
     from distinajax.evaluation.runner import make_evaluation_steps
 
-    eval_steps = make_evaluation_steps(config, model, loss_fn)
     mode = config_lib.metric_mode(tc.early_stop_metric, tc.early_stop_mode)
-    ckpt = Checkpointer(workdir / "checkpoints", metric=tc.early_stop_metric,
-                        mode=mode, keep_latest=max(tc.max_to_keep, 1) + 1)
-    stopper = EarlyStopping(tc.patience, mode)
     dataset = pipeline.build_train_dataset(
         train_frames, config.data, seed=run_seed, batch_size=tc.batch_size // jax.process_count(),
         shard_index=jax.process_index(), shard_count=jax.process_count(),
     )
-    iterator = pipeline.make_iterator(dataset, workers=config.data.workers,
-                                      buffer=config.data.worker_buffer)
-    start_step = 0
-    skipped = 0
-    if resume:
-        restored = ckpt.restore_latest_good(state)
-        if restored is None:
-            log(f"--resume: no usable checkpoint in {ckpt.directory}; starting from scratch")
-        else:
-            start_step, state, data_state, meta = restored
-            state = jax.device_put(state, replicated)
-            iterator.set_state(_decode_state(data_state))
-            stopper.load(meta["early_stopping"])
-            skipped = meta.get("skipped_steps", 0)
-            log(f"resumed from step {start_step} ({ckpt.directory})")
-    _truncate_metrics(workdir / "metrics.jsonl", start_step)
+    return Run(
+        config=config, workdir=workdir, log=log, main=main, model=model, state=state,
+        mesh=mesh, loss_fn=loss_fn, train_step=train_step,
+        eval_steps=make_evaluation_steps(config, model, loss_fn),
+        train_frames=train_frames, val_frames=val_frames,
+        ckpt=Checkpointer(workdir / "checkpoints", metric=tc.early_stop_metric, mode=mode,
+                          keep_latest=max(tc.max_to_keep, 1) + 1),
+        stopper=EarlyStopping(tc.patience, mode),
+        iterator=pipeline.make_iterator(dataset, workers=config.data.workers,
+                                        buffer=config.data.worker_buffer),
+        steps_per_epoch=steps_per_epoch, total_steps=total_steps, init_seconds=init_seconds,
+    )  # fmt: skip
 
-    logger = MetricsLogger(workdir)
-    log(f"training {config.name}: ResNet-{config.model.depth} {config.model.variant} "
-        f"({config.model.distance_head} head), {len(train_frames)} train / {len(val_frames)} val "
-        f"frames, {total_steps} steps ({steps_per_epoch}/epoch), batch {tc.batch_size} on "
-        f"{jax.device_count()} {jax.devices()[0].platform} device(s); init {init_time:.1f} s")
 
-    bar = None
-    if tc.progress:
-        from tqdm import tqdm
+def _initial_state(config: Config, tx, seed: int, *, from_weights: bool,
+                   log: Callable[[str], None]) -> tuple[Any, TrainState]:
+    """The model and its initial state: random from `seed`, then (a new run with
+    model.backbone_weights) whatever fits from a converted folder, a run folder or a
+    weights file (ImageNet or a detector); what does not fit starts fresh and is reported
+    (docs/interop.md)."""
+    model, state = create_train_state(config, tx, jax.random.key(seed))
+    if not (config.model.backbone_weights and from_weights):
+        return model, state
+    from distinajax.runs.folder import init_variables_from
 
-        bar = tqdm(total=total_steps, initial=start_step, unit="step", dynamic_ncols=True,
-                   mininterval=1.0)
+    variables = init_variables_from(config.model.backbone_weights, config, state.variables(),
+                                    log=log)
+    return model, state.replace(
+        params=variables["params"],
+        batch_stats=variables.get("batch_stats", state.batch_stats),
+        opt_state=tx.init(variables["params"]),
+    )
 
-    def meta() -> dict:
-        return {"step": step, "epoch": step / steps_per_epoch,
-                "early_stopping": stopper.state(), "skipped_steps": skipped,
-                "config_name": config.name}
 
-    pending: list[dict] = []
-    last_val: dict[str, Any] = {}
-    stopped_early = False
-    step = start_step
-    t_log, n_log = time.time(), 0
-    compile_time = None
+def restore_run_state(run: Run) -> int:
+    """A resume: the newest checkpoint that verifies (damaged ones are moved aside) -> the
+    step to go on from; the state, data position and early stopping are put back in `run`."""
+    restored = run.ckpt.restore_latest_good(run.state, iterator=run.iterator)
+    if restored is None:
+        run.log(f"--resume: no usable checkpoint in {run.ckpt.directory}; starting from "
+                "scratch")
+        return 0
+    step, state, meta = restored  # the iterator is at the saved position
+    run.state = jax.device_put(state, NamedSharding(run.mesh, P()))
+    run.stopper.load(meta["early_stopping"])
+    run.skipped = meta.get("skipped_steps", 0)
+    run.log(f"resumed from step {step} ({run.ckpt.directory})")
+    return step
 
-    def flush() -> None:
-        nonlocal pending, skipped, t_log, n_log
-        if not pending:
+
+@dataclasses.dataclass
+class LoopResult:
+    step: int
+    stopped_early: bool
+    last_validation: dict
+    compile_seconds: float | None
+
+
+class _TrainLog:
+    """Step metrics stay on the device until a flush (one transfer per `log_every` steps);
+    a flush checks them for non-finite values, then writes their mean."""
+
+    def __init__(self, run: Run, start_step: int):
+        self.run = run
+        self.pending: list[dict] = []
+        self.logger = MetricsLogger(run.workdir) if run.main else _NoLogger()
+        self.bar = None
+        if run.config.train.progress and run.main:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=run.total_steps, initial=start_step, unit="step",
+                            dynamic_ncols=True, mininterval=1.0)
+        self.t_log, self.n_timed = time.time(), 0
+
+    def add(self, metrics: dict, timed: bool) -> None:
+        self.pending.append(metrics)
+        self.n_timed += int(timed)
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def flush(self, step: int) -> None:
+        if not self.pending:
             return
-        host = _fetch(pending)
+        run, tc = self.run, self.run.config.train
+        host = _fetch(self.pending)
         first = step - len(host) + 1
         for i, m in enumerate(host):
             if m["finite"] < 1.0:
-                if tc.skip_nonfinite:
-                    skipped += 1
-                    log(f"skipped step {first + i}: {_nonfinite_message(first + i, m)}")
-                else:
+                if not tc.skip_nonfinite:
                     raise NonFiniteLossError(_nonfinite_message(first + i, m))
-        dt = max(time.time() - t_log, 1e-9)
-        ips = n_log * tc.batch_size / dt
+                run.skipped += 1
+                run.log(f"skipped step {first + i}: {_nonfinite_message(first + i, m)}")
+        ips = self.n_timed * tc.batch_size / max(time.time() - self.t_log, 1e-9)
         mean = {k: float(np.mean([m[k] for m in host])) for k in host[0]}
-        logger.write(step, {f"train/{k}": v for k, v in mean.items() if k != "finite"}
-                     | {"train/images_per_s": ips}, epoch=step / steps_per_epoch)
-        if bar is not None:
-            bar.set_postfix(loss=f"{mean['loss']:.3f}", cls=f"{mean['cls']:.3f}",
-                            box=f"{mean['box']:.3f}", dist=f"{mean['distance']:.3f}",
-                            img_s=f"{ips:.1f}", refresh=False)
-        pending, t_log, n_log = [], time.time(), 0
+        self.logger.write(step, {f"train/{k}": v for k, v in mean.items() if k != "finite"}
+                          | {"train/images_per_s": ips}, epoch=step / run.steps_per_epoch)
+        if self.bar is not None:
+            self.bar.set_postfix(loss=f"{mean['loss']:.3f}", cls=f"{mean['cls']:.3f}",
+                                 box=f"{mean['box']:.3f}", dist=f"{mean['distance']:.3f}",
+                                 img_s=f"{ips:.1f}", refresh=False)
+        self.pending, self.t_log, self.n_timed = [], time.time(), 0
 
-    sigint = _SigintFlag(log)
+    def restart_clock(self) -> None:
+        """After the first step (its compile is not training speed)."""
+        self.t_log, self.n_timed = time.time(), 0
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.logger.close()
+
+
+def _is_validation_step(step: int, run: Run) -> bool:
+    tc = run.config.train
+    if step == run.total_steps:
+        return True
+    if tc.eval_every_steps > 0:
+        return step % tc.eval_every_steps == 0
+    epoch_end = step % run.steps_per_epoch == 0
+    return epoch_end and (step // run.steps_per_epoch) % max(tc.eval_every_epochs, 1) == 0
+
+
+def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
+              ) -> LoopResult:
+    """Trains from `start_step` to the end, early stopping or an interruption: validates
+    and checkpoints on schedule; Ctrl-C stops after the current step with a checkpoint
+    there (TrainingInterrupted)."""
+    tc = run.config.train
+    tlog = _TrainLog(run, start_step)
+    step, last_val, stopped_early, compile_seconds = start_step, {}, False, None
+    sigint = _SigintFlag(run.log)
     try:
         sigint.__enter__()
-        while step < total_steps:
-            batch = next(iterator)
+        while step < run.total_steps:
+            batch = next(run.iterator)
             tb = time.time()
-            state, metrics = train_step(state, shard_batch(batch, mesh))
-            if compile_time is None:
+            run.state, metrics = run.train_step(run.state, shard_batch(batch, run.mesh))
+            if compile_seconds is None:
                 jax.block_until_ready(metrics)
-                compile_time = time.time() - tb
-                t_log = time.time()
-            else:
-                n_log += 1
-            pending.append(metrics)
+                compile_seconds = time.time() - tb
+                tlog.restart_clock()
+            tlog.add(metrics, timed=step > start_step)
             step += 1
-            if bar is not None:
-                bar.update(1)
             if step % max(tc.log_every, 1) == 0:
-                flush()
-            at_epoch_end = step % steps_per_epoch == 0
-            do_eval = (
-                (tc.eval_every_steps > 0 and step % tc.eval_every_steps == 0)
-                or (tc.eval_every_steps <= 0 and at_epoch_end
-                    and (step // steps_per_epoch) % max(tc.eval_every_epochs, 1) == 0)
-                or step == total_steps
-            )
-            if do_eval:
-                flush()
-                tv = time.time()
-                last_val = validate(state, model, val_frames, config, loss_fn, eval_steps)
-                last_val["val/seconds"] = time.time() - tv
-                if tc.early_stop_metric not in last_val:
-                    raise ConfigError(
-                        f"train.early_stop_metric={tc.early_stop_metric!r} is not produced by "
-                        f"validation; choose one of {sorted(set(last_val) - {'val/seconds'})}")
-                logger.write(step, last_val, epoch=step / steps_per_epoch)
-                should_stop = stopper.update(last_val.get(tc.early_stop_metric), step)
-                log(_val_line(step, step / steps_per_epoch, last_val, stopper))
-                ckpt.save(step, state, _encode_state(iterator.get_state()), meta(),
-                          metrics=last_val)
+                tlog.flush(step)
+            if _is_validation_step(step, run):
+                tlog.flush(step)
+                last_val = _validate_and_save(run, step, tlog)
+                should_stop = main_process_value(
+                    run.stopper.update(last_val.get(tc.early_stop_metric), step))
+                run.log(_val_line(step, step / run.steps_per_epoch, last_val, run.stopper))
+                run.save(step, metrics=last_val)
                 if should_stop:
-                    log(f"early stopping at step {step}: {tc.early_stop_metric} did not improve "
-                        f"for {stopper.patience} validations (best {stopper.best} at step "
-                        f"{stopper.best_step})")
+                    s = run.stopper
+                    run.log(f"early stopping at step {step}: {tc.early_stop_metric} did not "
+                            f"improve for {s.patience} validations (best {s.best} at step "
+                            f"{s.best_step})")
                     stopped_early = True
                     break
             elif tc.checkpoint_every_steps > 0 and step % tc.checkpoint_every_steps == 0:
-                flush()
-                ckpt.save(step, state, _encode_state(iterator.get_state()), meta())
+                tlog.flush(step)
+                run.save(step)
             if stop_after_steps is not None and step >= stop_after_steps:
-                flush()
                 break
-            if sigint.set:
-                flush()
-                if step not in ckpt.steps():  # not already saved at this step just above
-                    ckpt.save(step, state, _encode_state(iterator.get_state()), meta())
-                raise TrainingInterrupted(step, workdir, True)
-        flush()
+            if any_process(sigint.set):  # a Ctrl-C that reached one process stops all
+                tlog.flush(step)
+                if step not in run.ckpt.steps():  # not already saved at this step just above
+                    run.save(step)
+                raise TrainingInterrupted(step, run.workdir, True)
+        tlog.flush(step)
     finally:
         sigint.__exit__()
-        if bar is not None:
-            bar.close()
-        logger.close()
-        ckpt.close()
-        if hasattr(iterator, "close"):
-            iterator.close()
+        tlog.close()
+    return LoopResult(step, stopped_early, last_val, compile_seconds)
 
-    plot_training_curves(workdir / "metrics.jsonl", workdir / "training_curves.png")
+
+def _validate_and_save(run: Run, step: int, tlog: _TrainLog) -> dict[str, Any]:
+    tc = run.config.train
+    tv = time.time()
+    val = validate(run.state, run.model, run.val_frames, run.config, run.loss_fn,
+                   run.eval_steps)
+    val["val/seconds"] = time.time() - tv
+    if tc.early_stop_metric not in val:
+        raise ConfigError(
+            f"train.early_stop_metric={tc.early_stop_metric!r} is not produced by "
+            f"validation; choose one of {sorted(set(val) - {'val/seconds'})}")
+    tlog.logger.write(step, val, epoch=step / run.steps_per_epoch)
+    return val
+
+
+def write_summary(run: Run, result: LoopResult) -> dict[str, Any]:
+    """summary.json (atomically) and the training curves; -> the summary."""
     summary = {
-        "config": config.name,
-        "steps": step,
-        "total_steps": total_steps,
-        "stopped_early": stopped_early,
-        "best": stopper.state(),
-        "skipped_steps": skipped,
-        "init_seconds": init_time,
-        "compile_seconds": compile_time,
-        "last_validation": last_val,
+        "config": run.config.name,
+        "steps": result.step,
+        "total_steps": run.total_steps,
+        "stopped_early": result.stopped_early,
+        "best": run.stopper.state(),
+        "skipped_steps": run.skipped,
+        "init_seconds": run.init_seconds,
+        "compile_seconds": result.compile_seconds,
+        "last_validation": result.last_validation,
         "devices": [str(d) for d in jax.devices()],
     }
-    tmp = workdir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    tmp.replace(workdir / "summary.json")
+    if run.main:
+        plot_training_curves(run.workdir / "metrics.jsonl",
+                             run.workdir / "training_curves.png")
+        tmp = run.workdir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        tmp.replace(run.workdir / "summary.json")
     return summary
+
+
+def _silent(message: str) -> None:
+    """The log of processes other than 0 (process 0 tells the run's story once)."""
+
+
+class _NoLogger:
+    """MetricsLogger's stand-in on processes other than 0: metrics are written once."""
+
+    def write(self, step: int, values: dict[str, Any], **extra: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
@@ -489,26 +538,5 @@ def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
             f"RMSE {f('val/rmse')}, MRE {f('val/mre')}, anchor recall "
             f"{f('val/anchor_recall', '.2f')} | best {stopper.best} @ {stopper.best_step}, "
             f"patience {stopper.bad}/{stopper.patience}")
-
-
-def _encode_state(state: Any) -> Any:
-    """grain iterator state -> JSON (bytes become {'__bytes__': latin-1 text})."""
-    if isinstance(state, bytes):
-        return {"__bytes__": state.decode("latin-1")}
-    if isinstance(state, dict):
-        return {k: _encode_state(v) for k, v in state.items()}
-    if isinstance(state, list | tuple):
-        return [_encode_state(v) for v in state]
-    return state
-
-
-def _decode_state(state: Any) -> Any:
-    if isinstance(state, dict):
-        if set(state) == {"__bytes__"}:
-            return state["__bytes__"].encode("latin-1")
-        return {k: _decode_state(v) for k, v in state.items()}
-    if isinstance(state, list):
-        return [_decode_state(v) for v in state]
-    return state
 
 
