@@ -7,11 +7,13 @@ from pathlib import Path
 
 import pytest
 
-# One persistent XLA compilation cache for the whole suite (and its subprocesses): the tiny
-# model is compiled by many tests, and every compile after the first becomes a cache read.
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "jax")
-)
+# One persistent XLA compilation cache for the whole suite (its subprocesses and pytest-xdist
+# workers too): the tiny model is compiled by many tests, and every compile after the first
+# becomes a cache read. It lives in the user's cache folder, not the checkout, so a fresh
+# clone on the same machine reuses it (entries are keyed by the program, jax version and
+# flags: a changed model compiles anew). JAX_COMPILATION_CACHE_DIR overrides it.
+_CACHE_HOME = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_HOME / "distinajax" / "jax-tests"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Tests check behaviour, not speed: XLA's backend optimisations double compile time, and the
