@@ -64,7 +64,7 @@ from distinajax.optim import make_optimizer  # noqa: E402
 from distinajax.runs.state import create_train_state  # noqa: E402
 from distinajax.training.step import make_train_step  # noqa: E402
 
-IMPLS = tuple(conv_impl.CONV_GENERAL_DILATED)  # ("xla", "matmul_wgrad")
+IMPLS = tuple(conv_impl.CONV_GENERAL_DILATED)  # ("xla", "matmul_wgrad", "matmul", "measured")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -392,42 +392,76 @@ def collect_conv_shapes(cfg: config_lib.Config, bsz: int) -> list[dict[str, Any]
             for (lhs, rhs, st, pad), n in found.items()]
 
 
+DIL = (1, 1)  # DistinaNet's convolutions have no kernel dilation
+PLANNED = {"xla": lambda g: conv_impl.XLA_PLAN, "matmul_wgrad": conv_impl.wgrad_plan("auto"),
+           "matmul": conv_impl.matmul_plan, "measured": conv_impl.measured_plan}
+
+
 def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args, log):
+    """Every convolution shape of the model alone: each pass (fwd, dx, dw) in every form
+    (xla, im2col, taps), and the totals each conv_impl's plans give (times x occurrences)."""
+    from distinajax.models import conv_matmul
+
     cfg = config_lib.replace(base_config(args), model={"depth": depth},
                              data={"canvas": canvas})
     shapes = collect_conv_shapes(cfg, bsz)
     # Operands in the compute dtype, as nn.Conv's promote_dtype passes them.
     cdt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
     rows = []
-    tot = {impl: {"fwd": 0.0, "dx": 0.0, "dw": 0.0} for impl in IMPLS}
+    tot = {impl: {"fwd": 0.0, "dx": 0.0, "dw": 0.0} for impl in PLANNED}
+    best = {"fwd": 0.0, "dx": 0.0, "dw": 0.0}
+    dn = conv_impl.DIMS
     for e in shapes:
+        k = e["k"]
         x = jax.random.normal(jax.random.key(0), e["x"], cdt)
-        w = jax.random.normal(jax.random.key(1), (e["k"], e["k"], e["x"][-1], e["cout"]), cdt)
+        w = jax.random.normal(jax.random.key(1), (k, k, e["x"][-1], e["cout"]), cdt)
         p = ((e["p"], e["p"]), (e["p"], e["p"]))
-        strides = (e["s"], e["s"])
-        y_shape = jax.eval_shape(lambda x, w, strides=strides, p=p: jax.lax.conv_general_dilated(
-            x, w, strides, p, dimension_numbers=conv_impl.DIMS), x, w).shape
+        st = (e["s"], e["s"])
+        y_shape = jax.eval_shape(lambda x, w, st=st, p=p: jax.lax.conv_general_dilated(
+            x, w, st, p, dimension_numbers=dn), x, w).shape
         g = jax.random.normal(jax.random.key(2), y_shape, cdt)
-        flops = 2.0 * np.prod(y_shape) * e["k"] ** 2 * e["x"][-1]
+        flops = 2.0 * np.prod(y_shape) * k ** 2 * e["x"][-1]
         rec = dict(e, y=tuple(y_shape), gflop=flops / 1e9)
-        for impl in IMPLS:
-            fn = conv_impl.CONV_GENERAL_DILATED[impl]
-            conv = lambda x, w, fn=fn, strides=strides, p=p: fn(  # noqa: E731
-                x, w, strides, p, dimension_numbers=conv_impl.DIMS)
-            f_fwd = jax.jit(conv)
-            f_dx = jax.jit(lambda x, w, g, conv=conv: jax.vjp(lambda a: conv(a, w), x)[1](g)[0])
-            f_dw = jax.jit(lambda x, w, g, conv=conv: jax.vjp(lambda b: conv(x, b), w)[1](g)[0])
-            for part, f, ops in (("fwd", f_fwd, (x, w)), ("dx", f_dx, (x, w, g)),
-                                 ("dw", f_dw, (x, w, g))):
-                t = statistics.median(
-                    _median_time(lambda f=f, ops=ops: f(*ops), args.layer_runs))
-                rec[f"{impl}_{part}_ms"] = 1e3 * t
-                rec[f"{impl}_{part}_gflop_s"] = flops / t / 1e9
-                tot[impl][part] += t * e["count"]
+
+        def lax_conv(x, w, st=st, p=p):
+            return jax.lax.conv_general_dilated(x, w, st, p, dimension_numbers=dn)
+
+        fns = {
+            ("fwd", "xla"): (jax.jit(lax_conv), (x, w)),
+            ("dx", "xla"): (jax.jit(lambda x, w, g, c=lax_conv: jax.vjp(
+                lambda a: c(a, w), x)[1](g)[0]), (x, w, g)),
+            ("dw", "xla"): (jax.jit(lambda x, w, g, c=lax_conv: jax.vjp(
+                lambda b: c(x, b), w)[1](g)[0]), (x, w, g)),
+        }
+        for form in conv_matmul.FORMS:
+            fns["fwd", form] = (jax.jit(lambda x, w, f=form, st=st, p=p: conv_matmul.forward(
+                x, w, st, p, DIL, None, f)), (x, w))
+            fns["dx", form] = (jax.jit(lambda g, w, f=form, st=st, p=p, xs=x.shape:
+                                       conv_matmul.input_grad(g, w, xs, st, p, DIL, None, f)),
+                               (g, w))
+            fns["dw", form] = (jax.jit(lambda x, g, f=form, st=st, p=p, kk=(k, k):
+                                       conv_matmul.weight_grad(x, g, kk, st, p, DIL, None, f)
+                                       .astype(cdt)), (x, g))
+        for (part, form), (f, ops) in fns.items():
+            t = statistics.median(_median_time(lambda f=f, ops=ops: f(*ops), args.layer_runs))
+            rec[f"{part}_{form}_ms"] = 1e3 * t
+        geo = conv_impl.Geometry(e["x"][0], tuple(e["x"][1:3]), (k, k), e["x"][-1], e["cout"],
+                                 st, jnp.dtype(cdt).name)
+        for impl, planner in PLANNED.items():
+            plan = planner(geo)
+            rec[f"{impl}_plan"] = "/".join(plan)
+            for part, form in zip(("fwd", "dx", "dw"), plan, strict=True):
+                tot[impl][part] += rec[f"{part}_{form}_ms"] / 1e3 * e["count"]
+        for part in best:
+            best[part] += min(rec[f"{part}_{f}_ms"] for f in conv_impl.PASS_FORMS) / 1e3 \
+                * e["count"]
         rows.append(rec)
-        log(f"  {e['x']} k{e['k']} s{e['s']} -> {e['cout']} x{e['count']}: "
-            + ", ".join(f"{i} fwd/dx/dw {rec[f'{i}_fwd_ms']:.1f}/{rec[f'{i}_dx_ms']:.1f}/"
-                        f"{rec[f'{i}_dw_ms']:.1f} ms" for i in IMPLS))
+        log(f"  {e['x']} k{k} s{e['s']} -> {e['cout']} x{e['count']} ({flops / 1e9:.2f} GFLOP)"
+            + "".join(f"  {part} " + "/".join(f"{rec[f'{part}_{f}_ms']:.1f}"
+                                             for f in conv_impl.PASS_FORMS)
+                      for part in ("fwd", "dx", "dw"))
+            + f"  ms (xla/im2col/taps); measured plan {rec['measured_plan']}")
+    tot["best_per_pass"] = best
     return rows, tot
 
 
@@ -460,7 +494,8 @@ def main() -> None:
     p.add_argument("--depths", type=int, nargs="+", default=[18])
     p.add_argument("--canvas", nargs="+", default=["320x1024"], help="HxW, each")
     p.add_argument("--batch", type=int, nargs="+", default=[1])
-    p.add_argument("--conv-impl", nargs="+", default=list(IMPLS), choices=IMPLS)
+    p.add_argument("--conv-impl", nargs="+", default=["xla", "matmul_wgrad"],
+                   choices=config_lib.CONV_IMPLS)
     p.add_argument("--dtype", nargs="+", default=["float32"], choices=config_lib.DTYPES)
     p.add_argument("--runs", type=int, default=5, help="timed steps per implementation (>= 5)")
     p.add_argument("--warmup", type=int, default=1)

@@ -12,6 +12,17 @@ part's memory and threads do not colour the next):
     .venv/bin/python benchmarks/report.py --depths 18 50 101 --canvas 320x1024 --batch 1 \\
         --torch-python /tmp/torchvenv/bin/python --out-dir bench_report
 
+Side by side with every dtype and PyTorch variant (issue 17's rows): `--rounds N` runs the
+JAX part and each `--torch-variants` entry (float32, bfloat16: autocast, -cl: channels_last)
+N times, alternating (JAX, torch, JAX, torch ...), so a load change hits both sides; the
+report gives per configuration the median over all timed steps of all rounds and the spread
+of the per-round medians:
+
+    .venv/bin/python benchmarks/report.py --depths 18 50 --canvas 320x1024 --batch 1 \
+        --dtype float32 bfloat16 --conv-impl xla matmul_wgrad matmul auto --rounds 2 \
+        --torch-variants float32 bfloat16-cl --torch-python /tmp/torchvenv/bin/python \
+        --skip pipeline eval --out-dir bench_report
+
 `--render-only` rebuilds report.md from the JSON files already in --out-dir. Compare only
 numbers from one report: the machine's load moves every timing (each part records it).
 """
@@ -21,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -49,6 +61,89 @@ def _f(x: Any, spec: str = ".3f") -> str:
 
 def _ratio(a: float | None, b: float | None) -> str:
     return "–" if not a or not b else f"{a / b:.2f}x"
+
+
+TORCH_VARIANTS = ("float32", "float32-cl", "bfloat16", "bfloat16-cl")
+
+
+def _torch_args(variant: str) -> list[str]:
+    dtype, _, cl = variant.partition("-")
+    return ["--dtype", dtype, *(["--channels-last"] if cl else [])]
+
+
+def _pooled(files: list[Path], key_fn) -> dict[tuple, dict[str, list]]:
+    """rows of several round files -> {key: {"train": [[round's runs], ...], "infer": ...}}."""
+    pooled: dict[tuple, dict[str, list]] = {}
+    for f in files:
+        for r in json.loads(f.read_text()).get("rows", []):
+            d = pooled.setdefault(key_fn(r), {"train": [], "infer": [], "rss": []})
+            d["train"].append(r["train_runs"])
+            if r.get("infer_runs"):
+                d["infer"].append(r["infer_runs"])
+            if r.get("process_peak_rss_mib") or r.get("peak_rss_mib"):
+                d["rss"].append(r.get("process_peak_rss_mib") or r.get("peak_rss_mib"))
+    return pooled
+
+
+def _stat(rounds: list[list[float]]) -> tuple[float, float, float] | None:
+    """(median of all runs, min and max of the per-round medians)."""
+    if not rounds:
+        return None
+    meds = [statistics.median(r) for r in rounds]
+    return statistics.median([t for r in rounds for t in r]), min(meds), max(meds)
+
+
+def _cell(st: tuple[float, float, float] | None) -> str:
+    return "–" if st is None else f"{st[0]:.3f} ({st[1]:.3f}–{st[2]:.3f})"
+
+
+def render_rounds(out: Path) -> list[str]:
+    """The side-by-side table of --rounds: every JAX (dtype, conv impl) against every torch
+    variant, train and inference, ratios of the pooled medians."""
+    jfiles = sorted(out.glob("model_r*.json"))
+    if not jfiles:
+        return []
+    jax_rows = _pooled(jfiles, lambda r: (r["depth"], r["canvas"], r["batch"], r["dtype"],
+                                          r["conv_impl"]))
+    variants = sorted({f.name.split("_")[1] for f in out.glob("torch_*_r*.json")},
+                      key=TORCH_VARIANTS.index)
+    trows = {v: _pooled(sorted(out.glob(f"torch_{v}_r*.json")),
+                        lambda r: (r["depth"], r["canvas"], r["batch"])) for v in variants}
+    meta = json.loads(jfiles[0].read_text())["meta"]
+    lines = ["## Side by side: every dtype against every PyTorch variant", "",
+             f"{len({f.stem.split('_')[1] for f in jfiles})} round(s), JAX and PyTorch "
+             "processes alternating; "
+             f"{meta['cpu']}, {meta['cpus']} CPUs, jax {meta['jax']}. Seconds per step (per "
+             "batch for inference): the median of all timed runs of all rounds, in brackets "
+             "the lowest and highest per-round median. Ratios: JAX / PyTorch of the pooled "
+             "medians (below 1: JAX faster). Peak RSS: the benchmark process's high-water "
+             "mark (both JAX implementations share one process, so only the torch column "
+             "is one model's).", ""]
+    head = "| backbone | canvas | batch | dtype | conv impl | train s |"
+    for v in variants:
+        head += f" torch {v} train s | ratio |"
+    head += " infer s |"
+    for v in variants:
+        head += f" torch {v} infer s | ratio |"
+    for v in variants:
+        head += f" torch {v} peak RSS MiB |"
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    for key, d in sorted(jax_rows.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        depth, canvas, batch, dtype, impl = key
+        tr, inf = _stat(d["train"]), _stat(d["infer"])
+        row = f"| ResNet-{depth} | {canvas} | {batch} | {dtype} | {impl} | {_cell(tr)} |"
+        for v in variants:
+            t = _stat(trows[v].get((depth, canvas, batch), {}).get("train", []))
+            row += f" {_cell(t)} | {_ratio(tr and tr[0], t and t[0])} |"
+        row += f" {_cell(inf)} |"
+        for v in variants:
+            t = _stat(trows[v].get((depth, canvas, batch), {}).get("infer", []))
+            row += f" {_cell(t)} | {_ratio(inf and inf[0], t and t[0])} |"
+        for v in variants:
+            rss = trows[v].get((depth, canvas, batch), {}).get("rss", [])
+            row += f" {_f(statistics.median(rss) if rss else None, '.0f')} |"
+        lines.append(row)
+    return [*lines, ""]
 
 
 def render(out: Path) -> str:
@@ -140,6 +235,7 @@ def render(out: Path) -> str:
             lines.append(f"| {name} | {r['images_s']:.2f} | {r['ms_image']:.1f} | "
                          f"{1000 * r['forward'] / n:.1f} | {1000 * r['post'] / n:.1f} |")
         lines.append("")
+    lines += render_rounds(out)
     text = "\n".join(lines) + "\n"
     (out / "report.md").write_text(text)
     return text
@@ -153,6 +249,11 @@ def main() -> None:
     p.add_argument("--canvas", nargs="+", default=["320x1024"])
     p.add_argument("--batch", nargs="+", default=["1"])
     p.add_argument("--conv-impl", nargs="+", default=["xla", "matmul_wgrad"])
+    p.add_argument("--dtype", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
+                   help="model.dtype of the JAX side")
+    p.add_argument("--rounds", type=int, default=0,
+                   help="side-by-side rounds (JAX, then each torch variant, N times)")
+    p.add_argument("--torch-variants", nargs="+", default=["float32"], choices=TORCH_VARIANTS)
     p.add_argument("--runs", default="5")
     p.add_argument("--torch-python", default="", help="a Python with torch + torchvision")
     p.add_argument("--threads", default=str(os.cpu_count()), help="PyTorch threads")
@@ -170,9 +271,21 @@ def main() -> None:
     if not args.render_only:
         grid = ["--depths", *args.depths, "--canvas", *args.canvas, "--batch", *args.batch,
                 "--runs", args.runs]
-        if "model" not in args.skip:
+        for i in range(args.rounds):
             _run([py, str(HERE / "bench_model.py"), *grid, "--conv-impl", *args.conv_impl,
-                  "--out", str(out / "model.json")], out / "model.log")
+                  "--dtype", *args.dtype, "--out", str(out / f"model_r{i}.json")],
+                 out / f"model_r{i}.log")
+            if not args.torch_python:
+                continue
+            for v in args.torch_variants:
+                _run([args.torch_python, str(HERE / "torch_reference.py"), *grid,
+                      "--threads", args.threads, "--omp-wait-policy", args.omp_wait_policy,
+                      *_torch_args(v), "--out", str(out / f"torch_{v}_r{i}.json")],
+                     out / f"torch_{v}_r{i}.log")
+        if "model" not in args.skip and not args.rounds:
+            _run([py, str(HERE / "bench_model.py"), *grid, "--conv-impl", *args.conv_impl,
+                  "--dtype", *args.dtype, "--out", str(out / "model.json")],
+                 out / "model.log")
         if args.memory:
             for d in args.depths:
                 for impl in args.conv_impl:
@@ -180,7 +293,7 @@ def main() -> None:
                           *args.canvas, "--batch", *args.batch, "--runs", "1", "--no-infer",
                           "--conv-impl", impl, "--out", str(out / f"mem_{d}_{impl}.json")],
                          out / f"mem_{d}_{impl}.log")
-        if args.torch_python:
+        if args.torch_python and not args.rounds:
             _run([args.torch_python, str(HERE / "torch_reference.py"), *grid,
                   "--threads", args.threads, "--omp-wait-policy", args.omp_wait_policy,
                   "--out", str(out / "torch.json")], out / "torch.log")

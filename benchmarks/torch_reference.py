@@ -298,6 +298,9 @@ def main() -> None:
                         "the fresh init's, none)")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
                    help="bfloat16: forward and loss under torch.autocast")
+    p.add_argument("--channels-last", action="store_true",
+                   help="model and images in torch.channels_last (NHWC) memory format, as "
+                        "PyTorch recommends for CPU bfloat16 (oneDNN's fast path)")
     p.add_argument("--out", default="")
     args = p.parse_args()
     if args.omp_wait_policy:  # read when torch loads
@@ -322,7 +325,7 @@ def main() -> None:
             "host": platform.node(), "torch": torch.__version__,
             "torchvision": torchvision.__version__, "threads": threads,
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
-            "device": args.device, "dtype": args.dtype,
+            "device": args.device, "dtype": args.dtype, "channels_last": args.channels_last,
             "load_start": [round(x, 2) for x in os.getloadavg()]}
     for depth in args.depths:
         for cv in args.canvas:
@@ -332,6 +335,10 @@ def main() -> None:
                 model = build(depth, torch, torchvision).to(dev)
                 anchors = anchors_for((h, w), torch).to(dev)
                 batch = {k: v.to(dev) for k, v in synthetic((h, w), bsz, torch).items()}
+                if args.channels_last:
+                    model = model.to(memory_format=torch.channels_last)
+                    batch["image"] = batch["image"].contiguous(
+                        memory_format=torch.channels_last)
                 if args.candidates:
                     load_candidates(model, batch["image"], args.candidates, torch)
                 opt = torch.optim.Adam(model.parameters(), lr=1e-4)
@@ -400,6 +407,7 @@ def main() -> None:
                 mem = step_memory(train_step)  # after warm-up: Adam's state exists
                 rec = {"depth": depth, "canvas": cv, "batch": bsz, "framework": "torch",
                        "device": args.device, "dtype": args.dtype,
+                       "channels_last": args.channels_last,
                        "threads": threads, "train_s": statistics.median(t_train),
                        "train_runs": t_train, **mem}
                 if parts:

@@ -32,7 +32,7 @@ def get_config() -> Config:
         model=ModelConfig(depth=101, norm="frozen", train_norm_affine=False,
                           distance_head="bottleneck", variant="distinanet",
                           backbone_weights="imagenet",
-                          conv_impl="auto"),  # matmul weight gradients on CPU: 1.5-1.7x
+                          conv_impl="auto"),  # per-shape matmul forms on CPU (docs/performance.md)
         anchors=AnchorConfig(),
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),
         data=DataConfig(dataset="kitti", root="", min_side=608, max_side=1024,

@@ -32,7 +32,7 @@ KITTI_CLASSES = (
 
 DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
-CONV_IMPLS = ("xla", "matmul_wgrad", "auto")  # models/conv_impl.CONV_GENERAL_DILATED, and "auto"
+CONV_IMPLS = ("xla", "matmul_wgrad", "matmul", "auto")  # models/conv_impl.conv_general_dilated_for
 DISTANCE_HEADS = ("base", "deep", "bottleneck", "cbam", "dynamicbranching")
 VARIANTS = ("distinanet", "bboxext", "retinanet")
 # model.distance_uncertainty: the distribution whose log-scale the distance head also predicts
@@ -116,15 +116,26 @@ class ModelConfig:
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
     backbone_weights: str = ""
     dtype: str = "float32"  # compute dtype; parameters stay float32
-    # xla | matmul_wgrad (weight gradients as plain matmuls, models/conv_impl.py: the same
-    # parameters and numerics to round-off, 1.5-1.7x faster training on CPU at 320x1024,
-    # docs/performance.md) | auto (matmul_wgrad on CPU, xla elsewhere).
+    # Which convolution every layer runs (models/conv_impl.py; the same parameters, and the
+    # same numerics to float32 round-off): xla | matmul_wgrad (weight gradients as matrix
+    # products) | matmul (forward and both gradients as products) | auto (per convolution
+    # shape, each pass in the form measured fastest on CPU; xla elsewhere). Speeds in
+    # docs/performance.md.
     conv_impl: str = "xla"
     # none | laplace | gaussian: the distance head also predicts a log-scale per anchor
     # (sigma in metres) and the distance loss is that distribution's NLL (losses.py).
     distance_uncertainty: str = "none"
     # initial sigma (metres) of the log-scale output: its bias is log of this value
     distance_sigma_init: float = 3.0
+    # The distance head predicts metres of a reference camera (focal `reference_focal` px
+    # of the network input); loss, decode and export turn it into metres with each image's
+    # own focal length: d = raw * focal_px / reference_focal (distinajax/focal.py). Off:
+    # the paper's model. Needs a focal per image: KITTI calib P2[0, 0], a CSV `focal`
+    # column, predict's --focal or an image's JSON sidecar (or data.default_focal).
+    camera_aware: bool = False
+    # pixels of the network input; 0: KITTI's 721.5377 px times the resize of a 375x1242
+    # KITTI frame to this data.canvas, so a KITTI-calibrated image has focal scale 1
+    reference_focal: float = 0.0
 
     def __post_init__(self) -> None:
         _check_choice("model", "depth", self.depth, DEPTHS)
@@ -135,6 +146,10 @@ class ModelConfig:
         _check_choice("model", "conv_impl", self.conv_impl, CONV_IMPLS)
         _check_choice("model", "distance_uncertainty", self.distance_uncertainty,
                       DISTANCE_UNCERTAINTIES)
+        if self.camera_aware and self.variant == "retinanet":
+            raise ConfigError(
+                "model.camera_aware=true needs a distance head, which model.variant=retinanet "
+                "has not; set model.variant=distinanet or bboxext, or model.camera_aware=false")
         if self.distance_uncertainty != "none" and self.variant == "retinanet":
             raise ConfigError(
                 f"model.distance_uncertainty={self.distance_uncertainty!r} needs a distance "
@@ -150,7 +165,7 @@ class ModelConfig:
         _check_range("model", self, {
             "num_classes": ">=1", "fpn_channels": ">=1", "head_channels": ">=1",
             "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)",
-            "distance_sigma_init": ">0"})
+            "distance_sigma_init": ">0", "reference_focal": ">=0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,7 +231,12 @@ class DataConfig:
     max_ignore: int = 16
     hflip_prob: float = 0.5
     photometric: bool = False
+    # random resize factor per training image (scale augmentation); the focal length in
+    # network pixels follows it, so only a model.camera_aware model may use it for distance
     scale_jitter: tuple[float, float] = (1.0, 1.0)
+    # focal length (pixels of the original image) for frames that carry none, used only by
+    # a model.camera_aware model (counted and reported); 0: such a frame is an error
+    default_focal: float = 0.0
     workers: int = 0
     worker_buffer: int = 2
 
@@ -230,7 +250,7 @@ class DataConfig:
         _check_range("data", self, {
             "synthetic_frames": ">=1", "min_side": ">=1", "max_side": ">=1", "max_boxes": ">=1",
             "max_ignore": ">=0", "hflip_prob": "[0,1]", "scale_jitter": ">0", "workers": ">=0",
-            "worker_buffer": ">=1"})
+            "worker_buffer": ">=1", "default_focal": ">=0"})
         if self.scale_jitter[0] > self.scale_jitter[1]:
             raise ConfigError(f"data.scale_jitter={self.scale_jitter!r}: need low <= high")
         if self.min_side > self.max_side:
@@ -343,6 +363,14 @@ def validate_for_training(config: Config) -> None:
             "model.backbone_weights=imagenet holds BatchNorm statistics, which a "
             "model.norm=group backbone cannot use; set model.norm=frozen (the paper) or batch, "
             "or train from scratch with model.backbone_weights=")
+    if tuple(config.data.scale_jitter) != (1.0, 1.0) and not m.camera_aware \
+            and m.variant != "retinanet":
+        raise ConfigError(
+            f"data.scale_jitter={tuple(config.data.scale_jitter)!r} resizes training images "
+            "without changing their distance targets: a resized object looks nearer or "
+            "farther than it is, so the plain distance head would learn wrong distances. Set "
+            "model.camera_aware=true (the focal length follows the resize) or "
+            "data.scale_jitter=1,1")
     if m.num_classes != len(config.data.classes):
         raise ConfigError(
             f"model.num_classes={m.num_classes} but data.classes has "

@@ -33,8 +33,10 @@ from jax.sharding import PartitionSpec as P
 from distinajax.config import ConfigError
 from distinajax.errors import UserError
 
+# "focal" is read by camera-aware models only; jit drops it from a plain model's program
+# (keep_unused=False), so the plain computation is the same.
 DEVICE_KEYS = ("image", "boxes", "labels", "distances", "box_valid", "ignore_boxes",
-               "ignore_valid", "valid")
+               "ignore_valid", "valid", "focal")
 
 ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"

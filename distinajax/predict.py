@@ -2,7 +2,7 @@
 
     python -m distinajax.predict --workdir RUN [--checkpoint best] INPUTS... --out DIR
         [--score 0.3] [--nms-iou 0.5] [--max-detections 100] [--nms auto|device|host]
-        [--batch N] [--show-gt] [--max-frames N] [--jsonl predictions.jsonl]
+        [--batch N] [--show-gt] [--max-frames N] [--jsonl predictions.jsonl] [--focal F]
 
 INPUTS are image files, folders (their images and videos, not recursive), glob patterns
 ("frames/*.png", quoted) or video files (.mp4, .avi, .mov, .mkv). For each image an
@@ -16,7 +16,14 @@ object per image or video frame:
                      "score": s, "distance": metres, "level": FPN level,
                      "sigma": metres (only with model.distance_uncertainty: the Laplace
                      scale b or the Gaussian s)}, ...],
-     "ground_truth": [...]  (with --show-gt, when ../label_2/<stem>.txt exists)}
+     "ground_truth": [...]  (with --show-gt, when ../label_2/<stem>.txt exists),
+     "focal": px of the original image (only for a model.camera_aware run)}
+
+A camera-aware run (`model.camera_aware`) needs each input's focal length in pixels of the
+file as given: `--focal F` for all inputs, else a JSON sidecar `<stem>.json` beside the file
+({"focal": F}), else the KITTI calib `../calib/<stem>.txt` (P2[0, 0]), else the run's
+data.default_focal when set (counted). An input with none is refused before any work,
+naming the file and these options. Plain runs read none of them.
 
 The network sees exactly what evaluation feeds it: `pipeline.preprocess_image` (resize,
 ImageNet normalisation, zero padding to the run's canvas) on RGB pixels, video frames
@@ -44,12 +51,15 @@ import numpy as np
 
 from distinajax.anchors import AnchorGenerator
 from distinajax.config import NMS_SETTINGS
+from distinajax.data.focal_sources import check_focal, read_sidecar_focal
 from distinajax.data.pipeline import preprocess_image
+from distinajax.data.records import DataFormatError
 from distinajax.decode import make_decode_fn
 from distinajax.errors import cli_entry
 from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
 from distinajax.evaluation.postprocess import to_detections
+from distinajax.evaluation.runner import camera_to_metres
 from distinajax.evaluation.steps import make_predict_fn
 from distinajax.nms import resolve_nms, with_device_nms
 from distinajax.runs.folder import restore_run
@@ -179,6 +189,8 @@ class Predictor:
         anchors = AnchorGenerator.from_config(self.config.anchors, self.config.model.levels)(
             self.canvas)
         self._variables = variables
+        self.camera_aware = bool(self.config.model.camera_aware)
+        self._to_metres = camera_to_metres(self.config)  # None for a plain run
         self._forward = make_predict_fn(model)
         self._decode = make_decode_fn(anchors.boxes, anchors.levels, self.canvas,
                                       pre_nms_topk=self.config.eval.pre_nms_topk)
@@ -193,24 +205,36 @@ class Predictor:
         """[h, w, 3] uint8 RGB -> ([H, W, 3] float32 canvas, scale): the eval transform."""
         return preprocess_image(image_rgb, self.config.data)
 
-    def predict_batch(self, images_rgb: Sequence[np.ndarray]) -> list[Detections]:
+    def predict_batch(self, images_rgb: Sequence[np.ndarray],
+                      focals: Sequence[float] | None = None) -> list[Detections]:
         """Up to `batch_size` RGB uint8 images -> their Detections (original pixels).
 
-        The batch is padded to `batch_size` with blank canvases so one compiled shape
-        serves every call.
+        focals: each image's focal length in its own pixels; required by a camera-aware
+        run (ValueError without), ignored by a plain one. The batch is padded to
+        `batch_size` with blank canvases so one compiled shape serves every call.
         """
         n = len(images_rgb)
         if not 0 < n <= self.batch_size:
             raise ValueError(f"predict_batch takes 1..{self.batch_size} images, got {n}")
+        if self.camera_aware and (focals is None or len(focals) != n
+                                  or not all(f and f > 0 for f in focals)):
+            raise ValueError("this run is camera-aware (model.camera_aware): give each "
+                             "image's focal length in pixels (predict_batch(images, focals); "
+                             "on the command line --focal F or a <stem>.json sidecar)")
         h, w = self.canvas
         canvas = np.zeros((self.batch_size, h, w, 3), np.float32)
         scales = np.ones((self.batch_size,), np.float32)
         sizes = np.tile(np.asarray([[h, w]], np.int32), (self.batch_size, 1))
+        focal_px = np.zeros((self.batch_size,), np.float32)  # network-input px; 0: padding
         for i, img in enumerate(images_rgb):
             canvas[i], scales[i] = self.preprocess(img)
             sizes[i] = img.shape[:2]
-        decoded = jax.device_get(self._decode(self._forward(self._variables,
-                                                            jnp.asarray(canvas))))
+            if self.camera_aware:
+                focal_px[i] = float(focals[i]) * scales[i]  # the resize scales the focal too
+        outputs = self._forward(self._variables, jnp.asarray(canvas))
+        if self._to_metres is not None:
+            outputs = self._to_metres(outputs, jnp.asarray(focal_px))
+        decoded = jax.device_get(self._decode(outputs))
         dets = to_detections(
             {k: np.asarray(v)[:n] for k, v in decoded.items()}, scales[:n], sizes[:n],
             score_threshold=self.score_threshold, iou_threshold=self.nms_iou,
@@ -218,10 +242,30 @@ class Predictor:
         )  # fmt: skip
         return dets
 
-    def predict(self, images_rgb: Iterable[np.ndarray]) -> Iterator[Detections]:
-        """Any number of RGB images, in batches -> Detections, in order."""
+    def predict(self, images_rgb: Iterable[np.ndarray], focal: float | None = None
+                ) -> Iterator[Detections]:  # fmt: skip
+        """Any number of RGB images, in batches -> Detections, in order (focal: px, the
+        same for every image; required by a camera-aware run)."""
         for chunk in _chunks(images_rgb, self.batch_size):
-            yield from self.predict_batch(chunk)
+            yield from self.predict_batch(chunk, None if focal is None else [focal] * len(chunk))
+
+    def input_focal(self, path: Path, given: float | None = None) -> float | None:
+        """The focal length (px of the file) for one input of a camera-aware run: `given`
+        (--focal), the `<stem>.json` sidecar, the KITTI calib ../calib/<stem>.txt, the run's
+        data.default_focal; None when there is none. A plain run: None."""
+        if not self.camera_aware:
+            return None
+        if given is not None:
+            return float(given)
+        focal = read_sidecar_focal(path)
+        if focal is not None:
+            return focal
+        calib = path.parent.parent / "calib" / f"{path.stem}.txt"
+        if calib.is_file():
+            from distinajax.data.kitti import read_calib_p2
+
+            return float(read_calib_p2(calib)[0, 0])
+        return float(self.config.data.default_focal) or None
 
 
 def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
@@ -273,6 +317,7 @@ def ground_truth_records(gt: GroundTruth, class_names: Sequence[str]) -> list[di
 def frame_record(
     source: Path, kind: str, frame: int, image_shape: tuple[int, ...], det: Detections,
     class_names: Sequence[str], output: Path | None, gt: GroundTruth | None = None,
+    focal: float | None = None,
 ) -> dict[str, Any]:
     rec: dict[str, Any] = {
         "source": str(source),
@@ -285,6 +330,8 @@ def frame_record(
     }
     if gt is not None:
         rec["ground_truth"] = ground_truth_records(gt, class_names)
+    if focal is not None:
+        rec["focal"] = _r(focal, 4)
     return rec
 
 
@@ -312,8 +359,11 @@ class _Names:
 def predict_images(
     predictor: Predictor, paths: Sequence[Path], jsonl: IO[str], names: _Names,
     *, show_gt: bool = False, log: Callable[[str], None] = print,
+    focals: dict[Path, float | None] | None = None,
 ) -> tuple[int, int, list[str]]:
-    """-> (images done, detections, errors). One JSONL line and one picture per image."""
+    """-> (images done, detections, errors). One JSONL line and one picture per image.
+    focals: each path's focal length (px), for a camera-aware run (`resolve_focals`)."""
+    focals = focals or {}
     done = n_det = 0
     errors: list[str] = []
     for chunk in _chunks(paths, predictor.batch_size):
@@ -327,13 +377,16 @@ def predict_images(
             loaded.append((p, bgr))
         if not loaded:
             continue
-        dets = predictor.predict_batch([cv2.cvtColor(b, cv2.COLOR_BGR2RGB) for _, b in loaded])
+        f = [focals.get(p) for p, _ in loaded] if predictor.camera_aware else None
+        dets = predictor.predict_batch([cv2.cvtColor(b, cv2.COLOR_BGR2RGB) for _, b in loaded],
+                                       f)
         for (p, bgr), det in zip(loaded, dets, strict=True):
             gt = load_ground_truth(p, bgr.shape[:2], predictor.config) if show_gt else None
             out_path = names(p, p.suffix.lower())
             write_image(out_path, draw_detections(bgr, det, predictor.class_names,
                                                   ground_truth=gt))
-            rec = frame_record(p, "image", 0, bgr.shape, det, predictor.class_names, out_path, gt)
+            rec = frame_record(p, "image", 0, bgr.shape, det, predictor.class_names, out_path, gt,
+                               focals.get(p))
             jsonl.write(json.dumps(rec, allow_nan=False) + "\n")
             done += 1
             n_det += len(det)
@@ -352,6 +405,7 @@ def _video_frames(cap: cv2.VideoCapture, max_frames: int) -> Iterator[np.ndarray
 
 def predict_video(
     predictor: Predictor, path: Path, out_path: Path, jsonl: IO[str], *, max_frames: int = 0,
+    focal: float | None = None,
 ) -> tuple[int, int]:
     """Annotates every frame of a video into `out_path` (mp4v) -> (frames, detections)."""
     cap = cv2.VideoCapture(str(path))
@@ -364,7 +418,8 @@ def predict_video(
     try:
         for chunk in _chunks(_video_frames(cap, max_frames), predictor.batch_size):
             # Frames come BGR from OpenCV; the network was trained on RGB.
-            dets = predictor.predict_batch([cv2.cvtColor(f, cv2.COLOR_BGR2RGB) for f in chunk])
+            dets = predictor.predict_batch([cv2.cvtColor(f, cv2.COLOR_BGR2RGB) for f in chunk],
+                                           None if focal is None else [focal] * len(chunk))
             for frame, det in zip(chunk, dets, strict=True):
                 if writer is None:
                     h, w = frame.shape[:2]
@@ -374,7 +429,7 @@ def predict_video(
                         raise OSError(f"{out_path}: OpenCV cannot write an mp4v video")
                 writer.write(draw_detections(frame, det, predictor.class_names))
                 rec = frame_record(path, "video", index, frame.shape, det,
-                                   predictor.class_names, out_path)
+                                   predictor.class_names, out_path, focal=focal)
                 jsonl.write(json.dumps(rec, allow_nan=False) + "\n")
                 index += 1
                 n_det += len(det)
@@ -409,7 +464,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also draw the KITTI ground truth found at ../label_2/<id>.txt")
     p.add_argument("--jsonl", default="predictions.jsonl",
                    help="name of the JSON-lines file in --out (default predictions.jsonl)")
+    p.add_argument("--focal", default=None, metavar="PIXELS",
+                   help="focal length of every input, pixels of the file (camera-aware runs; "
+                        "else a <stem>.json sidecar {\"focal\": F}, ../calib/<stem>.txt or "
+                        "the run's data.default_focal)")
     return p
+
+
+def resolve_focals(predictor: Predictor, paths: Sequence[Path], given: str | None
+                   ) -> dict[Path, float | None]:  # fmt: skip
+    """Each input's focal length for a camera-aware run ({} for a plain one). Raises
+    DataFormatError for a bad --focal or sidecar and ValueError naming the first inputs
+    without a focal length and the ways to give one."""
+    if not predictor.camera_aware:
+        return {}
+    value = None if given is None else check_focal(given, "--focal", 0, "--focal")
+    focals = {p: predictor.input_focal(p, value) for p in paths}
+    missing = [str(p) for p, f in focals.items() if f is None]
+    if missing:
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise ValueError(
+            f"{', '.join(missing[:3])}{more}: no focal length, which this camera-aware run "
+            "(model.camera_aware) needs: pass --focal PIXELS, write a sidecar "
+            f"{Path(missing[0]).with_suffix('.json').name} with {{\"focal\": PIXELS}} beside "
+            "the file, or retrain with data.default_focal")
+    return focals
 
 
 @cli_entry("predict")
@@ -429,6 +508,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                               nms_iou=args.nms_iou, max_detections=args.max_detections,
                               batch_size=args.batch, nms=args.nms)
     except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.focal is not None and not predictor.camera_aware:
+        print("note: --focal is ignored: this run is not camera-aware (model.camera_aware)",
+              file=sys.stderr)
+    try:
+        focals = resolve_focals(predictor, paths, args.focal)
+    except (DataFormatError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out_dir = Path(args.out)
@@ -453,12 +540,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     with jsonl_path.open("x", encoding="utf-8") as jsonl:
         if images:
             done, det, errs = predict_images(predictor, images, jsonl, names,
-                                             show_gt=args.show_gt, log=warn)
+                                             show_gt=args.show_gt, log=warn, focals=focals)
             n_frames, n_det, errors = n_frames + done, n_det + det, errors + errs
         for v in videos:
             try:
                 done, det = predict_video(predictor, v, names(v, ".mp4"), jsonl,
-                                          max_frames=args.max_frames)
+                                          max_frames=args.max_frames, focal=focals.get(v))
             except OSError as e:
                 errors.append(str(e))
                 warn(f"warning: {e}; skipped")

@@ -132,6 +132,77 @@ def test_bfloat16_operands():
         np.testing.assert_array_equal(y, want)
 
 
+# Every form in every pass at least once (the passes are independent of each other).
+PLANS = [conv_impl.Plan(*p) for p in (("im2col",) * 3, ("taps",) * 3, ("xla", "im2col", "taps"),
+                                      ("im2col", "taps", "im2col"))]
+
+
+@pytest.mark.parametrize("case", MODEL_CASES, ids=lambda c: "k{}s{}p{}c{}-{}".format(*c))
+def test_every_plan_matches_lax(case):
+    """Each pass form (xla, im2col, taps for forward, input gradient and weight gradient)
+    gives lax's forward and gradients to float32 round-off, on every
+    geometry the model uses, even and odd sizes where the stride makes them differ."""
+    k, s, p, cin, cout = case
+    # 7x7: 49 taps per product form; two plans cover both forms of every pass (compile time).
+    plans = PLANS if k < 7 else PLANS[:2]
+    for size in SIZES if s > 1 and k < 7 else SIZES[:1]:
+        x, w = _data(11, 2, *size, k, cin, cout)
+        pads = ((p, p), (p, p))
+        probe = jnp.asarray(np.random.default_rng(5).normal(size=_ref(x, w, s, pads).shape),
+                            jnp.float32)
+        def all_plans(x, w, s=s, pads=pads, probe=probe, plans=plans):  # one compile for all plans
+            out = []
+            for plan in (None, *plans):
+                fn = (functools.partial(_ref, stride=s, pads=pads) if plan is None else
+                      functools.partial(conv_impl.conv_general_dilated_planned,
+                                        window_strides=(s, s), padding=pads,
+                                        dimension_numbers=DIMS,
+                                        planner=lambda g, plan=plan: plan))
+                loss = lambda x, w, fn=fn: jnp.sum(fn(x, w) * probe)  # noqa: E731
+                out.append((fn(x, w), *jax.grad(loss, (0, 1))(x, w)))
+            return out
+
+        ref, *got = jax.jit(all_plans)(x, w)
+        for g in got:
+            for a, b in zip(g, ref, strict=True):
+                _close(a, b)
+
+
+def test_matmul_and_auto_plans():
+    """matmul runs every pass as products; auto (the measured rule) names valid forms for
+    every geometry of the model; a plan with an unknown form is refused."""
+    geo = conv_impl.Geometry(1, (40, 128), (3, 3), 256, 256, (1, 1), "float32")
+    assert "xla" not in conv_impl.matmul_plan(geo)
+    assert "xla" not in conv_impl.matmul_plan(geo._replace(kernel_hw=(7, 7), cin=3))
+    for k, s, _, cin, cout in MODEL_CASES:
+        for hw, b in (((80, 256), 1), ((20, 64), 8), ((3, 8), 1)):
+            plan = conv_impl.measured_plan(
+                conv_impl.Geometry(b, hw, (k, k), cin, cout, (s, s), "float32"))
+            assert all(p in conv_impl.PASS_FORMS for p in plan)
+    bad = functools.partial(conv_impl.conv_general_dilated_planned,
+                            planner=lambda g: conv_impl.Plan("xla", "fft", "xla"))
+    x, w = _data(1, 1, 6, 6, 3, 2, 2)
+    with pytest.raises(ValueError, match="fft"):
+        bad(x, w, (1, 1), "SAME", dimension_numbers=DIMS)
+
+
+def test_measured_rule():
+    """auto's CPU rule on the cases it was measured on (docs/performance.md)."""
+    G, P = conv_impl.Geometry, conv_impl.Plan
+    # every 1x1: one product per pass
+    assert conv_impl.measured_plan(G(1, (80, 256), (1, 1), 64, 256, (1, 1), "float32")) == \
+        P("im2col", "im2col", "im2col")
+    # the stem on RGB: lax's throughout
+    assert conv_impl.measured_plan(G(1, (320, 1024), (7, 7), 3, 64, (2, 2), "float32")) == \
+        conv_impl.XLA_PLAN
+    # the P3 head conv: lax's forward and input gradient, per-tap weight gradient
+    assert conv_impl.measured_plan(G(1, (40, 128), (3, 3), 256, 256, (1, 1), "float32")) == \
+        P("xla", "xla", "taps")
+    # a map smaller than the kernel (P7 at 160x512): no lax forward or input gradient
+    assert conv_impl.measured_plan(G(8, (2, 4), (3, 3), 256, 256, (1, 1), "float32")) == \
+        P("taps", "taps", "im2col")
+
+
 def test_auto_rule():
     assert conv_impl.use_matmul_wgrad((1, 1), 3, 8)  # every 1x1
     assert conv_impl.use_matmul_wgrad((3, 3), 256, 9)  # head outputs
@@ -251,7 +322,7 @@ def test_conv_builds_nn_conv_with_the_named_callable():
         assert type(mod) is nn.Conv and mod.conv_general_dilated is fn
     assert conv(4, 3).conv_general_dilated is lax.conv_general_dilated  # default: xla
     auto = conv(4, 3, conv_impl="auto").conv_general_dilated  # the suite runs on CPU
-    assert auto is conv_general_dilated_matmul_wgrad
+    assert auto is conv_impl.conv_general_dilated_measured
     with pytest.raises(ValueError, match="conv_impl='cudnn'; valid"):
         conv(4, 3, conv_impl="cudnn")
 
@@ -286,7 +357,8 @@ def test_model_conv_impl_reaches_every_conv(head):
     x = jnp.zeros((1, 32, 64, 3))
     for impl, want in [("xla", lax.conv_general_dilated),
                        ("matmul_wgrad", conv_general_dilated_matmul_wgrad),
-                       ("auto", conv_general_dilated_matmul_wgrad)]:
+                       ("matmul", conv_impl.conv_general_dilated_matmul),
+                       ("auto", conv_impl.conv_general_dilated_measured)]:
         seen = _conv_callables(build_model(dataclasses.replace(cfg, conv_impl=impl)), x)
         assert len(seen) > 25 and all(fn is want for fn in seen.values()), (impl, seen)
     assert "backbone/layer2_0/downsample_0" in seen and "distance/head/output" in seen
@@ -294,8 +366,9 @@ def test_model_conv_impl_reaches_every_conv(head):
 
 @pytest.mark.slow
 def test_distinanet_matmul_wgrad_same_params_and_gradients(monkeypatch):
-    """The whole model with conv_impl=matmul_wgrad: the same parameters from the same rng
-    and the same gradients as with xla, to round-off accumulated through the network."""
+    """The whole model with conv_impl=matmul_wgrad, matmul and auto: the same parameters from
+    the same rng and the same gradients as with xla, to round-off accumulated through the
+    network."""
     from distinajax.config import ModelConfig
     from distinajax.models import build_model
 
@@ -339,6 +412,16 @@ def test_distinanet_matmul_wgrad_same_params_and_gradients(monkeypatch):
     for g in (g_cfg, g_fast):
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
             _close(b, a, rel=1e-4)  # round-off accumulated through the whole network
+    # matmul and auto change the forward's round-off too. Train-mode BatchNorm over this
+    # canvas's 1x2 and 1x1 maps divides a near-zero variance into it (x 1/sqrt(eps)), so the
+    # comparison runs with frozen statistics, where float32 round-off stays round-off.
+    frozen = dataclasses.replace(cfg, norm="frozen")
+    model = build_model(frozen)
+    g_ref = grads(model, False)
+    for impl in ("matmul", "auto"):
+        g = grads(build_model(dataclasses.replace(frozen, conv_impl=impl)), True)
+        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
+            _close(b, a, rel=1e-4)
 
 
 def test_config_conv_impls_match():
@@ -346,8 +429,10 @@ def test_config_conv_impls_match():
     JSON round trip."""
     from distinajax import config
 
-    assert set(config.CONV_IMPLS) == set(conv_impl.CONV_GENERAL_DILATED) | {"auto"}
-    assert conv_impl.resolve_conv_impl("auto") == "matmul_wgrad"  # the suite runs on CPU
+    # "measured" is auto's CPU rule, not a config value of its own
+    assert set(config.CONV_IMPLS) == set(conv_impl.CONV_GENERAL_DILATED) - {"measured"} | {
+        "auto"}
+    assert conv_impl.resolve_conv_impl("auto") == "measured"  # the suite runs on CPU
     assert conv_impl.resolve_conv_impl("xla") == "xla"
     cfg = config.apply_overrides(config.Config(), ["model.conv_impl=matmul_wgrad"])
     assert cfg.model.conv_impl == "matmul_wgrad"

@@ -12,7 +12,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "distinajax"
 LAYERS: list[tuple[str, ...]] = [
     ("distinajax", "distinajax.errors", "distinajax.config"),              # foundation
     ("distinajax.boxes", "distinajax.anchors", "distinajax.matching",       # core math
-     "distinajax.losses", "distinajax.decode", "distinajax.nms", "distinajax.optim"),
+     "distinajax.losses", "distinajax.decode", "distinajax.nms", "distinajax.optim",
+     "distinajax.focal"),
     ("distinajax.models", "distinajax.data"),                               # model, data
     ("distinajax.interop",),                  # weight files, name maps, export of a model
     ("distinajax.runs", "distinajax.parallel"),      # run folders, checkpoints, devices

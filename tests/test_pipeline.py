@@ -75,6 +75,7 @@ def _expected_shapes(cfg: DataConfig) -> dict[str, tuple[tuple[int, ...], np.dty
         "ignore_boxes": ((cfg.max_ignore, 4), np.float32),
         "ignore_valid": ((cfg.max_ignore,), np.bool_),
         "scale": ((), np.float32),
+        "focal": ((), np.float32),
         "image_size": ((2,), np.int32),
         "index": ((), np.int32),
         "valid": ((), np.bool_),

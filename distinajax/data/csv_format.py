@@ -3,6 +3,9 @@
 annotations file, one object a row (no header):
     img_path,x1,y1,x2,y2,class_name,distance
     img_path,,,,,,                              an image without objects
+    img_path,x1,y1,x2,y2,class_name,distance,focal   optional 8th column: the image's focal
+                                                length in pixels (`model.camera_aware`); rows
+                                                of one image that give it must agree
 class list file, one class a row (no header):
     class_name,id
 
@@ -24,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from distinajax.data.focal_sources import check_focal
 from distinajax.data.images import checked_image_size, map_images
 from distinajax.data.kitti import (
     DONTCARE,
@@ -36,6 +40,7 @@ from distinajax.data.records import DataFormatError, FrameAnnotation
 from distinajax.data.summary import ReadSummary
 
 CSV_FIELDS = ("img_path", "x1", "y1", "x2", "y2", "class_name", "distance")
+FOCAL_FIELD = "focal"  # the optional 8th column
 # Class ids make max(id) + 1 classes: a typo such as 10000 for 1 would build a head of 10001
 # classes without a word, so ids are bounded.
 MAX_CLASS_ID = 9999
@@ -134,6 +139,8 @@ class _Frame:
         self.img_path = img_path
         self.line = line  # first row naming this image: where a missing image is reported
         self.rows: list[tuple[int, list[str]]] = []
+        self.focal: float | None = None
+        self.focal_line = 0
 
 
 def read_csv_dataset(
@@ -169,19 +176,27 @@ def read_csv_dataset(
             if not any(cell.strip() for cell in row):
                 continue
             img_path = row[0].strip()
-            if len(row) != len(CSV_FIELDS):
+            if len(row) not in (len(CSV_FIELDS), len(CSV_FIELDS) + 1):
                 field = CSV_FIELDS[len(row)] if len(row) < len(CSV_FIELDS) else "row"
                 reject(DataFormatError(
                     name, line, field,
-                    f"expected {len(CSV_FIELDS)} fields {','.join(CSV_FIELDS)}, found {len(row)}",
+                    f"expected {len(CSV_FIELDS)} fields {','.join(CSV_FIELDS)} (and "
+                    f"optionally an 8th, {FOCAL_FIELD}), found {len(row)}",
                 ))  # fmt: skip
                 continue
             if not img_path:
                 reject(DataFormatError(name, line, "img_path", "empty image path"))
                 continue
             frame = frames_by_path.setdefault(img_path, _Frame(img_path, line))
-            if any(cell.strip() for cell in row[1:]):
-                frame.rows.append((line, row))
+            if len(row) > len(CSV_FIELDS) and row[-1].strip():
+                try:
+                    _set_focal(frame, row[-1].strip(), name, line)
+                except DataFormatError as e:
+                    reject(e)
+                    continue
+                row = row[:-1]
+            if any(cell.strip() for cell in row[1:len(CSV_FIELDS)]):
+                frame.rows.append((line, row[:len(CSV_FIELDS)]))
     except DataFormatError as e:  # an unreadable file: nothing after it can be trusted
         if on_error == "raise":
             raise
@@ -237,11 +252,23 @@ def read_csv_dataset(
                 labels=np.asarray(labels, np.int32),
                 distances=np.asarray(distances, np.float32),
                 ignore_boxes=np.asarray(ignore, np.float32).reshape(-1, 4),
+                focal=frame.focal,
             )
         )
         summary.frames += 1
         summary.frames_without_objects += not labels
     return frames, summary
+
+
+def _set_focal(frame: _Frame, cell: str, path: str, line: int) -> None:
+    """The image's focal from a row's 8th column; rows of one image must agree."""
+    focal = check_focal(cell, path, line, FOCAL_FIELD)
+    if frame.focal is not None and focal != frame.focal:
+        raise DataFormatError(path, line, FOCAL_FIELD,
+                              f"{focal:g} px, but line {frame.focal_line} gives this image "
+                              f"{frame.focal:g} px: one focal length per image")
+    if frame.focal is None:
+        frame.focal, frame.focal_line = focal, line
 
 
 def _parse_row(

@@ -28,6 +28,8 @@ Element (numpy dict; a batch adds a leading B axis):
     ignore_boxes   [max_ignore, 4] float32  canvas px (0 padding)
     ignore_valid   [max_ignore] bool
     scale          [] float32  canvas px = original px * scale
+    focal          [] float32  focal length in canvas px (data.focal_sources.frame_focal x
+                               scale, so scale augmentation included); 0: none / padding
     image_size     [2] int32  original (h, w)
     index          [] int32  position of the frame in `frames` (-1: none / padding)
     valid          [] bool  False for padding elements of the last eval batch
@@ -59,6 +61,7 @@ import grain
 import numpy as np
 
 from distinajax.data import transforms as T
+from distinajax.data.focal_sources import frame_focal
 from distinajax.data.records import DataFormatError, FrameAnnotation
 
 if TYPE_CHECKING:  # config is only read through attributes; keeps workers' imports light
@@ -276,6 +279,8 @@ def load_example(
     example = {"image": T.normalize_into(pixels, params.canvas)}
     example.update(_targets(frame, params, scale, new_w if aug.hflip else None))
     example["scale"] = np.asarray(scale, np.float32)
+    # the pinhole camera of the network input: the resize scales the focal length too
+    example["focal"] = np.asarray((frame_focal(frame) or 0.0) * scale, np.float32)
     example["image_size"] = np.asarray((h, w), np.int32)
     example["index"] = np.asarray(index, np.int32)
     example["valid"] = np.asarray(True)
@@ -283,7 +288,7 @@ def load_example(
 
 
 def padding_example(data_cfg: DataConfig | PipelineParams) -> Example:
-    """An all-padding element (valid=False, index=-1, scale=1, image_size=canvas)."""
+    """An all-padding element (valid=False, index=-1, scale=1, focal=0, image_size=canvas)."""
     params = PipelineParams.from_config(data_cfg)
     canvas_h, canvas_w = params.canvas
     return {
@@ -295,6 +300,7 @@ def padding_example(data_cfg: DataConfig | PipelineParams) -> Example:
         "ignore_boxes": np.zeros((params.max_ignore, 4), np.float32),
         "ignore_valid": np.zeros((params.max_ignore,), bool),
         "scale": np.asarray(1.0, np.float32),
+        "focal": np.asarray(0.0, np.float32),
         "image_size": np.asarray((canvas_h, canvas_w), np.int32),
         "index": np.asarray(-1, np.int32),
         "valid": np.asarray(False),

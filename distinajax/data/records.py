@@ -41,6 +41,8 @@ class FrameAnnotation:
     occlusion:    [M] int32, KITTI's `occluded` (0 fully visible, 1 partly, 2 largely, 3
                   unknown) as written; 3 where the value is not a whole number. None: the
                   format has none. The box height that the levels also need is in `boxes`.
+    focal:        focal length in pixels of the original image (the CSV `focal` column),
+                  or None: then calib_p2[0, 0] when there is a calib (`data.focal`).
     """
 
     frame_id: str
@@ -53,6 +55,7 @@ class FrameAnnotation:
     calib_p2: np.ndarray | None = None
     truncation: np.ndarray | None = None
     occlusion: np.ndarray | None = None
+    focal: float | None = None
 
     @property
     def num_objects(self) -> int:

@@ -17,6 +17,7 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config
 from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
+from distinajax.data.focal_sources import reference_focal, require_focals
 from distinajax.decode import make_decode_fn
 from distinajax.evaluation import plots
 from distinajax.evaluation.detections import Detections, GroundTruth
@@ -25,6 +26,7 @@ from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_eval_step
 from distinajax.evaluation.table import format_distance_comparison, format_table
+from distinajax.focal import make_to_metres
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.models.distinanet import has_distance, has_uncertainty
@@ -63,8 +65,17 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
     loss_fn = loss_fn or make_detection_loss(
         config.loss, uncertainty=config.model.distance_uncertainty)
     step = make_eval_step(model, loss_fn, anchors.boxes,
-                          Matcher.from_config(config.anchors), decode_fn=decode)
+                          Matcher.from_config(config.anchors), decode_fn=decode,
+                          to_metres=camera_to_metres(config))
     return step, decode
+
+
+def camera_to_metres(config: Config) -> Callable | None:
+    """(outputs, focal [B] network px) -> outputs in metres for a camera-aware model
+    (distinajax.focal); None for a plain one."""
+    if not config.model.camera_aware:
+        return None
+    return make_to_metres(True, reference_focal(config.model, config.data))
 
 
 def evaluate_frames(
@@ -200,7 +211,7 @@ def evaluate_run(
     config, model, variables, step = restore_run(workdir, checkpoint, config)
     splits, _ = load_splits(config.data, seed=config.train.seed, splits=(split,),
                             split_out=workdir, on_error="collect", log=log)
-    frames = splits[split]
+    frames = require_focals(splits[split], config, log)
     results = evaluate_frames(config, model, variables, frames, log=log)
     results["run"] = {"workdir": str(workdir), "checkpoint": str(checkpoint), "step": step,
                       "split": split, "frames": len(frames), "config": config.name}

@@ -15,17 +15,21 @@ from distinajax.matching import Matcher, assign_targets
 
 def make_eval_step(
     model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher,
-    decode_fn: Callable | None = None,
+    decode_fn: Callable | None = None, to_metres: Callable | None = None,
 ) -> Callable[[dict, dict], tuple]:
     """Jitted validation step: per-image losses (padding images weighted 0) and the sums of
     the NMS-free distance metrics -> (loss sums, distance sums[, decoded]). Divide loss sums
     by `images`, reduce distance sums with `nms_free.reduce_stats`. With `decode_fn`
-    (decode.make_decode_fn) the same forward pass also returns the top-k detections."""
+    (decode.make_decode_fn) the same forward pass also returns the top-k detections.
+    to_metres: a camera-aware model's `distinajax.focal.make_to_metres`, applied with the
+    batch's `focal` [B] before everything else: losses, distances and sigmas in metres."""
     anchors = jnp.asarray(anchors)
     coder = BoxCoder()
 
     def step(variables: dict, batch: dict) -> tuple[dict, dict]:
         outputs = model.apply(variables, batch["image"], train=False)
+        if to_metres is not None:
+            outputs = to_metres(outputs, batch["focal"])
         targets = assign_targets(anchors, batch, matcher, coder)
 
         def per_image(out, tgt):

@@ -9,6 +9,12 @@ classes), box decode) and the class-wise device NMS of `distinajax.nms` (eval.sc
 eval.nms_iou), highest score first, padded where `valid` is False. The batch size `b` is
 symbolic; the canvas (H, W) is fixed, because the anchors are computed for it.
 
+A camera-aware model (`model.camera_aware`) exports `(variables, images, focal [b] float32)`:
+focal is each image's focal length in pixels of the network input (its calib focal times
+the resize factor to the canvas), and the distances and sigmas come out in metres of that
+image (`distinajax.focal`); its meta has "camera_aware": true, the "reference_focal" and the
+"focal_input" description. A plain model's export is what it was: no focal input, no keys.
+
 File format (one `.npz` zip, read with `allow_pickle=False`): `__exported__` the
 serialised `jax.export.Exported` (uint8), `__meta__` a JSON description (uint8), and the
 weights as `params/...` / `batch_stats/...` arrays. Weights are arguments rather than
@@ -53,7 +59,7 @@ def output_names(config: Config) -> tuple[str, ...]:
 
 def make_inference_fn(config: Config, model: Any = None):
     """-> fn(variables, images [B, H, W, 3]) -> detections after the device NMS (see the
-    module docstring)."""
+    module docstring); camera-aware: fn(variables, images, focal [B] network px)."""
     from distinajax.anchors import AnchorGenerator
     from distinajax.decode import make_decode_fn
     from distinajax.models import build_model
@@ -71,7 +77,19 @@ def make_inference_fn(config: Config, model: Any = None):
                          score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
                          max_detections=ec.max_detections)
 
-    return infer
+    if not config.model.camera_aware:
+        return infer
+    from distinajax.data.focal_sources import reference_focal
+    from distinajax.focal import make_to_metres
+
+    to_metres = make_to_metres(True, reference_focal(config.model, config.data))
+
+    def infer_camera(variables, images, focal):
+        outputs = to_metres(model.apply(variables, images, train=False), focal)
+        return apply_nms(decode(outputs), score_threshold=ec.score_threshold,
+                         iou_threshold=ec.nms_iou, max_detections=ec.max_detections)
+
+    return infer_camera
 
 
 def export_inference(
@@ -102,7 +120,9 @@ def export_inference(
     variables = jax.tree.map(lambda x: np.asarray(jax.device_get(x)), variables)
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), variables)
     fn = jax.jit(make_inference_fn(config, model))
-    exp = jax.export.export(fn, platforms=tuple(platforms))(abstract, images)
+    camera = bool(config.model.camera_aware)
+    inputs = (abstract, images) + ((jax.ShapeDtypeStruct((b,), jnp.float32),) if camera else ())
+    exp = jax.export.export(fn, platforms=tuple(platforms))(*inputs)
     meta = {
         "format": FORMAT,
         "platforms": list(exp.platforms),
@@ -123,6 +143,13 @@ def export_inference(
         "jax_version": jax.__version__,
         "calling_convention_version": exp.calling_convention_version,
     }
+    if camera:
+        from distinajax.data.focal_sources import reference_focal
+
+        meta["camera_aware"] = True
+        meta["reference_focal"] = reference_focal(config.model, config.data)
+        meta["focal_input"] = ("focal [b] float32: each image's focal length in pixels of "
+                               "the network input (calib focal x resize scale to the canvas)")
     arrays = {"/".join(k): v for k, v in traverse_util.flatten_dict(variables).items()}
     arrays["__exported__"] = np.frombuffer(bytes(exp.serialize()), np.uint8)
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
@@ -157,19 +184,36 @@ class ExportedInference:
                                f"backend here is {platform!r} (re-export with it in "
                                "platforms)")
         self.variables = jax.device_put(variables)  # once: every call reuses them
+        self.camera_aware = bool(meta.get("camera_aware", False))
         self._call = jax.jit(exported.call)
 
     @property
     def config(self) -> Config:
         return config_lib.from_dict(self.meta["config"])
 
-    def __call__(self, images: Any) -> dict[str, jax.Array]:
-        """images [B, H, W, 3] float32 (normalised, on the canvas) -> detections dict."""
+    def __call__(self, images: Any, focal: Any = None) -> dict[str, jax.Array]:
+        """images [B, H, W, 3] float32 (normalised, on the canvas) -> detections dict.
+        focal [B] float32, px of the network input: required by a camera-aware export,
+        refused by a plain one (which could not use it)."""
         shape = tuple(np.shape(images))
         if len(shape) != 4 or shape[1:] != (*self.canvas, 3):
             raise ValueError(f"images must be [B, {self.canvas[0]}, {self.canvas[1]}, 3], "
                              f"got {list(shape)}")
-        return self._call(self.variables, jnp.asarray(images, jnp.float32))
+        images = jnp.asarray(images, jnp.float32)
+        if not self.camera_aware:
+            if focal is not None:
+                raise ValueError("this export is not camera-aware (its meta has no "
+                                 "camera_aware): it takes no focal; call it with images only")
+            return self._call(self.variables, images)
+        if focal is None:
+            raise ValueError("this export is camera-aware (model.camera_aware): call it with "
+                             "focal [B] float32, each image's focal length in pixels of the "
+                             "network input (calib focal x resize scale)")
+        focal = np.asarray(focal, np.float32).reshape(-1)
+        if focal.shape != (shape[0],) or not np.all(np.isfinite(focal) & (focal > 0)):
+            raise ValueError(f"focal must be [{shape[0]}] positive pixels, one per image; got "
+                             f"{focal.tolist()}")
+        return self._call(self.variables, images, jnp.asarray(focal))
 
 
 def load_exported(path: str | Path) -> ExportedInference:

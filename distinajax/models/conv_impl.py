@@ -6,7 +6,17 @@ passes the one named by `model.conv_impl`:
   "xla"           `lax.conv_general_dilated` itself: XLA's forward and both gradients.
   "matmul_wgrad"  `conv_general_dilated_matmul_wgrad`: XLA's forward and input gradient, the
                   weight gradient as plain matrix products (below).
-  "auto"          `resolve_conv_impl`: matmul_wgrad on CPU, xla elsewhere.
+  "matmul"        `conv_general_dilated_matmul`: forward, input gradient and weight gradient
+                  all as products (models/conv_matmul.py), so that a bfloat16 model runs all
+                  its convolution work as bfloat16 x bfloat16 -> float32 products.
+  "auto"          on CPU `conv_general_dilated_measured`: per convolution shape, each pass in
+                  the form measured fastest (`measured_plan`); xla elsewhere.
+
+Each runs a `Plan` per convolution: for each pass (fwd, dx, dw) "xla" (lax's own) or a
+conv_matmul form ("im2col": one long-K product over the patch matrix; "taps": one product per
+kernel offset, accumulated). A custom VJP holds the plan; the parameters, their names and
+their init are the same for every implementation, and the numbers agree to float32
+round-off (tests/test_conv_impl.py checks every form on every geometry the model uses).
 
 Why: XLA's CPU backend runs the forward and input-gradient convolutions of a ResNet at a good
 share of the machine's matmul speed, but the weight-gradient convolution (a convolution of the
@@ -45,12 +55,14 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from distinajax.models import conv_matmul
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
 ConvGeneralDilated = Callable[..., jax.Array]
@@ -65,6 +77,9 @@ IM2COL_MAX_CIN = 16
 # B*Ho*Wo rows lose to XLA's own weight-gradient convolution.
 MATMUL_WGRAD_MIN_CHANNELS = 128
 WGRAD_MODES = ("auto", "matmul", "xla")
+# matmul: im2col (k*k copies of the input in one patch matrix) up to this many elements of
+# it, per-tap products above (one tap copy at a time).
+MATMUL_IM2COL_MAX_ELEMENTS = 1 << 24
 
 
 def use_matmul_wgrad(kernel_hw: Sequence[int], cin: int, cout: int, mode: str = "auto") -> bool:
@@ -125,71 +140,57 @@ def _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type
 
 def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None):
     """dL/dW [kh, kw, Cin, Cout] (float32) of a convolution from its input x [B, H, W, Cin]
-    and output gradient g [B, Ho, Wo, Cout], as plain matrix products."""
-    kh, kw = kernel_hw
-    b, _, _, cin = x.shape
-    _, ho, wo, cout = g.shape
-    sh, sw = strides
-    dh, dw = dilation
-    cdt = jnp.result_type(x.dtype, g.dtype)
-    x, g = x.astype(cdt), g.astype(cdt)
-    n = b * ho * wo
-    g2 = g.reshape(n, cout)
-    tn = (((0,), (0,)), ((), ()))  # contract the N rows of both: X^T @ G
+    and output gradient g [B, Ho, Wo, Cout], as plain matrix products: one im2col product
+    where Cin <= IM2COL_MAX_CIN, else one per kernel offset (conv_matmul.weight_grad)."""
+    form = "im2col" if x.shape[-1] <= IM2COL_MAX_CIN else "taps"
+    return conv_matmul.weight_grad(x, g, kernel_hw, strides, pads, dilation, precision, form)
 
-    def mm(a):
-        return lax.dot_general(a, g2, tn, precision=precision,
-                               preferred_element_type=jnp.float32)
 
-    if (kh, kw) == (1, 1) and (sh, sw) == (1, 1) and pads == ((0, 0), (0, 0)):
-        return mm(x.reshape(n, cin)).reshape(1, 1, cin, cout)
-    # lax.pad takes negative padding too (a crop), as the convolution does.
-    xp = lax.pad(x, jnp.zeros((), cdt), ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
+class Plan(NamedTuple):
+    """How each pass of one convolution runs: "xla" (lax's own) or a conv_matmul form
+    ("im2col" | "taps")."""
 
-    win = (b, (ho - 1) * sh + 1, (wo - 1) * sw + 1, cin)
+    fwd: str
+    dx: str
+    dw: str
 
-    def tap(i, j):  # [N, Cin]: the inputs that kernel offset (i, j) meets
-        return lax.dynamic_slice(xp, (0, i * dh, j * dw, 0), win)[:, ::sh, ::sw, :].reshape(
-            n, cin)
 
-    if kh * kw == 1:
-        return mm(tap(0, 0)).reshape(1, 1, cin, cout)
-    if cin <= IM2COL_MAX_CIN:
-        patches = jnp.concatenate([tap(i, j) for i in range(kh) for j in range(kw)], axis=1)
-        return mm(patches).reshape(kh, kw, cin, cout)
-
-    # One offset per scan step: XLA's CPU scheduler would otherwise start all k*k slice
-    # copies at once (for overlap) and hold them together, 4x XLA's own temporary memory in
-    # a 4-conv head; sequenced, the step is as fast and needs no more memory than XLA's.
-    def body(carry, t):
-        return carry, mm(tap(t // kw, t % kw))
-
-    _, out = lax.scan(body, None, jnp.arange(kh * kw))
-    return out.reshape(kh, kw, cin, cout)
+XLA_PLAN = Plan("xla", "xla", "xla")
+PASS_FORMS = ("xla", *conv_matmul.FORMS)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
-def _conv_core(x, w, strides, pads, dilation, precision, preferred_element_type, matmul_wgrad):
-    return _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type)
+def _conv_core(x, w, strides, pads, dilation, precision, preferred_element_type, plan):
+    return _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan)
 
 
-def _core_fwd(x, w, strides, pads, dilation, precision, preferred_element_type, matmul_wgrad):
-    y = _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type)
+def _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan):
+    if plan.fwd == "xla":
+        return _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type)
+    return conv_matmul.forward(x, w, strides, pads, dilation, precision, plan.fwd,
+                               out_dtype=preferred_element_type)
+
+
+def _core_fwd(x, w, strides, pads, dilation, precision, preferred_element_type, plan):
+    y = _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan)
     return y, (x, w)
 
 
-def _core_bwd(strides, pads, dilation, precision, preferred_element_type, matmul_wgrad, res, g):
+def _core_bwd(strides, pads, dilation, precision, preferred_element_type, plan, res, g):
     x, w = res
-    # XLA's own transpose of the forward for the input gradient.
-    _, vjp_x = jax.vjp(lambda a: _plain_conv(
-        a, w, strides, pads, dilation, precision, preferred_element_type), x)
-    (dx,) = vjp_x(g)
-    if matmul_wgrad:
-        dw = weight_grad(x, g, w.shape[:2], strides, pads, dilation, precision)
-    else:  # XLA's weight-gradient convolution
+    if plan.dx == "xla":  # XLA's own transpose of the forward
+        _, vjp_x = jax.vjp(lambda a: _plain_conv(
+            a, w, strides, pads, dilation, precision, preferred_element_type), x)
+        (dx,) = vjp_x(g)
+    else:
+        dx = conv_matmul.input_grad(g, w, x.shape, strides, pads, dilation, precision, plan.dx)
+    if plan.dw == "xla":  # XLA's weight-gradient convolution
         _, vjp_w = jax.vjp(lambda b: _plain_conv(
             x, b, strides, pads, dilation, precision, preferred_element_type), w)
         (dw,) = vjp_w(g)
+    else:
+        dw = conv_matmul.weight_grad(x, g, w.shape[:2], strides, pads, dilation, precision,
+                                     plan.dw)
     return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
@@ -203,7 +204,59 @@ def _is_nhwc_hwio(lhs_shape, rhs_shape, dimension_numbers) -> bool:
     return lax.conv_dimension_numbers(lhs_shape, rhs_shape, dimension_numbers) == want
 
 
-def conv_general_dilated_matmul_wgrad(
+class Geometry(NamedTuple):
+    """What a plan may depend on: one convolution's static shape."""
+
+    batch: int
+    in_hw: tuple[int, int]
+    kernel_hw: tuple[int, int]
+    cin: int
+    cout: int
+    strides: tuple[int, int]
+    dtype: str  # the operands' compute dtype: "float32" | "bfloat16"
+
+    @property
+    def out_hw(self) -> tuple[int, int]:
+        """(Ho, Wo) for "same" padding (the model's; the rule is coarse)."""
+        return (-(-self.in_hw[0] // self.strides[0]), -(-self.in_hw[1] // self.strides[1]))
+
+    @property
+    def rows(self) -> int:
+        """N = B * Ho * Wo, the rows of every product."""
+        return self.batch * self.out_hw[0] * self.out_hw[1]
+
+
+Planner = Callable[[Geometry], Plan]
+
+
+def wgrad_plan(mode: str = "auto") -> Planner:
+    """matmul_wgrad: lax's forward and input gradient, the weight gradient as products where
+    `mode` says ("matmul" always, "xla" never, "auto" by `use_matmul_wgrad`)."""
+    def plan(g: Geometry) -> Plan:
+        if not use_matmul_wgrad(g.kernel_hw, g.cin, g.cout, mode):
+            return XLA_PLAN
+        return Plan("xla", "xla", "im2col" if g.cin <= IM2COL_MAX_CIN else "taps")
+    return plan
+
+
+def matmul_plan(g: Geometry) -> Plan:
+    """matmul: all three passes as products. im2col (one long-K product) where the patch
+    matrix is small, per-tap products where it would be large."""
+    k2 = g.kernel_hw[0] * g.kernel_hw[1]
+    big = g.rows * k2 * max(g.cin, g.cout) > MATMUL_IM2COL_MAX_ELEMENTS
+    fwd = "taps" if big and g.cin > IM2COL_MAX_CIN else "im2col"
+    dx = "taps" if big and g.cout > IM2COL_MAX_CIN else "im2col"
+    dw = "im2col" if g.cin <= IM2COL_MAX_CIN else "taps"
+    return Plan(fwd, dx, dw)
+
+
+def measured_plan(g: Geometry) -> Plan:
+    """auto on CPU: per pass, the form measured fastest for this geometry
+    (docs/performance.md, "Per convolution, every form")."""
+    return _measured_rule(g)
+
+
+def conv_general_dilated_planned(
     lhs: jax.Array,
     rhs: jax.Array,
     window_strides: Sequence[int],
@@ -216,26 +269,26 @@ def conv_general_dilated_matmul_wgrad(
     precision: Any = None,
     preferred_element_type: Any = None,
     *,
-    wgrad: str = "auto",
+    planner: Planner,
+    name: str = "matmul",
 ) -> jax.Array:
     """`lax.conv_general_dilated` (NHWC lhs [B, H, W, Cin], HWIO rhs [kh, kw, Cin, Cout] ->
-    NHWC [B, Ho, Wo, Cout]) whose weight gradient is k*k matmuls where `wgrad` says:
-    "matmul" always, "xla" never (XLA's own), "auto" where it was measured faster
-    (`use_matmul_wgrad`). Forward and input gradient are lax's. Pass it to nn.Conv as
-    `conv_general_dilated=`; `functools.partial(..., wgrad="matmul")` forces the matmuls.
-    """
+    NHWC [B, Ho, Wo, Cout]) whose forward, input gradient and weight gradient each run as
+    `planner(geometry)` says (a Plan: lax's own or a conv_matmul form). Pass a
+    `functools.partial` with the planner to nn.Conv as `conv_general_dilated=`; `name` is
+    the conv_impl named in errors."""
     if lhs.ndim != 4 or rhs.ndim != 4:
-        raise ValueError(f"conv_impl matmul_wgrad is 2-D only (NHWC input, HWIO kernel), got "
+        raise ValueError(f"conv_impl {name} is 2-D only (NHWC input, HWIO kernel), got "
                          f"shapes {lhs.shape} and {rhs.shape}; use conv_impl='xla'")
     if not _is_nhwc_hwio(lhs.shape, rhs.shape, dimension_numbers):
-        raise ValueError(f"conv_impl matmul_wgrad needs dimension_numbers {DIMS} (as "
+        raise ValueError(f"conv_impl {name} needs dimension_numbers {DIMS} (as "
                          f"nn.Conv passes them), got {dimension_numbers!r}; use conv_impl='xla'")
     if feature_group_count != 1 or batch_group_count != 1:
-        raise ValueError(f"conv_impl matmul_wgrad supports no grouped convolution "
+        raise ValueError(f"conv_impl {name} supports no grouped convolution "
                          f"(feature_group_count={feature_group_count}, batch_group_count="
                          f"{batch_group_count}); use conv_impl='xla'")
     if _pair(lhs_dilation, "lhs_dilation") != (1, 1):
-        raise ValueError(f"conv_impl matmul_wgrad supports no input dilation (lhs_dilation="
+        raise ValueError(f"conv_impl {name} supports no input dilation (lhs_dilation="
                          f"{tuple(lhs_dilation)}); use conv_impl='xla'")
     if lhs.shape[-1] != rhs.shape[2]:
         raise ValueError(f"input has {lhs.shape[-1]} channels, kernel expects {rhs.shape[2]}")
@@ -245,20 +298,44 @@ def conv_general_dilated_matmul_wgrad(
     if isinstance(precision, list):  # a nondiff argument of the custom VJP: hashable
         precision = tuple(precision)
     pet = None if preferred_element_type is None else jnp.dtype(preferred_element_type)
-    mm = use_matmul_wgrad(rhs.shape[:2], rhs.shape[2], rhs.shape[3], wgrad)
-    return _conv_core(lhs, rhs, strides, pads, dilation, precision, pet, mm)
+    geo = Geometry(int(lhs.shape[0]), tuple(lhs.shape[1:3]), tuple(rhs.shape[:2]),
+                   int(rhs.shape[2]), int(rhs.shape[3]), strides,
+                   jnp.result_type(lhs.dtype, rhs.dtype).name)
+    plan = planner(geo)
+    if plan == XLA_PLAN:  # lax's own, no custom VJP around it
+        return _plain_conv(lhs, rhs, strides, pads, dilation, precision, pet)
+    for part in plan:
+        if part not in PASS_FORMS:
+            raise ValueError(f"plan {plan} for {geo}: {part!r} is not one of {PASS_FORMS}")
+    return _conv_core(lhs, rhs, strides, pads, dilation, precision, pet, plan)
 
+
+def conv_general_dilated_matmul_wgrad(*args: Any, wgrad: str = "auto", **kw: Any) -> jax.Array:
+    """conv_impl "matmul_wgrad": lax's forward and input gradient, the weight gradient as
+    products where `wgrad` says: "matmul" always, "xla" never (XLA's own), "auto" where it
+    was measured faster (`use_matmul_wgrad`). `functools.partial(..., wgrad="matmul")`
+    forces the matmuls."""
+    return conv_general_dilated_planned(*args, planner=wgrad_plan(wgrad),
+                                        name="matmul_wgrad", **kw)
+
+
+conv_general_dilated_matmul = functools.partial(conv_general_dilated_planned,
+                                                planner=matmul_plan, name="matmul")
+conv_general_dilated_measured = functools.partial(conv_general_dilated_planned,
+                                                  planner=measured_plan, name="auto")
 
 CONV_GENERAL_DILATED: dict[str, ConvGeneralDilated] = {
     "xla": lax.conv_general_dilated,
     "matmul_wgrad": conv_general_dilated_matmul_wgrad,
+    "matmul": conv_general_dilated_matmul,
+    "measured": conv_general_dilated_measured,
 }
 
 
 def resolve_conv_impl(impl: str) -> str:
     """"auto" -> the measured-faster implementation for the default backend."""
     if impl == "auto":
-        return "matmul_wgrad" if jax.default_backend() == "cpu" else "xla"
+        return "measured" if jax.default_backend() == "cpu" else "xla"
     return impl
 
 
@@ -268,3 +345,25 @@ def conv_general_dilated_for(impl: str) -> ConvGeneralDilated:
     if name not in CONV_GENERAL_DILATED:
         raise ValueError(f"conv_impl={impl!r}; valid: {[*CONV_GENERAL_DILATED, 'auto']}")
     return CONV_GENERAL_DILATED[name]
+
+
+def _measured_rule(g: Geometry) -> Plan:
+    """Per pass, the form that measured fastest for geometries like this one (float32,
+    `bench_model.py --layers`, every shape of ResNet-18/50 DistinaNet at 320x1024 batch 1 and
+    160x512 batch 8, on the 2-core AVX2 EPYC of docs/performance.md). XLA's 1x1 convolution
+    and its weight-gradient convolution are slow there; its k x k forward and input gradient
+    are fast except for many channels on few rows and for strided ones."""
+    if g.kernel_hw == (1, 1):  # one plain product in every pass: 1.1-3.7x fwd/dx, 2.5-16x dw
+        return Plan("im2col", "im2col", "im2col")
+    if g.cin <= IM2COL_MAX_CIN:  # the stem on RGB, CBAM's 2-channel 7x7: lax's throughout
+        return XLA_PLAN
+    strided = g.strides != (1, 1)
+    n = g.rows
+    # An output map smaller than the kernel (P7 at 160x512: 2x4) sends XLA's forward and
+    # input gradient down a slow path: 10-15x the per-tap products at batch 8.
+    tiny = min(g.out_hw) < min(g.kernel_hw)
+    fwd = "taps" if tiny or (strided and n >= 80) or g.cin >= 512 else "xla"
+    dx = "taps" if tiny or (strided and g.cin >= 128) or g.cin >= 512 else "xla"
+    # Few rows: one long-K product; many rows: one product per tap (1.3-2.2x XLA's).
+    dw = "im2col" if n <= 400 else "taps"
+    return Plan(fwd, dx, dw)

@@ -31,6 +31,7 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config, ConfigError
 from distinajax.data import pipeline
 from distinajax.data.datasets import classes_from_data, load_splits
+from distinajax.data.focal_sources import require_focals
 from distinajax.errors import UserError
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
@@ -267,7 +268,9 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
     for name, summary in info["summaries"].items():
         if not summary.ok:
             log(f"data problems in split {name}:\n{summary.format()}")
-    train_frames, val_frames = splits["train"], splits["val"]
+    # a camera-aware model needs a focal length per frame: refused here, before compiling
+    train_frames = require_focals(splits["train"], config, log)
+    val_frames = require_focals(splits["val"], config, log)
     note = pipeline.overflow_stats(train_frames, config.data).message(config.data)
     if note:
         log(note)
@@ -288,11 +291,12 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
 
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
         config.data.canvas)
+    from distinajax.evaluation.runner import camera_to_metres, make_evaluation_steps
+
     train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes,
                                  Matcher.from_config(config.anchors),
-                                 skip_nonfinite=tc.skip_nonfinite)
-    from distinajax.evaluation.runner import make_evaluation_steps
-
+                                 skip_nonfinite=tc.skip_nonfinite,
+                                 to_metres=camera_to_metres(config))
     mode = config_lib.metric_mode(tc.early_stop_metric, tc.early_stop_mode)
     dataset = pipeline.build_train_dataset(
         train_frames, config.data, seed=run_seed, batch_size=tc.batch_size // jax.process_count(),

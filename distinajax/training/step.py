@@ -39,8 +39,13 @@ def make_train_step(
     *,
     skip_nonfinite: bool = False,
     donate: bool = True,
+    to_metres: Callable[[dict, jax.Array], dict] | None = None,
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """Builds the jitted step: value_and_grad of the total loss, clip + Adam update.
+
+    to_metres: `distinajax.focal.make_to_metres` of a camera-aware model, applied to the
+    outputs with the batch's `focal` [B] before the loss (so the loss is in metres); None
+    for a plain model (the outputs go to the loss untouched).
 
     Returned metrics: loss, cls, box, distance (0 for a model without a distance output,
     `model.variant=retinanet`), num_pos, grad_norm, learning_rate, and
@@ -57,6 +62,8 @@ def make_train_step(
             outputs, new_stats = _apply(
                 model, params, state.batch_stats, batch["image"], train=True
             )
+            if to_metres is not None:
+                outputs = to_metres(outputs, batch["focal"])
             loss, terms = loss_fn(outputs, targets)
             return loss, (terms, new_stats)
 

@@ -1,6 +1,7 @@
 """Synthetic KITTI-format road scenes: the project's embedded default dataset.
 
-Every frame is a pinhole rendering with KITTI's P2 (1242x375) of a flat-ground world seen
+Every frame is a pinhole rendering with KITTI's P2 (1242x375; or another `Camera`: focal
+length, principal point, image size, with the same worlds per seed) of a flat-ground world seen
 from a camera 1.65 m above the road (KITTI camera coordinates: x right, y down, z forward,
 ground at y = +1.65). A frame holds a road with lanes, markings, kerbs and sidewalks, sky,
 a distant skyline, buildings or trees beside the road, and about five objects of KITTI's
@@ -17,12 +18,13 @@ Frame i depends only on `np.random.default_rng([seed, i])`, so frames are indepe
 parallel and byte-identical on rerun.
 
     python -m distinajax.data.synthetic --out DIR --frames N --seed 16 [--layouts CSV]
+        [--focal F | --focal-scale K] [--principal-point CX,CY] [--image-size HxW]
 
 writes DIR/image_2/XXXXXX.png, DIR/label_2/XXXXXX.txt, DIR/calib/XXXXXX.txt,
 DIR/{train,val,test}.txt and DIR/synthetic.json, the manifest (see `cache`).
 
 Modules, each using only those above it:
-    camera      image size, KITTI's calibration (P2), 3D boxes, projection, angles
+    camera      image size, KITTI's calibration (P2), Camera, 3D boxes, projection, angles
     scene       Scene and SceneObject (what a frame shows), ground footprints
     layout      sampling scenes and KITTI-like layouts; layouts from a KITTI label CSV
     parts       the 3D parts of each class (car body + cabin, limbs, wheels ...)
@@ -34,10 +36,13 @@ Modules, each using only those above it:
     cli         the command line (`python -m distinajax.data.synthetic`)
 
 Python API:
-    generate(out_dir, frames, seed=16, layouts_csv=None, workers=0) -> stats dict
-    is_complete(out_dir, frames, seed=16, layouts_csv=None) -> bool
+    generate(out_dir, frames, seed=16, layouts_csv=None, workers=0, camera=KITTI_CAMERA)
+        -> stats dict
+    is_complete(out_dir, frames, seed=16, layouts_csv=None, camera=KITTI_CAMERA) -> bool
     check_output_folder(out_dir) -> files it wrote earlier; ForeignFolderError otherwise
-    render_frame(seed, index, layout=None) -> (image [375, 1242, 3] BGR, labels, objects)
+    render_frame(seed, index, layout=None, camera=KITTI_CAMERA)
+        -> (image [H, W, 3] BGR ([375, 1242, 3] for KITTI's camera), labels, objects)
+    Camera(focal, cx, cy, height, width); KITTI_CAMERA.scaled(0.6): focal x0.6
     sample_layout(seed, index) -> (scene, objects)     # the layout of a frame, no rendering
     load_kitti_layouts(csv_path) -> [(filename, objects)]
     box_corners(h, w, l, x, y, z, ry) / project(points) / observation_angle(ry, x, z)
@@ -67,6 +72,7 @@ from distinajax.data.synthetic.camera import (
     IMAGE_W,
     P2,
     Z_NEAR,
+    Camera,
     box_corners,
     calib_text,
     observation_angle,
@@ -74,7 +80,8 @@ from distinajax.data.synthetic.camera import (
     rotation_y,
     wrap_angle,
 )
-from distinajax.data.synthetic.cli import main
+from distinajax.data.synthetic.camera import KITTI as KITTI_CAMERA
+from distinajax.data.synthetic.cli import camera_from_args, main
 from distinajax.data.synthetic.labels import (
     FULLY_VISIBLE,
     MIN_BOX_HEIGHT,
@@ -113,6 +120,7 @@ __all__ = [
     "GENERATOR_VERSION",
     "IMAGE_H",
     "IMAGE_W",
+    "KITTI_CAMERA",
     "MANIFEST",
     "MIN_BOX_HEIGHT",
     "MIN_DEPTH",
@@ -125,8 +133,10 @@ __all__ = [
     "Label",
     "Scene",
     "SceneObject",
+    "Camera",
     "box_corners",
     "calib_text",
+    "camera_from_args",
     "check_output_folder",
     "dress",
     "fit_road",

@@ -17,11 +17,9 @@ import numpy as np
 from distinajax.data.synthetic.camera import (
     CAMERA_CENTRE,
     CAMERA_HEIGHT,
-    FOCAL,
-    IMAGE_H,
-    IMAGE_W,
-    P2,
+    KITTI,
     Z_NEAR,
+    Camera,
     _clip_near,
     project,
     rotation_y,
@@ -61,44 +59,48 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float
     return n / max(float(n.std()), 1e-6)
 
 
-def _draw_sky(img: np.ndarray, scene: Scene, rng: np.random.Generator) -> int:
+def _draw_sky(img: np.ndarray, scene: Scene, rng: np.random.Generator,
+              camera: Camera = KITTI) -> int:  # fmt: skip
     """Sky gradient with soft clouds and a distant skyline band; returns the horizon row."""
-    horizon = int(math.floor(P2[1, 2]))
+    p2, img_w = camera.p2, camera.width
+    horizon = int(math.floor(p2[1, 2]))
     rows = horizon + 1
     # The sky is smooth: shade it at 1/8 resolution and upscale.
-    sh, sw = rows // 8 + 1, IMAGE_W // 8
+    sh, sw = rows // 8 + 1, img_w // 8
     t = (np.arange(sh, dtype=np.float32) / (sh - 1))[:, None, None] ** 0.7
     sky = scene.colors["sky_top"] * (1 - t) + scene.colors["sky_hor"] * t  # [sh, 1, 3]
     clouds = cv2.resize(_smooth_noise(rng, (6, 20), 1.0), (sw, sh))
     cover = rng.uniform(0.0, 0.8)
     k = np.clip(clouds - (1.2 - cover), 0, 1)[..., None] * 0.8
     sky = sky * (1 - k) + np.array([245.0, 245, 245]) * k
-    sky = cv2.resize(np.clip(sky, 0, 255).astype(np.uint8), (IMAGE_W, rows))
+    sky = cv2.resize(np.clip(sky, 0, 255).astype(np.uint8), (img_w, rows))
     # Skyline: trees / far buildings as a noisy band just above the horizon.
-    prof = cv2.resize(_smooth_noise(rng, (1, 60), 1.5), (IMAGE_W, 1))[0]
-    fine = cv2.resize(_smooth_noise(rng, (1, 400), 1.0), (IMAGE_W, 1))[0]
+    prof = cv2.resize(_smooth_noise(rng, (1, 60), 1.5), (img_w, 1))[0]
+    fine = cv2.resize(_smooth_noise(rng, (1, 400), 1.0), (img_w, 1))[0]
     height = np.clip(rng.uniform(4, 22) + 9 * prof + 3 * fine, 1, 60)
-    band = np.arange(rows, dtype=np.float32)[:, None] >= (P2[1, 2] - height)[None, :]
-    shade = 0.85 + 0.15 * _smooth_noise(rng, (rows // 2, IMAGE_W // 6), 0.8)
+    band = np.arange(rows, dtype=np.float32)[:, None] >= (p2[1, 2] - height)[None, :]
+    shade = 0.85 + 0.15 * _smooth_noise(rng, (rows // 2, img_w // 6), 0.8)
     col = scene.colors["band"] * 0.6 + scene.colors["haze"] * 0.4
     band_img = cv2.resize(np.clip(col * shade[..., None], 0, 255).astype(np.uint8),
-                          (IMAGE_W, rows), interpolation=cv2.INTER_NEAREST)  # fmt: skip
+                          (img_w, rows), interpolation=cv2.INTER_NEAREST)  # fmt: skip
     img[:rows] = cv2.copyTo(band_img, band.view(np.uint8), sky)
     return horizon
 
 
-def _draw_ground(img: np.ndarray, scene: Scene, rng: np.random.Generator, horizon: int) -> None:
+def _draw_ground(img: np.ndarray, scene: Scene, rng: np.random.Generator, horizon: int,
+                 camera: Camera = KITTI) -> None:  # fmt: skip
     """Per-pixel ray cast onto the ground plane y = 1.65: road, markings, kerbs, sidewalks."""
-    f, cx, cy = FOCAL, P2[0, 2], P2[1, 2]
-    t0, t1, t2 = P2[:, 3]
-    v = np.arange(horizon + 1, IMAGE_H, dtype=np.float64)
+    p2, img_h, img_w = camera.p2, camera.height, camera.width
+    f, cx, cy = camera.focal, p2[0, 2], p2[1, 2]
+    t0, t1, t2 = p2[:, 3]
+    v = np.arange(horizon + 1, img_h, dtype=np.float64)
     zz = np.minimum((f * CAMERA_HEIGHT + t1 - v * t2) / np.maximum(v - cy, 1e-3), 2000.0)
     # x = (u (z + t2) - cx z - t0) / f, and d = x - centre(z): d = u a - b per row.
     a = ((zz + t2) / f).astype(np.float32)[:, None]
     b = ((cx * zz + t0) / f + scene.centre_x(zz)).astype(np.float32)[:, None]
     # Half horizontal resolution (columns at u = 2k + 0.5), upscaled at the end: the final
     # blur hides it and it halves the cost.
-    u = np.arange(IMAGE_W // 2, dtype=np.float32) * 2 + 0.5
+    u = np.arange(img_w // 2, dtype=np.float32) * 2 + 0.5
     d = u[None, :] * a - b  # [R, W/2] lateral offset, m
     rl, rr = scene.road_l, scene.road_r
     kerb = 0.2
@@ -149,7 +151,7 @@ def _draw_ground(img: np.ndarray, scene: Scene, rng: np.random.Generator, horizo
     haze = fog * c["haze"].astype(np.float32)[None, :]  # [R, 3]
     col = cv2.add(col, np.ascontiguousarray(np.broadcast_to(haze[:, None, :], col.shape)))
     col = cv2.convertScaleAbs(col)  # values are >= 0: a saturating cast
-    img[horizon + 1 :] = cv2.resize(col, (IMAGE_W, col.shape[0]), interpolation=cv2.INTER_LINEAR)
+    img[horizon + 1 :] = cv2.resize(col, (img_w, col.shape[0]), interpolation=cv2.INTER_LINEAR)
 
 
 def _side_geometry(scene: Scene, objects: Sequence[SceneObject]) -> tuple[float, float]:
@@ -175,6 +177,8 @@ _WALLS = ((0.80, 0.85, 0.88), (0.62, 0.72, 0.80), (0.88, 0.88, 0.86), (0.55, 0.5
 def _building_ops(scene: Scene, rng: np.random.Generator, side: int, start: float,
                   shade: _Shader) -> list[tuple[float, list[_Op]]]:  # fmt: skip
     """Rows of box buildings with window grids along one side: [(distance, ops)]."""
+    cam = shade.camera
+    focal, p2, img_w = cam.focal, cam.p2, cam.width
     out = []
     z = rng.uniform(-15, 0)
     facade = SIDE1 if side > 0 else SIDE0  # a building's local +z points left of the road
@@ -199,8 +203,8 @@ def _building_ops(scene: Scene, rng: np.random.Generator, side: int, start: floa
         if world[:, 2].max() < Z_NEAR:
             continue
         uz = np.maximum(world[:, 2], Z_NEAR)
-        u = (FOCAL * world[:, 0] + P2[0, 2] * uz + P2[0, 3]) / (uz + P2[2, 3])
-        if u.min() > IMAGE_W or u.max() < 0:
+        u = (focal * world[:, 0] + p2[0, 2] * uz + p2[0, 3]) / (uz + p2[2, 3])
+        if u.min() > img_w or u.max() < 0:
             continue  # outside the field of view
         ops: list[_Op] = []
         _hexa_ops(world, (None, "wall", "wall", "wall", "wall", "wall"), (),
@@ -226,7 +230,7 @@ def _building_ops(scene: Scene, rng: np.random.Generator, side: int, start: floa
             pts = (1 - t) * ((1 - s) * a_ + s * b_) + t * ((1 - s) * d_ + s * c_)  # [K, 4, 3]
             ok = pts[..., 2].min(1) >= Z_NEAR
             if ok.any():
-                uv = project(pts[ok].reshape(-1, 3)).reshape(-1, 4, 2)
+                uv = project(pts[ok].reshape(-1, 3), cam).reshape(-1, 4, 2)
                 big = (uv[..., 1].max(1) - uv[..., 1].min(1)) > 1.0  # skip sub-pixel windows
                 color = shade(win, (normal / np.linalg.norm(normal)).tolist(), dist, True)
                 ops += [("poly", q, color) for q in _fix(uv[big])]
@@ -240,6 +244,8 @@ _GREENS = ((0.15, 0.35, 0.22), (0.12, 0.30, 0.25), (0.18, 0.40, 0.30), (0.10, 0.
 def _tree_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, shade: _Shader,
               spacing: tuple[float, float]) -> list[tuple[float, list[_Op]]]:  # fmt: skip
     """Trees (trunk + a cluster of crown discs) along one side: [(distance, ops)]."""
+    cam = shade.camera
+    focal, p2, img_w = cam.focal, cam.p2, cam.width
     out = []
     n = int(170 / spacing[0]) + 2
     # All random numbers of the row at once: fewer generator calls.
@@ -261,18 +267,18 @@ def _tree_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, s
     for i in np.flatnonzero((zs < 160) & (zs > Z_NEAR + radius + 0.5)).tolist():
         z, r = float(zs[i]), float(radius[i])
         x = float(scene.centre_x(z)) + side * (start + r * 0.7 + inset[i])
-        u = (FOCAL * x + P2[0, 2] * z + P2[0, 3]) / (z + P2[2, 3])
-        if not -FOCAL * 2 * r / z < u < IMAGE_W + FOCAL * 2 * r / z:
+        u = (focal * x + p2[0, 2] * z + p2[0, 3]) / (z + p2[2, 3])
+        if not -focal * 2 * r / z < u < img_w + focal * 2 * r / z:
             continue  # outside the field of view
         dist = math.hypot(x, z)
         ybot, ytop = CAMERA_HEIGHT, CAMERA_HEIGHT - trunk[i] - r * 0.5
         base = np.array([[x - 0.15, ybot, z], [x + 0.15, ybot, z], [x + 0.12, ytop, z],
                          [x - 0.12, ytop, z]])  # fmt: skip
-        ops: list[_Op] = [_poly(project(base), shade((0.12, 0.18, 0.25), (0, 0, -1.0), dist))]
+        ops: list[_Op] = [_poly(project(base, cam), shade((0.12, 0.18, 0.25), (0, 0, -1.0), dist))]
         centres = np.array([x, CAMERA_HEIGHT - trunk[i] - r, z]) + offsets[i] * r
         keep = centres[:, 2] > Z_NEAR + r
-        fixed = _fix(project(centres)).tolist()
-        radii = np.maximum(1, np.rint(FOCAL * r * sizes[i] / centres[:, 2] * _ONE)).astype(int)
+        fixed = _fix(project(centres, cam)).tolist()
+        radii = np.maximum(1, np.rint(focal * r * sizes[i] / centres[:, 2] * _ONE)).astype(int)
         fa = 1.0 - math.exp(-dist / shade.fog)
         cols = np.clip(greens[kind[i]] * tint[i][:, None] * k_disc * (1 - fa) + haze * fa, 0, 255)
         for k, col in enumerate(cols.tolist()):
@@ -285,6 +291,7 @@ def _tree_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, s
 def _pole_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, shade: _Shader
               ) -> list[tuple[float, list[_Op]]]:  # fmt: skip
     """Street lamps: a pole and an arm over the road, every 20-40 m."""
+    cam = shade.camera
     out = []
     z = rng.uniform(3, 20)
     spacing = rng.uniform(20, 40)
@@ -293,10 +300,10 @@ def _pole_ops(scene: Scene, rng: np.random.Generator, side: int, start: float, s
         x = float(scene.centre_x(z)) + side * (start + 0.3)
         pts = np.array([[x, CAMERA_HEIGHT, z], [x, CAMERA_HEIGHT - height, z],
                         [x - side * 1.2, CAMERA_HEIGHT - height + 0.2, z]])  # fmt: skip
-        uv = project(pts)
+        uv = project(pts, cam)
         dist = math.hypot(x, z)
         col = shade((0.35, 0.36, 0.38), (0, 0, -1.0), dist)
-        th = max(1, round(FOCAL * 0.14 / z))
+        th = max(1, round(cam.focal * 0.14 / z))
         out.append((dist, [_line(uv[:2], th, col), _line(uv[1:], th, col)]))
         z += spacing
     return out
@@ -344,7 +351,8 @@ def _draw_scenery(img: np.ndarray, scene: Scene, objects: Sequence[SceneObject],
             _replay(ops, img)
 
 
-def _draw_shadows(img: np.ndarray, scene: Scene, objects: Sequence[SceneObject]) -> None:
+def _draw_shadows(img: np.ndarray, scene: Scene, objects: Sequence[SceneObject],
+                  camera: Camera = KITTI) -> None:  # fmt: skip
     """Soft ground shadows: each footprint swept along the sun direction, darkened."""
     mask = np.zeros(img.shape[:2], np.uint8)
     sun = scene.sun
@@ -357,11 +365,12 @@ def _draw_shadows(img: np.ndarray, scene: Scene, objects: Sequence[SceneObject])
         for poly in (hull, fp):  # the swept shadow, and darker right under the object
             p3 = _clip_near(np.concatenate([poly[:, :1], ground[: len(poly)], poly[:, 1:]], 1))
             if p3 is not None:
-                _replay([_poly(project(p3), 255)], mask)
+                _replay([_poly(project(p3, camera), 255)], mask)
     x, y, w, h = cv2.boundingRect(mask)
     if not w or not h:
         return
-    x0, y0, x1, y1 = max(0, x - 3), max(0, y - 3), min(IMAGE_W, x + w + 3), min(IMAGE_H, y + h + 3)
+    x0, y0 = max(0, x - 3), max(0, y - 3)
+    x1, y1 = min(camera.width, x + w + 3), min(camera.height, y + h + 3)
     roi = cv2.GaussianBlur(mask[y0:y1, x0:x1], (5, 5), 0)
     keep = cv2.merge([255 - cv2.multiply(roi, scene.shadow)] * 3)
     img[y0:y1, x0:x1] = cv2.multiply(img[y0:y1, x0:x1], keep, scale=1 / 255)

@@ -23,7 +23,7 @@ import numpy as np
 
 from distinajax.data.records import DatasetError
 from distinajax.data.splits import make_split, write_split
-from distinajax.data.synthetic.camera import calib_text
+from distinajax.data.synthetic.camera import KITTI, Camera, calib_text
 from distinajax.data.synthetic.layout import load_kitti_layouts
 from distinajax.data.synthetic.render import render_frame
 from distinajax.data.synthetic.scene import SceneObject
@@ -44,9 +44,9 @@ def frame_id(index: int) -> str:
     return f"{index:06d}"
 
 
-def _write_frame(out: Path, seed: int, index: int, layout: Sequence[SceneObject] | None
-                 ) -> dict[str, Any]:  # fmt: skip
-    image, labels, _ = render_frame(seed, index, layout)
+def _write_frame(out: Path, seed: int, index: int, layout: Sequence[SceneObject] | None,
+                 camera: Camera = KITTI) -> dict[str, Any]:  # fmt: skip
+    image, labels, _ = render_frame(seed, index, layout, camera)
     fid = frame_id(index)
     ok, png = cv2.imencode(".png", image, PNG_PARAMS)
     if not ok:
@@ -54,26 +54,31 @@ def _write_frame(out: Path, seed: int, index: int, layout: Sequence[SceneObject]
     (out / "image_2" / f"{fid}.png").write_bytes(png.tobytes())
     text = "".join(lab.line() + "\n" for lab in labels)
     (out / "label_2" / f"{fid}.txt").write_text(text, encoding="utf-8")
-    (out / "calib" / f"{fid}.txt").write_text(calib_text(), encoding="utf-8")
+    (out / "calib" / f"{fid}.txt").write_text(calib_text(camera), encoding="utf-8")
     return {
         "classes": [lab.type for lab in labels],
         "z": [lab.loc[2] for lab in labels if lab.type != "DontCare"],
     }
 
 
-def _write_chunk(args: tuple[str, int, list[int], list | None]) -> list[dict[str, Any]]:
-    out, seed, indices, layouts = args
+def _write_chunk(args: tuple[str, int, list[int], list | None, Camera]
+                 ) -> list[dict[str, Any]]:  # fmt: skip
+    out, seed, indices, layouts, camera = args
     cv2.setNumThreads(1)
-    return [_write_frame(Path(out), seed, i, None if layouts is None else layouts[j])
+    return [_write_frame(Path(out), seed, i, None if layouts is None else layouts[j], camera)
             for j, i in enumerate(indices)]  # fmt: skip
 
 
-def _manifest_key(frames: int, seed: int, layouts_csv: str | Path | None) -> dict[str, Any]:
+def _manifest_key(frames: int, seed: int, layouts_csv: str | Path | None,
+                  camera: Camera = KITTI) -> dict[str, Any]:  # fmt: skip
     key: dict[str, Any] = {"generator_version": GENERATOR_VERSION, "frames": int(frames),
                            "seed": int(seed), "layouts_csv": None}  # fmt: skip
     if layouts_csv is not None:
         p = Path(layouts_csv)
         key["layouts_csv"] = {"name": p.name, "bytes": p.stat().st_size}
+    if not camera.is_kitti:  # KITTI's camera keeps the key of sets made before cameras
+        key["camera"] = {"focal": camera.focal, "cx": camera.cx, "cy": camera.cy,
+                         "height": camera.height, "width": camera.width}
     return key
 
 
@@ -90,11 +95,12 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any] | None:
 
 
 def is_complete(out_dir: str | Path, frames: int, seed: int = 16,
-                layouts_csv: str | Path | None = None) -> bool:  # fmt: skip
+                layouts_csv: str | Path | None = None, camera: Camera = KITTI) -> bool:  # fmt: skip
     """True when out_dir holds a finished set made with these settings (a generation in
     progress, or one interrupted, has a manifest with "complete": false)."""
     manifest = read_manifest(out_dir)
-    if manifest is None or manifest.get("key") != _manifest_key(frames, seed, layouts_csv):
+    if manifest is None or manifest.get("key") != _manifest_key(frames, seed, layouts_csv,
+                                                                 camera):
         return False
     if manifest.get("complete", True) is not True:  # manifests before v2 were written last
         return False
@@ -189,8 +195,12 @@ def generate(
     workers: int = 0,
     overwrite: bool = False,
     log: Callable[[str], None] | None = None,
+    camera: Camera = KITTI,
 ) -> dict[str, Any]:
     """Writes a KITTI-layout set of `frames` synthetic frames into out_dir; returns stats.
+
+    camera: renders through another camera (focal length, principal point, image size; the
+    calib files hold its P2); the scenes stay those of `seed` (camera.py).
 
     Idempotent: when out_dir already holds a complete set with the same settings (see
     `is_complete`) nothing is rendered and the stored stats come back with "cached": True.
@@ -207,7 +217,7 @@ def generate(
     out = Path(out_dir)
     if frames < 1:
         raise ValueError(f"frames={frames} must be >= 1")
-    if not overwrite and is_complete(out, frames, seed, layouts_csv):
+    if not overwrite and is_complete(out, frames, seed, layouts_csv, camera):
         stats = dict(read_manifest(out)["stats"])
         stats["cached"] = True
         return stats
@@ -220,7 +230,7 @@ def generate(
         picked = [groups[i % len(groups)] for i in range(frames)]
         sources = [name for name, _ in picked]
         layouts = [objs for _, objs in picked]
-    key = _manifest_key(frames, seed, layouts_csv)
+    key = _manifest_key(frames, seed, layouts_csv, camera)
     files = frame_files(frames)
     out.mkdir(parents=True, exist_ok=True)
     _write_manifest(out, {"generator": GENERATOR, "complete": False, "key": key,
@@ -235,7 +245,7 @@ def generate(
 
         chunk = max(1, min(16, frames // (4 * workers) or 1))
         tasks = [(str(out), seed, indices[i : i + chunk],
-                  None if layouts is None else layouts[i : i + chunk])
+                  None if layouts is None else layouts[i : i + chunk], camera)
                  for i in range(0, frames, chunk)]  # fmt: skip
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             for res in pool.map(_write_chunk, tasks):
@@ -244,7 +254,8 @@ def generate(
                     log(f"  {len(results)}/{frames} frames")
     else:
         for i in indices:
-            results.append(_write_frame(out, seed, i, None if layouts is None else layouts[i]))
+            results.append(_write_frame(out, seed, i, None if layouts is None else layouts[i],
+                                        camera))
             if log and (i + 1) % 100 == 0:
                 log(f"  {i + 1}/{frames} frames")
     seconds = time.perf_counter() - start

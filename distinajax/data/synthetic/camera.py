@@ -1,12 +1,19 @@
-"""KITTI's camera: image size, calibration (P2), projection and angle conventions.
+"""KITTI's camera: image size, calibration (P2), projection and angle conventions, and
+`Camera`, a configurable pinhole camera (focal length, principal point, image size).
 
 KITTI camera coordinates: x right, y down, z forward; the ground is the plane y = +1.65
 (`CAMERA_HEIGHT`). A 3D box is given by its bottom centre (x, y, z), size (h, w, l) and yaw
 rotation_y about the y axis.
+
+Scenes are sampled (`layout`) through KITTI's camera whatever camera renders them, so one
+seed gives the same world, objects and distances through every camera: only the image and
+the 2D labels change.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -38,6 +45,54 @@ CAMERA_CENTRE = -np.linalg.solve(P2[:, :3], P2[:, 3])
 Z_NEAR = 0.3  # polygons are clipped to z >= Z_NEAR before projection
 
 
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A pinhole camera with square pixels at KITTI's camera-2 position.
+
+    focal: focal length, pixels; (cx, cy): principal point, pixels; (height, width): image
+    size, pixels. `p2` is the [3, 4] projection K [I | -C] with KITTI's camera centre C, so
+    only the intrinsics differ from KITTI's P2 (`KITTI` is exactly KITTI's P2).
+    """
+
+    focal: float = FOCAL
+    cx: float = float(P2[0, 2])
+    cy: float = float(P2[1, 2])
+    height: int = IMAGE_H
+    width: int = IMAGE_W
+
+    def __post_init__(self) -> None:
+        if not (self.focal > 0 and math.isfinite(self.focal)):
+            raise ValueError(f"camera focal={self.focal!r}: must be a positive number of pixels")
+        if not (self.height >= 32 and self.width >= 32):
+            raise ValueError(f"camera image size {self.height}x{self.width}: need >= 32x32 px")
+        if not (0 <= self.cy < self.height and 0 <= self.cx < self.width):
+            raise ValueError(f"camera principal point ({self.cx}, {self.cy}) is outside the "
+                             f"{self.width}x{self.height} image")
+
+    @property
+    def is_kitti(self) -> bool:
+        return self == KITTI
+
+    @functools.cached_property  # project() reads it thousands of times a frame
+    def p2(self) -> np.ndarray:
+        """[3, 4] float64 projection matrix (KITTI's own P2 for the default camera)."""
+        if self.is_kitti:
+            return P2
+        k = np.array([[self.focal, 0.0, self.cx], [0.0, self.focal, self.cy], [0.0, 0.0, 1.0]])
+        return np.concatenate([k, (k @ -CAMERA_CENTRE)[:, None]], axis=1)
+
+    def calib(self) -> dict[str, tuple[float, ...]]:
+        """KITTI's calib entries with P2 replaced by this camera's."""
+        return {**CALIB, "P2": tuple(float(v) for v in self.p2.ravel())}
+
+    def scaled(self, factor: float) -> Camera:
+        """The same image size and principal point with the focal length times `factor`."""
+        return dataclasses.replace(self, focal=self.focal * float(factor))
+
+
+KITTI = Camera()
+
+
 def rotation_y(ry: float) -> np.ndarray:
     """[3, 3] rotation about the camera y axis (KITTI convention: heading (cos ry, 0, -sin ry))."""
     c, s = math.cos(ry), math.sin(ry)
@@ -53,8 +108,11 @@ def box_corners(h: float, w: float, l: float, x: float, y: float, z: float,  # n
     return np.stack([xs, ys, zs], 1) @ rotation_y(ry).T + np.array([x, y, z])
 
 
-def project(points: np.ndarray, p2: np.ndarray = P2) -> np.ndarray:
-    """[N, 3] camera points -> [N, 2] pixel coordinates (pixel centres at integers)."""
+def project(points: np.ndarray, p2: np.ndarray | Camera = P2) -> np.ndarray:
+    """[N, 3] camera points -> [N, 2] pixel coordinates (pixel centres at integers).
+    p2: a [3, 4] projection matrix or a Camera."""
+    if isinstance(p2, Camera):
+        p2 = p2.p2
     uvw = points @ p2[:, :3].T + p2[:, 3]
     return uvw[:, :2] / uvw[:, 2:3]
 
@@ -88,7 +146,8 @@ def _clip_near(poly: np.ndarray) -> np.ndarray | None:
     return np.asarray(out) if len(out) >= 3 else None
 
 
-def calib_text() -> str:
-    """The calib file of every frame, in KITTI's format."""
-    lines = [f"{k}: " + " ".join(f"{float(v):.12e}" for v in vals) for k, vals in CALIB.items()]
+def calib_text(camera: Camera | None = None) -> str:
+    """The calib file of every frame, in KITTI's format (P2 of `camera`, default KITTI's)."""
+    calib = CALIB if camera is None or camera.is_kitti else camera.calib()
+    lines = [f"{k}: " + " ".join(f"{float(v):.12e}" for v in vals) for k, vals in calib.items()]
     return "\n".join(lines) + "\n\n"

@@ -18,7 +18,9 @@ from distinajax.data.synthetic.camera import (
     CAMERA_CENTRE,
     IMAGE_H,
     IMAGE_W,
+    KITTI,
     Z_NEAR,
+    Camera,
     _clip_near,
     project,
 )
@@ -73,8 +75,10 @@ def _replay(ops: Sequence[_Op], target: np.ndarray, value: Any = None,
             cv2.line(target, a, b, color, op[2], line, _SHIFT)
 
 
-def _ops_bounds(ops: Sequence[_Op]) -> tuple[int, int, int, int] | None:
-    """Pixel bounds (x0, y0, x1, y1), exclusive end, of the ops clipped to the frame."""
+def _ops_bounds(ops: Sequence[_Op], size: tuple[int, int] = (IMAGE_H, IMAGE_W)
+                ) -> tuple[int, int, int, int] | None:  # fmt: skip
+    """Pixel bounds (x0, y0, x1, y1), exclusive end, of the ops clipped to a frame of
+    `size` (height, width)."""
     lo, hi = [math.inf, math.inf], [-math.inf, -math.inf]
     for op in ops:
         pts = np.asarray(op[1]).reshape(-1, 2)
@@ -90,17 +94,19 @@ def _ops_bounds(ops: Sequence[_Op]) -> tuple[int, int, int, int] | None:
     if not math.isfinite(lo[0]):
         return None
     x0, y0 = max(0, int(lo[0]) // _ONE), max(0, int(lo[1]) // _ONE)
-    x1 = min(IMAGE_W, -(-int(hi[0]) // _ONE) + 1)
-    y1 = min(IMAGE_H, -(-int(hi[1]) // _ONE) + 1)
+    x1 = min(size[1], -(-int(hi[0]) // _ONE) + 1)
+    y1 = min(size[0], -(-int(hi[1]) // _ONE) + 1)
     if x0 >= x1 or y0 >= y1:
         return None
     return x0, y0, x1, y1
 
 
 class _Shader:
-    """Lambertian shading with sky light and distance haze, colours in BGR 0..255."""
+    """Lambertian shading with sky light and distance haze, colours in BGR 0..255. It also
+    carries the camera the frame is rendered with (everything that shades, projects)."""
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, camera: Camera = KITTI):
+        self.camera = camera
         self.sun = tuple(float(v) for v in scene.sun)
         self.ambient, self.diffuse = scene.ambient, scene.diffuse
         self.haze = tuple(float(v) for v in scene.colors["haze"])
@@ -170,7 +176,7 @@ def _hexa_ops(corners: np.ndarray, mats: Sequence[str | None], decals: Sequence,
         mine = []
     near_ok = bool(pts[:, 2].min() >= Z_NEAR)
     if near_ok:
-        fixed = _fix(project(pts))
+        fixed = _fix(project(pts, shade.camera))
     starts = np.cumsum([8] + sizes).tolist()
     for f in shown:
         mat = mats[f]
@@ -180,7 +186,7 @@ def _hexa_ops(corners: np.ndarray, mats: Sequence[str | None], decals: Sequence,
             clipped = _clip_near(quads[f])
             if clipped is None:
                 continue
-            poly = _fix(project(clipped))
+            poly = _fix(project(clipped, shade.camera))
         light = shade.light(normals[f], dist)
         ops.append(("poly", poly, shade.color(albedo[mat], light, mat == "glass")))
         colors: dict[str, Color] = {}
@@ -193,7 +199,7 @@ def _hexa_ops(corners: np.ndarray, mats: Sequence[str | None], decals: Sequence,
                 clipped = _clip_near(pts[starts[k] : starts[k + 1]])
                 if clipped is None:
                     continue
-                dpoly = _fix(project(clipped))
+                dpoly = _fix(project(clipped, shade.camera))
             if dmat not in colors:
                 colors[dmat] = shade.color(albedo[dmat], light, dmat == "glass")
             ops.append(("poly", dpoly, colors[dmat]))

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from distinajax.data.synthetic.camera import IMAGE_H, IMAGE_W, _clip_near, project
+from distinajax.data.synthetic.camera import KITTI, Camera, _clip_near, project
 from distinajax.data.synthetic.draw import _Op, _ops_bounds, _replay
 from distinajax.data.synthetic.parts import _FACES
 from distinajax.data.synthetic.scene import SceneObject, _round2
@@ -65,36 +65,37 @@ def _label(o: SceneObject, index: int, box: tuple[float, float, float, float], v
     )  # fmt: skip
 
 
-def _box_truncation(o: SceneObject) -> float:
+def _box_truncation(o: SceneObject, camera: Camera = KITTI) -> float:
     """Share of the projected (near-clipped) 3D box's area that lies outside the frame."""
     corners = o.corners()
     pts = []
     for face in _FACES:
         poly = _clip_near(corners[face])
         if poly is not None:
-            pts.append(project(poly))
+            pts.append(project(poly, camera))
     if not pts:
         return 1.0
     hull = cv2.convexHull(np.concatenate(pts).astype(np.float32))
     area = cv2.contourArea(hull)
     if area <= 0:
         return 1.0
-    frame = np.array([[-0.5, -0.5], [IMAGE_W - 0.5, -0.5], [IMAGE_W - 0.5, IMAGE_H - 0.5],
-                      [-0.5, IMAGE_H - 0.5]], np.float32)  # fmt: skip
+    w, h = camera.width, camera.height
+    frame = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]],
+                     np.float32)
     inside, _ = cv2.intersectConvexConvex(hull, frame)
     return float(min(1.0, max(0.0, 1.0 - inside / area)))
 
 
 def label_objects(objects: Sequence[SceneObject], all_ops: Sequence[Sequence[_Op]],
-                  ids: np.ndarray) -> list[Label]:  # fmt: skip
+                  ids: np.ndarray, camera: Camera = KITTI) -> list[Label]:  # fmt: skip
     """Labels of the objects with at least one visible pixel, in the order of `objects`.
 
-    all_ops: each object's draw operations; ids: the object-id buffer [375, 1242] after all
-    objects are drawn (0 background, k + 1 object k).
+    all_ops: each object's draw operations; ids: the object-id buffer [H, W] of `camera`'s
+    image ([375, 1242] for KITTI's) after all objects are drawn (0 background, k + 1 object k).
     """
     labels: list[Label] = []
     for k, (o, ops) in enumerate(zip(objects, all_ops, strict=True)):
-        bounds = _ops_bounds(ops)
+        bounds = _ops_bounds(ops, ids.shape[:2])
         if bounds is None:
             continue
         x0, y0, x1, y1 = bounds
@@ -109,5 +110,5 @@ def label_objects(objects: Sequence[SceneObject], all_ops: Sequence[Sequence[_Op
         rows = np.flatnonzero(vis.any(1))
         box = (float(x0 + cols[0]), float(y0 + rows[0]), float(x0 + cols[-1]),
                float(y0 + rows[-1]))  # fmt: skip
-        labels.append(_label(o, k, box, min(1.0, n_vis / n_own), _box_truncation(o)))
+        labels.append(_label(o, k, box, min(1.0, n_vis / n_own), _box_truncation(o, camera)))
     return labels

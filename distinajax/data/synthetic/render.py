@@ -22,10 +22,9 @@ from distinajax.data.synthetic.background import (
 )
 from distinajax.data.synthetic.camera import (
     CAMERA_CENTRE,
-    FOCAL,
-    IMAGE_H,
-    IMAGE_W,
+    KITTI,
     Z_NEAR,
+    Camera,
     project,
     rotation_y,
 )
@@ -60,6 +59,7 @@ def _object_ops(o: SceneObject, shade: _Shader) -> list[_Op]:
 
     cam_local = (CAMERA_CENTRE - loc) @ rot  # R^T (cam - loc)
     albedo = _materials(o)
+    cam = shade.camera
     ops: list[_Op] = []
     dist = float(np.linalg.norm(loc))
     facing = (-(loc - CAMERA_CENTRE) / max(dist, 1e-6)).tolist()
@@ -72,21 +72,21 @@ def _object_ops(o: SceneObject, shade: _Shader) -> list[_Op]:
                                                         + np.sin(t) * part.axis_b))  # fmt: skip
             if pts[:, 2].min() < Z_NEAR:
                 continue
-            px = FOCAL * part.ring / float(pts[:, 2].mean())
-            ops.append(("ring", _fix(project(pts)), max(1, round(px)),
+            px = cam.focal * part.ring / float(pts[:, 2].mean())
+            ops.append(("ring", _fix(project(pts, cam)), max(1, round(px)),
                         shade(albedo[part.mat], facing, dist)))  # fmt: skip
         elif isinstance(part, _Ball):
             c = to_world(part.centre[None])
             if c[0, 2] < Z_NEAR + part.radius:
                 continue
-            ops.append(_circle(project(c)[0], FOCAL * part.radius / float(c[0, 2]),
+            ops.append(_circle(project(c, cam)[0], cam.focal * part.radius / float(c[0, 2]),
                                shade(albedo[part.mat], facing, dist)))  # fmt: skip
         elif isinstance(part, _Rod):
             ab = to_world(np.stack([part.a, part.b]))
             if ab[:, 2].min() < Z_NEAR:
                 continue
-            px = FOCAL * 2 * part.radius / float(ab[:, 2].mean())
-            ops.append(_line(project(ab), max(1, round(px)), shade(albedo[part.mat], facing,
+            px = cam.focal * 2 * part.radius / float(ab[:, 2].mean())
+            ops.append(_line(project(ab, cam), max(1, round(px)), shade(albedo[part.mat], facing,
                                                                     dist)))  # fmt: skip
     return ops
 
@@ -116,62 +116,68 @@ def _draw_order(objects: Sequence[SceneObject]) -> list[int]:
     return order
 
 
-def _camera_maps() -> tuple[np.ndarray, np.ndarray]:
-    """Per-process constants [H, W + 256, 3] uint8 from a fixed seed: sensor noise split in
-    a part to add and a part to subtract; the subtracted part also darkens the corners
-    (vignetting), which saves a per-pixel multiplication."""
-    if "noise" not in _CACHE:
+def _camera_maps(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-process constants [H, W + 256, 3] uint8 from a fixed seed, one pair per image
+    size: sensor noise split in a part to add and a part to subtract; the subtracted part
+    also darkens the corners (vignetting), which saves a per-pixel multiplication."""
+    key = ("noise", height, width)
+    if key not in _CACHE:
         g = np.random.default_rng(12345)
-        n = np.round(g.normal(0, 1.8, (IMAGE_H, IMAGE_W + 256, 3))).astype(np.int16)
-        yy, xx = np.mgrid[0:IMAGE_H, 0:IMAGE_W + 256].astype(np.float32)
-        cx = (IMAGE_W + 256) / 2
-        r2 = ((xx - cx) / (IMAGE_W / 2)) ** 2 + ((yy - IMAGE_H / 2) / IMAGE_W) ** 2
+        n = np.round(g.normal(0, 1.8, (height, width + 256, 3))).astype(np.int16)
+        yy, xx = np.mgrid[0:height, 0:width + 256].astype(np.float32)
+        cx = (width + 256) / 2
+        r2 = ((xx - cx) / (width / 2)) ** 2 + ((yy - height / 2) / width) ** 2
         vig = np.round(14.0 * r2).astype(np.int16)[..., None]
-        _CACHE["noise"] = (np.maximum(n, 0).astype(np.uint8),
+        _CACHE[key] = (np.maximum(n, 0).astype(np.uint8),
                            np.clip(np.maximum(-n, 0) + vig, 0, 255).astype(np.uint8))  # fmt: skip
-    return _CACHE["noise"]
+    return _CACHE[key]
 
 
 def _finish(img: np.ndarray, rng: np.random.Generator) -> None:
     """Camera look: slight blur, white balance and exposure, vignetting, sensor noise."""
-    pos, neg = _camera_maps()
+    height, width = img.shape[:2]
+    pos, neg = _camera_maps(height, width)
     cv2.GaussianBlur(img, (3, 3), rng.uniform(0.5, 0.9), dst=img)
     gain = rng.uniform(0.9, 1.1) * (1 + rng.uniform(-0.04, 0.04, 3))
     lut = np.clip(np.arange(256)[:, None] * gain[None, :], 0, 255).astype(np.uint8)
     cv2.LUT(img, lut[:, None, :], dst=img)
     off = int(rng.integers(256))  # the noise maps are wider than the frame: a random window
-    cv2.add(img, pos[:, off : off + IMAGE_W], img)  # saturating uint8 arithmetic
-    cv2.subtract(img, neg[:, off : off + IMAGE_W], img)
+    cv2.add(img, pos[:, off : off + width], img)  # saturating uint8 arithmetic
+    cv2.subtract(img, neg[:, off : off + width], img)
 
 
 def render_scene(scene: Scene, objects: Sequence[SceneObject], rng: np.random.Generator,
-                 ids_out: list[np.ndarray] | None = None) -> tuple[np.ndarray, list[Label]]:
-    """Renders one frame. Returns the BGR image [375, 1242, 3] uint8 and its labels, one per
-    object with at least one visible pixel, in the order of `objects` (Label.index).
+                 ids_out: list[np.ndarray] | None = None, camera: Camera = KITTI
+                 ) -> tuple[np.ndarray, list[Label]]:  # fmt: skip
+    """Renders one frame through `camera`. Returns the BGR image [H, W, 3] uint8 ([375,
+    1242, 3] for KITTI's camera) and its labels, one per object with at least one visible
+    pixel, in the order of `objects` (Label.index).
 
-    ids_out: when given, the object-id buffer [375, 1242] (0 background, k + 1 object k) is
+    ids_out: when given, the object-id buffer [H, W] (0 background, k + 1 object k) is
     appended to it."""
-    img = np.empty((IMAGE_H, IMAGE_W, 3), np.uint8)
-    shade = _Shader(scene)
-    horizon = _draw_sky(img, scene, rng)
-    _draw_ground(img, scene, rng, horizon)
-    _draw_shadows(img, scene, objects)
+    img = np.empty((camera.height, camera.width, 3), np.uint8)
+    shade = _Shader(scene, camera)
+    horizon = _draw_sky(img, scene, rng, camera)
+    _draw_ground(img, scene, rng, horizon, camera)
+    _draw_shadows(img, scene, objects, camera)
     _draw_scenery(img, scene, objects, rng, shade)
-    ids = np.zeros((IMAGE_H, IMAGE_W), np.uint8 if len(objects) < 255 else np.uint16)
+    ids = np.zeros((camera.height, camera.width), np.uint8 if len(objects) < 255 else np.uint16)
     all_ops = [_object_ops(o, shade) for o in objects]
     for k in _draw_order(objects):
         _replay(all_ops[k], img)
         _replay(all_ops[k], ids, value=k + 1, aa=False)
-    labels = label_objects(objects, all_ops, ids)
+    labels = label_objects(objects, all_ops, ids, camera)
     _finish(img, rng)
     if ids_out is not None:
         ids_out.append(ids)
     return img, labels
 
 
-def render_frame(seed: int, index: int, layout: Sequence[SceneObject] | None = None
+def render_frame(seed: int, index: int, layout: Sequence[SceneObject] | None = None,
+                 camera: Camera = KITTI
                  ) -> tuple[np.ndarray, list[Label], list[SceneObject]]:  # fmt: skip
-    """Frame `index` of the set made with `seed`: (image, labels, objects).
+    """Frame `index` of the set made with `seed`: (image, labels, objects), rendered
+    through `camera` (the scene and its objects do not depend on it).
 
     layout: objects (e.g. from `load_kitti_layouts`) to render instead of sampled ones; they
     are dressed with colours from the frame's generator, on a straight road.
@@ -183,5 +189,5 @@ def render_frame(seed: int, index: int, layout: Sequence[SceneObject] | None = N
     else:
         scene = fit_road(sample_scene(rng, straight=True), layout)
         objects = [dress(rng, o) for o in layout]
-    image, labels = render_scene(scene, objects, rng)
+    image, labels = render_scene(scene, objects, rng, camera=camera)
     return image, labels, objects
