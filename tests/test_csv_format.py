@@ -183,7 +183,7 @@ def test_round_trip_real_kitti_sample(shared_data, tmp_path):
 GOOD = "images/a.png,10,5,50,30,Car,12.5"
 BAD_ROWS = {
     "too_few_fields": ("images/a.png,10,5,50,30,Car", "distance"),
-    "too_many_fields": (GOOD + ",7", "row"),
+    "too_many_fields": (GOOD + ",700,7", "row"),  # the 8th field is the optional focal
     "not_a_number": ("images/a.png,10,five,50,30,Car,12.5", "y1"),
     "x2_before_x1": ("images/a.png,50,5,10,30,Car,12.5", "x2"),
     "y2_before_y1": ("images/a.png,10,30,50,5,Car,12.5", "y2"),

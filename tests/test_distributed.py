@@ -235,8 +235,16 @@ def test_two_processes_train_like_one_and_one_process_resumes(tiny_config, tmp_p
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     ref_recs = read_metrics(ref / "metrics.jsonl")
     for key in ("train/loss", "val/loss", "val/mae", "val/mAP"):
-        assert [r[key] for r in recs if key in r] == \
-            [r[key] for r in ref_recs if key in r and r["step"] <= 2], key
+        got = [r[key] for r in recs if key in r]
+        want = [r[key] for r in ref_recs if key in r and r["step"] <= 2]
+        if key == "train/loss":
+            assert got == want, key
+        else:
+            # The validation sums cross the processes through gloo, not XLA's in-process
+            # reduction: on the AMD EPYC (2026-12-19) val/loss came out 2.25906539 against
+            # 2.25906545, a float32 ulp, while every parameter stayed bitwise equal. The
+            # Xeon of earlier sessions gave equal bits.
+            np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=key)
 
     # One process (one device) continues the run where the two processes stopped: the next
     # batches (the data position came from the 2-process checkpoint) and the same losses.

@@ -319,10 +319,10 @@ def test_cache_is_reused_and_half_written_sets_are_redone(dataset, tmp_path, mon
     syn.generate(small, 2, seed=SEED)
     write_frame = syn.cache._write_frame
 
-    def killed_at_frame_3(out, seed, index, layout):
+    def killed_at_frame_3(out, seed, index, layout, *camera):
         if index == 3:
             raise KeyboardInterrupt  # as if killed while writing a larger set
-        return write_frame(out, seed, index, layout)
+        return write_frame(out, seed, index, layout, *camera)
 
     monkeypatch.setattr(syn.cache, "_write_frame", killed_at_frame_3)
     with pytest.raises(KeyboardInterrupt):
