@@ -448,9 +448,9 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
         geo = conv_impl.Geometry(e["x"][0], tuple(e["x"][1:3]), (k, k), e["x"][-1], e["cout"],
                                  st, jnp.dtype(cdt).name)
         for impl, planner in PLANNED.items():
-            plan = planner(geo)
-            rec[f"{impl}_plan"] = "/".join(plan)
-            for part, form in zip(("fwd", "dx", "dw"), plan, strict=True):
+            plan = conv_impl.Plan(*planner(geo))
+            rec[f"{impl}_plan"] = "/".join(plan.passes)  # fwd/dx/dw/inference forward
+            for part, form in zip(("fwd", "dx", "dw"), plan.passes[:3], strict=True):
                 tot[impl][part] += rec[f"{part}_{form}_ms"] / 1e3 * e["count"]
         for part in best:
             best[part] += min(rec[f"{part}_{f}_ms"] for f in conv_impl.PASS_FORMS) / 1e3 \

@@ -39,6 +39,9 @@ VARIANTS = ("distinanet", "bboxext", "retinanet")
 # (distinajax.losses.DISTANCE_NLLS); "none" is the paper's model.
 DISTANCE_UNCERTAINTIES = ("none", "laplace", "gaussian")
 DTYPES = ("float32", "bfloat16")
+# model.remat: which parts recompute their activations in the backward pass instead of
+# keeping them (less memory, one more forward of that part per step).
+REMATS = ("none", "backbone", "heads", "all")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
 SCHEDULES = ("constant", "cosine")
@@ -122,6 +125,10 @@ class ModelConfig:
     # shape, each pass in the form measured fastest on CPU; xla elsewhere). Speeds in
     # docs/performance.md.
     conv_impl: str = "xla"
+    # Rematerialisation (REMATS): none | backbone (each ResNet block) | heads (each head, per
+    # level) | all. The same parameters and gradients, less peak memory, more compute
+    # (docs/performance.md, "Rematerialisation").
+    remat: str = "none"
     # none | laplace | gaussian: the distance head also predicts a log-scale per anchor
     # (sigma in metres) and the distance loss is that distribution's NLL (losses.py).
     distance_uncertainty: str = "none"
@@ -144,6 +151,7 @@ class ModelConfig:
         _check_choice("model", "variant", self.variant, VARIANTS)
         _check_choice("model", "dtype", self.dtype, DTYPES)
         _check_choice("model", "conv_impl", self.conv_impl, CONV_IMPLS)
+        _check_choice("model", "remat", self.remat, REMATS)
         _check_choice("model", "distance_uncertainty", self.distance_uncertainty,
                       DISTANCE_UNCERTAINTIES)
         if self.camera_aware and self.variant == "retinanet":

@@ -57,3 +57,68 @@ def test_rounds_table(tmp_path):
     assert rep._torch_args("bfloat16-cl") == ["--dtype", "bfloat16", "--channels-last"]
     assert rep._torch_args("float32") == ["--dtype", "float32"]
     assert rep.render_rounds(tmp_path / "nothing") == []
+
+
+def _module(name):
+    spec = importlib.util.spec_from_file_location(name, HERE.parent / f"benchmarks/{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_process_table_ratio_is_step_peak_over_torch():
+    """bench_process: the warm and cold runs' phases, the step's own peak (not the compile's)
+    against the torch process's peak."""
+    proc = _module("bench_process")
+    run = {"import_s": 3.0, "init_s": 7.0, "compile_s": 27.0, "first_step_s": 5.0,
+           "to_first_step_done_s": 42.0, "step_runs": [4.0, 4.2, 4.4],
+           "process_peak_rss_mib": 1700.0, "step_peak_rss_mib": 1500.0,
+           "xla_memory": {"temp_mib": 640.0}}
+    row = {"depth": 18, "canvas": "320x1024", "batch": 1, "conv_impl": "auto", "remat": "none",
+           "cold": run, "warm": {**run, "compile_s": 8.0, "step_peak_rss_mib": 1400.0},
+           "torch": {"peak_rss_mib": 1000.0}}
+    line = proc.markdown([row]).splitlines()[-1]
+    assert "| 3.0 / 7.0 / 27.0 / 5.0 | 42.0 | 7.0 / 8.0 / 5.0 |" in line
+    assert "| 1700 | 1500 | 640 | 1000 | 1.50x |" in line
+    row["torch"] = {"error": "batch norm needs more than 1 value"}
+    assert proc.markdown([row]).splitlines()[-1].endswith("| 640 | – | – |")
+
+
+_CONV = ("ROOT %convolution.1 = f32[1,8,8,16]{3,2,1,0} convolution(%param_0, %param_1), "
+         "window={size=3x3 pad=1_1x1_1}, dim_labels=b01f_01io->b01f, metadata={op_name="
+         '"jit(step)/transpose(jvp(DistinaNet))/fpn/P3_2/conv_general_dilated"}')
+_DOT = ("%dot_general.7 = f32[64,16]{1,0} dot(%a, %b), lhs_contracting_dims={1}, "
+        'rhs_contracting_dims={0}, metadata={op_name="jit(step)/jvp(DistinaNet)/head/while/'
+        'body/dot_general"}')
+HLO = "\n".join([
+    "%fused_computation (param_0: f32[1,8,8,4], param_1: f32[3,3,4,16]) -> f32[1,8,8,16] {",
+    "  %param_0 = f32[1,8,8,4]{3,2,1,0} parameter(0)",
+    "  %param_1 = f32[3,3,4,16]{3,2,1,0} parameter(1)",
+    "  " + _CONV,
+    "}",
+    "",
+    "ENTRY %main (p0: f32[1,8,8,4], p1: f32[3,3,4,16], a: f32[64,4], b: f32[4,16]) -> x {",
+    "  %p0 = f32[1,8,8,4]{3,2,1,0} parameter(0)",
+    "  %p1 = f32[3,3,4,16]{3,2,1,0} parameter(1)",
+    "  %a = f32[64,4]{1,0} parameter(2)",
+    "  %b = f32[4,16]{1,0} parameter(3)",
+    "  " + _DOT,
+    "  ROOT %ynn_fusion.3 = f32[1,8,8,16]{3,2,1,0} fusion(%p0, %p1), kind=kCustom, "
+    "calls=%fused_computation",
+    "}",
+])
+
+
+def test_profile_step_names_and_counts_each_thunk():
+    """profile_step: a fusion's convolution FLOPs and layer from its called computation; a
+    bare dot inside a scan from its operands' shapes."""
+    prof = _module("profile_step")
+    comps, inst = prof.parse_hlo(HLO)
+    flops, layer, what = prof.thunk_work("ynn_fusion.3", comps, inst)
+    assert flops == 2 * (8 * 8 * 16) * (3 * 3 * 4)
+    assert layer == "transpose(jvp(DistinaNet))/fpn/P3_2/conv_general_dilated"
+    assert prof.kind_of("ynn_fusion.3", layer, what) == "backward convolutions / products"
+    flops, layer, what = prof.thunk_work("dot_general.7", comps, inst)
+    assert flops == 2 * 64 * 16 * 4
+    assert prof.kind_of("dot_general.7", layer, what) == "products inside scans (per-tap forms)"
+    assert prof.kind_of("copy.1", "", "") == "other (elementwise, norms, loss, copies)"

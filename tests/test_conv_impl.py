@@ -133,8 +133,10 @@ def test_bfloat16_operands():
 
 
 # Every form in every pass at least once (the passes are independent of each other).
-PLANS = [conv_impl.Plan(*p) for p in (("im2col",) * 3, ("taps",) * 3, ("xla", "im2col", "taps"),
-                                      ("im2col", "taps", "im2col"))]
+# The last two also give the undifferentiated forward (Plan.infer) a form of its own.
+PLANS = [conv_impl.Plan(*p) for p in (("im2col",) * 3, ("taps",) * 3,
+                                      ("xla", "im2col", "taps", "im2col"),
+                                      ("im2col", "taps", "im2col", "taps"))]
 
 
 @pytest.mark.parametrize("case", MODEL_CASES, ids=lambda c: "k{}s{}p{}c{}-{}".format(*c))
@@ -178,7 +180,7 @@ def test_matmul_and_auto_plans():
         for hw, b in (((80, 256), 1), ((20, 64), 8), ((3, 8), 1)):
             plan = conv_impl.measured_plan(
                 conv_impl.Geometry(b, hw, (k, k), cin, cout, (s, s), "float32"))
-            assert all(p in conv_impl.PASS_FORMS for p in plan)
+            assert all(p in conv_impl.PASS_FORMS for p in plan.passes)
     bad = functools.partial(conv_impl.conv_general_dilated_planned,
                             planner=lambda g: conv_impl.Plan("xla", "fft", "xla"))
     x, w = _data(1, 1, 6, 6, 3, 2, 2)
@@ -195,12 +197,34 @@ def test_measured_rule():
     # the stem on RGB: lax's throughout
     assert conv_impl.measured_plan(G(1, (320, 1024), (7, 7), 3, 64, (2, 2), "float32")) == \
         conv_impl.XLA_PLAN
-    # the P3 head conv: lax's forward and input gradient, per-tap weight gradient
+    # the P3 head conv: lax's forward and input gradient, per-tap weight gradient; one
+    # im2col product as the inference forward
     assert conv_impl.measured_plan(G(1, (40, 128), (3, 3), 256, 256, (1, 1), "float32")) == \
-        P("xla", "xla", "taps")
+        P("xla", "xla", "taps", "im2col")
     # a map smaller than the kernel (P7 at 160x512): no lax forward or input gradient
     assert conv_impl.measured_plan(G(8, (2, 4), (3, 3), 256, 256, (1, 1), "float32")) == \
-        P("taps", "taps", "im2col")
+        P("taps", "taps", "im2col", "im2col")
+    # bfloat16: the training forward in inference too (products measured slower there)
+    assert conv_impl.measured_plan(
+        G(1, (40, 128), (3, 3), 256, 256, (1, 1), "bfloat16")).primal == "xla"
+    # a patch matrix too large for one product: per-tap products in inference too
+    assert conv_impl.measured_plan(
+        G(8, (80, 256), (3, 3), 64, 64, (1, 1), "float32")).primal == "taps"
+
+
+def test_inference_forward_is_the_primal():
+    """Plan.infer runs when nothing differentiates the convolution, Plan.fwd under grad:
+    with fwd=xla, infer=im2col and product gradients, only the differentiated program holds
+    lax's convolution."""
+    x, w = _data(3, 1, 8, 8, 3, 32, 16)
+    fn = functools.partial(conv_impl.conv_general_dilated_planned, window_strides=(1, 1),
+                           padding="SAME", dimension_numbers=DIMS,
+                           planner=lambda g: conv_impl.Plan("xla", "im2col", "taps", "im2col"))
+    primal = str(jax.make_jaxpr(fn)(x, w))
+    trained = str(jax.make_jaxpr(jax.grad(lambda x, w: jnp.sum(fn(x, w) ** 2), (0, 1)))(x, w))
+    assert "conv_general_dilated" not in primal
+    assert "conv_general_dilated" in trained
+    _close(fn(x, w), _ref(x, w, 1, ((1, 1), (1, 1))))
 
 
 def test_auto_rule():
@@ -422,6 +446,12 @@ def test_distinanet_matmul_wgrad_same_params_and_gradients(monkeypatch):
         g = grads(build_model(dataclasses.replace(frozen, conv_impl=impl)), True)
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
             _close(b, a, rel=1e-4)
+    # Inference: auto's primal runs product forwards (Plan.infer), the same outputs.
+    ref = jax.jit(lambda v: build_model(cfg).apply(v, x, train=False))(variables)
+    got = jax.jit(lambda v: build_model(dataclasses.replace(cfg, conv_impl="auto")).apply(
+        v, x, train=False))(variables)
+    for k in ref:
+        _close(got[k], ref[k], rel=1e-4)
 
 
 def test_config_conv_impls_match():

@@ -29,6 +29,7 @@ from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.focal import make_to_metres
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
+from distinajax.memory import release_freed_memory
 from distinajax.models.distinanet import has_distance, has_uncertainty
 from distinajax.nms import resolve_nms, with_device_nms
 from distinajax.runs.folder import restore_run
@@ -114,6 +115,9 @@ def evaluate_frames(
     for batch in pipeline.make_iterator(ds, workers=0):
         dev = shard_batch(batch, mesh)
         s, st, decoded = step(variables, dev)
+        if sums is None:  # the first batch compiled the step: its freed heap back to the OS
+            jax.block_until_ready(s)
+            release_freed_memory()
         sums, stats = add_stats(sums, s), add_stats(stats, st)
         if timing and len(timed_batches) <= timing_batches and np.all(batch["valid"]):
             timed_batches.append(dev)

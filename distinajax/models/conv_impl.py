@@ -14,7 +14,9 @@ passes the one named by `model.conv_impl`:
 
 Each runs a `Plan` per convolution: for each pass (fwd, dx, dw) "xla" (lax's own) or a
 conv_matmul form ("im2col": one long-K product over the patch matrix; "taps": one product per
-kernel offset, accumulated). A custom VJP holds the plan; the parameters, their names and
+kernel offset, accumulated), and optionally `infer`, the forward used when nothing
+differentiates the convolution (inference and validation run the custom VJP's primal, training
+its fwd rule). A custom VJP holds the plan; the parameters, their names and
 their init are the same for every implementation, and the numbers agree to float32
 round-off (tests/test_conv_impl.py checks every form on every geometry the model uses).
 
@@ -148,11 +150,25 @@ def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None):
 
 class Plan(NamedTuple):
     """How each pass of one convolution runs: "xla" (lax's own) or a conv_matmul form
-    ("im2col" | "taps")."""
+    ("im2col" | "taps"). `fwd` is the forward under differentiation (training); `infer`,
+    where given, is the forward when nothing differentiates it (inference, validation), which
+    the custom VJP's primal runs: the best forward in the whole compiled model need not be
+    the one that pairs best with the backward passes."""
 
     fwd: str
     dx: str
     dw: str
+    infer: str | None = None
+
+    @property
+    def primal(self) -> str:
+        """The forward form run when no gradient is taken."""
+        return self.infer or self.fwd
+
+    @property
+    def passes(self) -> tuple[str, str, str, str]:
+        """(fwd, dx, dw, primal): every form this plan runs."""
+        return self.fwd, self.dx, self.dw, self.primal
 
 
 XLA_PLAN = Plan("xla", "xla", "xla")
@@ -161,18 +177,20 @@ PASS_FORMS = ("xla", *conv_matmul.FORMS)
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
 def _conv_core(x, w, strides, pads, dilation, precision, preferred_element_type, plan):
-    return _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan)
+    # The primal: what runs when nothing takes a gradient of it (inference).
+    return _forward(x, w, strides, pads, dilation, precision, preferred_element_type,
+                    plan.primal)
 
 
-def _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan):
-    if plan.fwd == "xla":
+def _forward(x, w, strides, pads, dilation, precision, preferred_element_type, form):
+    if form == "xla":
         return _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type)
-    return conv_matmul.forward(x, w, strides, pads, dilation, precision, plan.fwd,
+    return conv_matmul.forward(x, w, strides, pads, dilation, precision, form,
                                out_dtype=preferred_element_type)
 
 
 def _core_fwd(x, w, strides, pads, dilation, precision, preferred_element_type, plan):
-    y = _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan)
+    y = _forward(x, w, strides, pads, dilation, precision, preferred_element_type, plan.fwd)
     return y, (x, w)
 
 
@@ -244,10 +262,17 @@ def matmul_plan(g: Geometry) -> Plan:
     matrix is small, per-tap products where it would be large."""
     k2 = g.kernel_hw[0] * g.kernel_hw[1]
     big = g.rows * k2 * max(g.cin, g.cout) > MATMUL_IM2COL_MAX_ELEMENTS
-    fwd = "taps" if big and g.cin > IM2COL_MAX_CIN else "im2col"
     dx = "taps" if big and g.cout > IM2COL_MAX_CIN else "im2col"
     dw = "im2col" if g.cin <= IM2COL_MAX_CIN else "taps"
-    return Plan(fwd, dx, dw)
+    return Plan(_product_forward(g), dx, dw)
+
+
+def _product_forward(g: Geometry) -> str:
+    """matmul's forward form: im2col where the patch matrix is small, per-tap products where
+    it would be large."""
+    k2 = g.kernel_hw[0] * g.kernel_hw[1]
+    big = g.rows * k2 * max(g.cin, g.cout) > MATMUL_IM2COL_MAX_ELEMENTS
+    return "taps" if big and g.cin > IM2COL_MAX_CIN else "im2col"
 
 
 def measured_plan(g: Geometry) -> Plan:
@@ -301,10 +326,10 @@ def conv_general_dilated_planned(
     geo = Geometry(int(lhs.shape[0]), tuple(lhs.shape[1:3]), tuple(rhs.shape[:2]),
                    int(rhs.shape[2]), int(rhs.shape[3]), strides,
                    jnp.result_type(lhs.dtype, rhs.dtype).name)
-    plan = planner(geo)
-    if plan == XLA_PLAN:  # lax's own, no custom VJP around it
+    plan = Plan(*planner(geo))
+    if plan.passes == XLA_PLAN.passes:  # lax's own, no custom VJP around it
         return _plain_conv(lhs, rhs, strides, pads, dilation, precision, pet)
-    for part in plan:
+    for part in plan.passes:
         if part not in PASS_FORMS:
             raise ValueError(f"plan {plan} for {geo}: {part!r} is not one of {PASS_FORMS}")
     return _conv_core(lhs, rhs, strides, pads, dilation, precision, pet, plan)
@@ -366,4 +391,10 @@ def _measured_rule(g: Geometry) -> Plan:
     dx = "taps" if tiny or (strided and g.cin >= 128) or g.cin >= 512 else "xla"
     # Few rows: one long-K product; many rows: one product per tap (1.3-2.2x XLA's).
     dw = "im2col" if n <= 400 else "taps"
-    return Plan(fwd, dx, dw)
+    # Inference (float32, where it was measured): products for every k x k forward. In the
+    # whole compiled model the forward ran 4-18 % faster than with lax's (ResNet-18/50,
+    # 320x1024, three windows), though per shape it does not; in training, lax's forward
+    # pairs better with the backward passes. bfloat16 products are slower than bfloat16
+    # lax.conv on this CPU, so bfloat16 keeps the training forward.
+    infer = _product_forward(g) if g.dtype == "float32" else None
+    return Plan(fwd, dx, dw, infer=infer)

@@ -43,6 +43,10 @@ class DistinaNet(nn.Module):
         cfg = self.config
         dtype = COMPUTE_DTYPES[cfg.dtype]
         impl = resolve_conv_impl(cfg.conv_impl)
+        remat_heads = cfg.remat in ("heads", "all")
+        # nn.remat keeps each module's name: the parameter tree is the same either way.
+        cls_cls = nn.remat(ClassificationHead) if remat_heads else ClassificationHead
+        box_cls = nn.remat(RegressionHead) if remat_heads else RegressionHead
         feats = ResNet(
             depth=cfg.depth,
             norm_kind=cfg.norm,
@@ -51,17 +55,18 @@ class DistinaNet(nn.Module):
             zero_init_residual=cfg.zero_init_residual,
             dtype=dtype,
             conv_impl=impl,
+            remat=cfg.remat in ("backbone", "all"),
             name="backbone",
         )(images, train)
         pyramid = FPN(cfg.levels, cfg.fpn_channels, dtype, impl, name="fpn")(feats)
         a, ch, depth = self.num_anchors, cfg.head_channels, cfg.head_convs
-        cls_head = ClassificationHead(
+        cls_head = cls_cls(
             a, cfg.num_classes, ch, depth, cfg.prior_prob, dtype, impl, name="classification"
         )
         uncertain = has_uncertainty(cfg)
         log_scale_init = math.log(cfg.distance_sigma_init) if uncertain else None
         box_outputs = (6 if uncertain else 5) if cfg.variant == "bboxext" else 4
-        box_head = RegressionHead(
+        box_head = box_cls(
             a, box_outputs, ch, depth, cfg.distance_bias_init, dtype, impl,
             log_scale_init or 0.0, name="regression",
         )
@@ -70,7 +75,7 @@ class DistinaNet(nn.Module):
             dist_head = make_distance_head(
                 cfg.distance_head, a, channels=ch, norm_kind=cfg.norm,
                 bias_init=cfg.distance_bias_init, dtype=dtype, conv_impl=impl,
-                log_scale_init=log_scale_init, name="distance",
+                log_scale_init=log_scale_init, name="distance", remat=remat_heads,
             )
         cls, box, dist, log_scale = [], [], [], []
         for key in pyramid:  # heads share weights across levels

@@ -263,22 +263,28 @@ def make_distance_head(
     conv_impl: str = "xla",
     log_scale_init: float | None = None,
     name: str = "distance_head",
+    remat: bool = False,
 ) -> nn.Module:
     """Builds one of the five distance heads by its config name. With `log_scale_init` the
-    head returns (distance, log_scale), both [B, N] (see _DistanceOutput)."""
+    head returns (distance, log_scale), both [B, N] (see _DistanceOutput). `remat`: the
+    head recomputes its activations in the backward pass (same parameters)."""
     kw: dict[str, Any] = dict(dtype=dtype, conv_impl=conv_impl, log_scale_init=log_scale_init,
                               name=name)
-    if kind == "base":
-        return BaseConvDistanceHead(num_anchors, channels, 4, bias_init, **kw)
-    if kind == "deep":
-        return BaseConvDistanceHead(num_anchors, channels, 7, bias_init, **kw)
     if kind == "bottleneck":
         head_norm = "group" if norm_kind == "group" else "batch"
-        return BottleneckDistanceHead(num_anchors, channels, head_norm, bias_init, **kw)
-    if kind == "cbam":
-        return CBAMDistanceHead(num_anchors, channels, 4, bias_init, **kw)
-    if kind == "dynamicbranching":
-        return DynamicBranchingDistanceHead(num_anchors, channels, bias_init, **kw)
+        cls, args = BottleneckDistanceHead, (num_anchors, channels, head_norm, bias_init)
+    else:
+        cls, args = {
+            "base": (BaseConvDistanceHead, (num_anchors, channels, 4, bias_init)),
+            "deep": (BaseConvDistanceHead, (num_anchors, channels, 7, bias_init)),
+            "cbam": (CBAMDistanceHead, (num_anchors, channels, 4, bias_init)),
+            "dynamicbranching": (DynamicBranchingDistanceHead,
+                                 (num_anchors, channels, bias_init)),
+        }.get(kind, (None, ()))
+    if cls is not None:
+        if remat:  # `train` (argument 2, after self and x) selects code: static
+            cls = nn.remat(cls, static_argnums=(2,))
+        return cls(*args, **kw)
     raise ValueError(
         f"unknown distance head {kind!r}; valid: "
         "['base', 'deep', 'bottleneck', 'cbam', 'dynamicbranching']"

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from distinajax.models.layers import conv, norm
+from distinajax.models.pooling import max_pool
 
 # depth -> (block kind, blocks per stage)
 RESNET_SPECS: dict[int, tuple[str, tuple[int, int, int, int]]] = {
@@ -113,6 +114,9 @@ class ResNet(nn.Module):
     zero_init_residual: bool = False
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution every conv runs (models/conv_impl.py)
+    # Recompute each block's activations in the backward pass (model.remat): the parameter
+    # tree is unchanged (nn.remat keeps the module's name).
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
@@ -120,6 +124,8 @@ class ResNet(nn.Module):
             raise ValueError(f"ResNet depth {self.depth} unknown; valid: {sorted(RESNET_SPECS)}")
         kind, counts = RESNET_SPECS[self.depth]
         block_cls = BasicBlock if kind == "basic" else Bottleneck
+        if self.remat:  # `train` (argument 2, after self and x) selects code: static
+            block_cls = nn.remat(block_cls, static_argnums=(2,))
         x = x.astype(self.dtype)
         x = conv(64, 7, 2, bias=False, name="conv1", dtype=self.dtype,
                  conv_impl=self.conv_impl)(x)
@@ -128,8 +134,9 @@ class ResNet(nn.Module):
             trainable_affine=self.trainable_affine, groups=self.groups, dtype=self.dtype,
         )(x)
         x = nn.relu(x)
-        # PyTorch's MaxPool2d(3, 2, padding=1) pads with -inf, as reduce_window does here.
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        # PyTorch's MaxPool2d(3, 2, padding=1) pads with -inf, as reduce_window does here;
+        # pooling.max_pool is nn.max_pool's forward with a cheaper gradient (its docstring).
+        x = max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))
         features = {}
         for stage, (planes, count) in enumerate(zip((64, 128, 256, 512), counts, strict=True)):
             for b in range(count):

@@ -10,6 +10,7 @@ import optax
 from flax import struct
 
 from distinajax.config import Config
+from distinajax.memory import release_freed_memory
 from distinajax.models import build_model
 
 
@@ -54,6 +55,7 @@ def create_train_state(config: Config, tx: optax.GradientTransformation, rng: ja
         compiled = init.lower(rng).compile(
             compiler_options={"xla_backend_optimization_level": 0})
         state = compiled(rng)
+        release_freed_memory()  # the compiler's freed heap back to the OS
     if init_variables is None:
         return model, state
     params = init_variables.get("params", state.params)

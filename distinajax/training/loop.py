@@ -35,6 +35,7 @@ from distinajax.data.focal_sources import require_focals
 from distinajax.errors import UserError
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher
+from distinajax.memory import release_freed_memory
 from distinajax.optim import make_optimizer
 from distinajax.parallel import (
     any_process,
@@ -442,6 +443,7 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
             if compile_seconds is None:
                 jax.block_until_ready(metrics)
                 compile_seconds = time.time() - tb
+                release_freed_memory()  # the compile's heap, held for the run otherwise
                 tlog.restart_clock()
             tlog.add(metrics, timed=step > start_step)
             step += 1
@@ -450,6 +452,7 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
             if _is_validation_step(step, run):
                 tlog.flush(step)
                 last_val = _validate_and_save(run, step, tlog)
+                release_freed_memory()  # the first validation compiles its step
                 should_stop = main_process_value(
                     run.stopper.update(last_val.get(tc.early_stop_metric), step))
                 run.log(_val_line(step, step / run.steps_per_epoch, last_val, run.stopper))

@@ -1,0 +1,50 @@
+"""memory.release_freed_memory: glibc's malloc_trim hands freed heap back to the OS."""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+import pytest
+
+from distinajax.memory import release_freed_memory
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS")
+
+
+@pytest.mark.skipif(ctypes.util.find_library("c") is None, reason="no C library found")
+def test_freed_small_blocks_go_back():
+    """Many small blocks (below glibc's mmap threshold, so on the heap, as a compiler's are)
+    freed: RSS stays up until the trim, which brings it down."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    if not hasattr(libc, "malloc_trim"):
+        pytest.skip("not glibc: malloc_trim absent, release_freed_memory returns False")
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+    release_freed_memory()
+    base = _rss_mib()
+    blocks = [libc.malloc(64 * 1024) for _ in range(4000)]  # 250 MiB of 64 KiB blocks
+    for b in blocks:
+        ctypes.memset(b, 1, 64 * 1024)  # touch: resident
+    keep = libc.malloc(16)  # a live block above them stops glibc's own top-of-heap trim
+    for b in blocks:
+        libc.free(b)
+    held = _rss_mib()
+    assert held - base > 150  # glibc kept the freed heap
+    assert release_freed_memory() is True
+    assert _rss_mib() - base < 0.3 * (held - base)
+    libc.free(keep)
+
+
+def test_without_malloc_trim_nothing_happens(monkeypatch):
+    """musl, macOS: no malloc_trim; the call is a no-op that says so (False), never an error."""
+    from distinajax import memory
+
+    monkeypatch.setattr(memory, "_malloc_trim", lambda: None)
+    assert memory.release_freed_memory() is False
