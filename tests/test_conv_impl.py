@@ -411,6 +411,8 @@ def test_distinanet_matmul_wgrad_same_params_and_gradients(monkeypatch):
     model = build_model(cfg)
     variables = init(model)
 
+    custom_vjps = {}  # the xla model's count: its only custom VJP is the stem's max pool
+
     def grads(model, expect_custom_vjp: bool):
         def loss(params):
             out, _ = model.apply({**variables, "params": params}, x, train=True,
@@ -418,8 +420,12 @@ def test_distinanet_matmul_wgrad_same_params_and_gradients(monkeypatch):
             return sum(jnp.sum(jnp.sin(v)) for v in out.values())
 
         lowered = jax.jit(jax.grad(loss)).lower(variables["params"])
-        assert ("custom_vjp" in str(jax.make_jaxpr(loss)(variables["params"]))) \
-            == expect_custom_vjp
+        n = str(jax.make_jaxpr(loss)(variables["params"])).count("custom_vjp_call")
+        if not expect_custom_vjp:
+            custom_vjps.setdefault("xla", n)
+            assert n == custom_vjps["xla"] == 1  # pooling.max_pool alone
+        else:
+            assert n > custom_vjps["xla"]  # the convolutions' own
         return lowered.compile(compiler_options=fast_compile)(variables["params"])
 
     configured = build_model(dataclasses.replace(cfg, conv_impl="matmul_wgrad"))

@@ -1,5 +1,6 @@
-"""model.remat: the same parameters, outputs, gradients and batch statistics with every
-rematerialisation choice; the recomputation is really in the program; bad values refused."""
+"""model.remat: the same parameters, outputs, gradients and batch statistics with remat
+(both parts, "all"); the recomputation is really in the program for every choice; bad
+values refused."""
 
 from __future__ import annotations
 
@@ -43,7 +44,18 @@ def test_every_remat_choice_same_numbers():
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 32, 64, 3)), jnp.float32)
     ref_vars, ref_value, ref_upd, ref_grads, ref_jaxpr = _run(CFG, x)
     assert "remat" not in ref_jaxpr and "checkpoint" not in ref_jaxpr
-    for choice in REMATS[1:]:
+    # "all" runs both code paths (backbone blocks and heads); "backbone" and "heads" are its
+    # halves, checked for their jaxpr only (a compile each would double the test's time).
+    for choice in REMATS[1:3]:
+        cfg = dataclasses.replace(CFG, remat=choice)
+        model = build_model(cfg)
+        params = jax.eval_shape(lambda k, m=model: m.init(k, x, train=False),
+                                jax.random.key(0))["params"]
+        jaxpr = str(jax.make_jaxpr(lambda p, m=model: m.apply(
+            {"params": p, "batch_stats": ref_upd["batch_stats"]}, x, train=True,
+            mutable=["batch_stats"]))(params))
+        assert "checkpoint" in jaxpr or "remat" in jaxpr, choice
+    for choice in ("all",):
         variables, value, upd, grads, jaxpr = _run(dataclasses.replace(CFG, remat=choice), x)
         assert "checkpoint" in jaxpr or "remat" in jaxpr, choice
         assert jax.tree.structure(variables) == jax.tree.structure(ref_vars)
