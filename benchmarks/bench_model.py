@@ -199,7 +199,9 @@ class Setup:
         jax.block_until_ready(state)
         self.rec["init_s"] = time.perf_counter() - t0
         step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
-                               anchors.boxes, Matcher.from_config(cfg.anchors))
+                               anchors.boxes, Matcher.from_config(cfg.anchors),
+                               xla_scheduler=cfg.train.xla_scheduler)
+        self.rec["xla_scheduler"] = cfg.train.xla_scheduler
         t0 = time.perf_counter()
         self.step = step.lower(state, batch).compile(compiler_options=self.compiler_options)
         self.rec["compile_s"] = time.perf_counter() - t0

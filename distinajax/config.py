@@ -42,6 +42,11 @@ DTYPES = ("float32", "bfloat16")
 # model.remat: which parts recompute their activations in the backward pass instead of
 # keeping them (less memory, one more forward of that part per step).
 REMATS = ("none", "backbone", "heads", "all")
+# train.xla_scheduler: the order XLA's CPU compiler gives the operations of the train step,
+# the evaluation step and predict's forward (distinajax.memory.xla_scheduler_options):
+# memory (fewest live buffers), concurrency, default (XLA's own); auto: memory on CPU, the
+# backend's own elsewhere.
+XLA_SCHEDULERS = ("auto", "memory", "concurrency", "default")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
 SCHEDULES = ("constant", "cosine")
@@ -305,10 +310,17 @@ class TrainConfig:
     skip_nonfinite: bool = False
     max_to_keep: int = 1  # latest checkpoints kept besides the best one
     progress: bool = True
+    # XLA_SCHEDULERS: how the CPU compiler orders the train and evaluation steps (and
+    # predict's forward). "memory" measured 21-37 % fewer XLA temporaries than XLA's default
+    # with the same numbers and no slower steps (ResNet-18/101, 320x1024; docs/performance.md,
+    # "The memory-optimised scheduler"). A CPU compiler option: other backends compile with
+    # their own scheduler.
+    xla_scheduler: str = "auto"
 
     def __post_init__(self) -> None:
         _check_choice("train", "early_stop_mode", self.early_stop_mode, ("auto", "min", "max"))
         _check_choice("train", "early_stop_metric", self.early_stop_metric, VAL_METRICS)
+        _check_choice("train", "xla_scheduler", self.xla_scheduler, XLA_SCHEDULERS)
         _check_range("train", self, {
             "seed": ">=0", "batch_size": ">=1", "epochs": ">=1", "max_steps": ">=0",
             "steps_per_epoch": ">=0", "eval_every_epochs": ">=1", "eval_every_steps": ">=0",

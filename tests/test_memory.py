@@ -60,3 +60,84 @@ def test_without_malloc_trim_nothing_happens(monkeypatch):
 
     monkeypatch.setattr(memory, "_malloc_trim", lambda: None)
     assert memory.release_freed_memory() is False
+
+
+# ------------------------------------------------------------------ train.xla_scheduler
+def test_scheduler_options_per_choice_and_backend():
+    from distinajax.memory import xla_scheduler_options
+
+    memory = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+    assert xla_scheduler_options("auto", "cpu") == memory
+    assert xla_scheduler_options("memory", "cpu") == memory
+    assert xla_scheduler_options("concurrency", "cpu") == {
+        "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED"}
+    assert xla_scheduler_options("default", "cpu") is None
+    for choice in ("auto", "memory", "concurrency"):  # a CPU compiler option only
+        assert xla_scheduler_options(choice, "gpu") is None
+    with pytest.raises(ValueError, match="xla_scheduler='fast'"):
+        xla_scheduler_options("fast", "cpu")
+
+
+def test_config_choices_match_the_options():
+    from distinajax.config import XLA_SCHEDULERS, ConfigError, TrainConfig
+    from distinajax.memory import CPU_SCHEDULERS
+
+    assert set(XLA_SCHEDULERS) == {"auto", *CPU_SCHEDULERS}
+    assert TrainConfig().xla_scheduler == "auto"
+    with pytest.raises(ConfigError, match=r"train\.xla_scheduler='fast'"):
+        TrainConfig(xla_scheduler="fast")
+
+
+@pytest.mark.slow
+def test_memory_scheduler_same_step_fewer_temporaries(tiny_config):
+    """The real train step (tiny config, BatchNorm + bottleneck head) compiled with "auto"
+    (memory-optimised on CPU) and with XLA's default: the same loss, parameters, optimiser
+    state and batch statistics, bit for bit, and fewer XLA temporaries."""
+    import jax
+    import numpy as np
+
+    from distinajax import config as config_lib
+    from distinajax.anchors import AnchorGenerator
+    from distinajax.losses import make_detection_loss
+    from distinajax.matching import Matcher
+    from distinajax.optim import make_optimizer
+    from distinajax.runs.state import create_train_state
+    from distinajax.training.step import make_train_step
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the scheduler option is the CPU compiler's")
+    cfg = config_lib.replace(tiny_config, model={"norm": "batch",
+                                                 "distance_head": "bottleneck"})
+    tx, schedule = make_optimizer(cfg.optim, 10)
+    anchors = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
+    model, state = create_train_state(cfg, tx, jax.random.key(16))
+    rng = np.random.default_rng(0)
+    h, w = cfg.data.canvas
+    boxes = np.zeros((2, cfg.data.max_boxes, 4), np.float32)
+    boxes[:, :2] = [[20, 10, 80, 60], [150, 20, 260, 90]]
+    valid = np.zeros((2, cfg.data.max_boxes), bool)
+    valid[:, :2] = True
+    batch = {
+        "image": rng.normal(size=(2, h, w, 3)).astype(np.float32),
+        "boxes": boxes, "box_valid": valid,
+        "labels": np.ones((2, cfg.data.max_boxes), np.int32),
+        "distances": np.full((2, cfg.data.max_boxes), 20.0, np.float32),
+        "ignore_boxes": np.zeros((2, cfg.data.max_ignore, 4), np.float32),
+        "ignore_valid": np.zeros((2, cfg.data.max_ignore), bool),
+        "valid": np.ones((2,), bool),
+    }
+    out = {}
+    for choice in ("auto", "default"):
+        step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
+                               anchors.boxes, Matcher.from_config(cfg.anchors), donate=False,
+                               xla_scheduler=choice)
+        compiled = step.lower(state, batch).compile()
+        new_state, metrics = compiled(state, batch)
+        out[choice] = (compiled.memory_analysis().temp_size_in_bytes,
+                       jax.device_get((new_state, metrics)))
+    (temp_auto, got), (temp_default, want) = out["auto"], out["default"]
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert got[1]["num_pos"] > 0  # the step trained on real matches
+    # 8.3 against 17.3 MiB when written; a scheduler that did nothing would tie
+    assert temp_auto < 0.8 * temp_default, (temp_auto, temp_default)

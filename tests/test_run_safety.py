@@ -91,6 +91,10 @@ def test_resume_with_a_different_config_names_the_fields(tiny_config, tiny_prese
     longer = config_lib.replace(tiny_config, train={"epochs": 7})
     got = prepare_workdir(run, longer, resume=True, overwrite=False, log=lambda s: None)
     assert got.train.epochs == 7
+    # the compiler's operation order: the same numbers (test_memory), so changeable too
+    other = config_lib.replace(tiny_config, train={"xla_scheduler": "default"})
+    got = prepare_workdir(run, other, resume=True, overwrite=False, log=lambda s: None)
+    assert got.train.xla_scheduler == "default"
     assert prepare_workdir(run, None, resume=True, overwrite=False,
                            log=lambda s: None) == tiny_config
 

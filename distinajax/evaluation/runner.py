@@ -24,7 +24,7 @@ from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.evaluator import DetectionEvaluator
 from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.evaluation.postprocess import to_detections
-from distinajax.evaluation.steps import make_eval_step
+from distinajax.evaluation.steps import make_eval_step, make_predict_fn
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.focal import make_to_metres
 from distinajax.losses import make_detection_loss
@@ -67,7 +67,8 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
         config.loss, uncertainty=config.model.distance_uncertainty)
     step = make_eval_step(model, loss_fn, anchors.boxes,
                           Matcher.from_config(config.anchors), decode_fn=decode,
-                          to_metres=camera_to_metres(config))
+                          to_metres=camera_to_metres(config),
+                          xla_scheduler=config.train.xla_scheduler)
     return step, decode
 
 
@@ -172,7 +173,7 @@ def _time_inference(model, variables: dict, decode, batches: list[dict],
     if len(batches) == 1:  # a split of one full batch: time that batch again once compiled
         batches = batches * 2
     ec = config.eval
-    predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
+    predict = make_predict_fn(model, config.train.xla_scheduler)  # as predict.py compiles it
     times = []
     for i, dev in enumerate(batches):
         t0 = time.perf_counter()

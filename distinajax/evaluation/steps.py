@@ -11,18 +11,21 @@ import jax.numpy as jnp
 from distinajax.boxes import BoxCoder
 from distinajax.evaluation.nms_free import distance_stats
 from distinajax.matching import Matcher, assign_targets
+from distinajax.memory import xla_scheduler_options
 
 
 def make_eval_step(
     model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher,
     decode_fn: Callable | None = None, to_metres: Callable | None = None,
+    xla_scheduler: str = "auto",
 ) -> Callable[[dict, dict], tuple]:
     """Jitted validation step: per-image losses (padding images weighted 0) and the sums of
     the NMS-free distance metrics -> (loss sums, distance sums[, decoded]). Divide loss sums
     by `images`, reduce distance sums with `nms_free.reduce_stats`. With `decode_fn`
     (decode.make_decode_fn) the same forward pass also returns the top-k detections.
     to_metres: a camera-aware model's `distinajax.focal.make_to_metres`, applied with the
-    batch's `focal` [B] before everything else: losses, distances and sigmas in metres."""
+    batch's `focal` [B] before everything else: losses, distances and sigmas in metres.
+    xla_scheduler: the CPU compiler's operation order (`memory.xla_scheduler_options`)."""
     anchors = jnp.asarray(anchors)
     coder = BoxCoder()
 
@@ -51,9 +54,11 @@ def make_eval_step(
             return sums, stats
         return sums, stats, decode_fn(outputs)
 
-    return jax.jit(step)
+    return jax.jit(step, compiler_options=xla_scheduler_options(xla_scheduler))
 
 
-def make_predict_fn(model) -> Callable:
-    """Jitted forward pass in inference mode: (variables, images) -> outputs."""
-    return jax.jit(lambda variables, images: model.apply(variables, images, train=False))
+def make_predict_fn(model, xla_scheduler: str = "auto") -> Callable:
+    """Jitted forward pass in inference mode: (variables, images) -> outputs (compiled with
+    the CPU scheduler `xla_scheduler` names: `memory.xla_scheduler_options`)."""
+    return jax.jit(lambda variables, images: model.apply(variables, images, train=False),
+                   compiler_options=xla_scheduler_options(xla_scheduler))

@@ -14,6 +14,7 @@ import optax
 
 from distinajax.boxes import BoxCoder
 from distinajax.matching import Matcher, assign_targets
+from distinajax.memory import xla_scheduler_options
 from distinajax.runs.state import TrainState
 
 LOSS_TERMS = ("cls", "box", "distance")
@@ -40,12 +41,16 @@ def make_train_step(
     skip_nonfinite: bool = False,
     donate: bool = True,
     to_metres: Callable[[dict, jax.Array], dict] | None = None,
+    xla_scheduler: str = "auto",
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """Builds the jitted step: value_and_grad of the total loss, clip + Adam update.
 
     to_metres: `distinajax.focal.make_to_metres` of a camera-aware model, applied to the
     outputs with the batch's `focal` [B] before the loss (so the loss is in metres); None
     for a plain model (the outputs go to the loss untouched).
+
+    xla_scheduler: config.XLA_SCHEDULERS, the CPU compiler's operation order
+    (`distinajax.memory.xla_scheduler_options`; "auto": memory-optimised on CPU).
 
     Returned metrics: loss, cls, box, distance (0 for a model without a distance output,
     `model.variant=retinanet`), num_pos, grad_norm, learning_rate, and
@@ -95,4 +100,5 @@ def make_train_step(
         )
         return new_state, metrics
 
-    return jax.jit(step, donate_argnums=(0,) if donate else ())
+    return jax.jit(step, donate_argnums=(0,) if donate else (),
+                   compiler_options=xla_scheduler_options(xla_scheduler))
