@@ -626,3 +626,29 @@ def test_group_norm_has_no_batch_stats() -> None:
     _, model_vars = shapes(ModelConfig(**TINY, norm="group"), batch=1)
     assert "batch_stats" not in model_vars
     assert "scale" in model_vars["params"]["distance"]["bn1"]
+
+
+def test_init_program_holds_no_forward_pass() -> None:
+    """model.init traces the forward, but its outputs are discarded: XLA drops them, so the
+    compiled init costs the same at any input size (the random initialisers alone) and gives
+    the same parameters."""
+    cfg = ModelConfig(depth=18, norm="batch", distance_head="bottleneck", fpn_channels=16,
+                      head_channels=16, head_convs=1, levels=(3, 4, 5))
+    model = build_model(cfg)
+    key = jax.random.key(16)
+    fast = {"xla_backend_optimization_level": 0}  # as create_train_state compiles it
+
+    def flops(compiled) -> float:
+        cost = compiled.cost_analysis()
+        return float((cost[0] if isinstance(cost, list | tuple) else cost)["flops"])
+
+    got = {}
+    for hw in ((64, 64), (128, 256)):
+        dummy = jnp.zeros((1, *hw, 3), jnp.float32)
+        init = jax.jit(lambda k, d=dummy: model.init(k, d, train=False)).lower(key).compile(fast)
+        got[hw] = (flops(init), init(key))
+    # a forward pass's FLOPs would grow 8x with the pixels; the init program's do not move
+    assert got[(64, 64)][0] == got[(128, 256)][0] > 0
+    for a, b in zip(jax.tree.leaves(got[(64, 64)][1]), jax.tree.leaves(got[(128, 256)][1]),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
