@@ -12,7 +12,9 @@ differs), then measures:
   infer     forward (train=False) + device decode (make_decode_fn) + host NMS (to_detections)
   memory    process peak RSS during the timed steps of that implementation (the high-water
             mark is reset before them through /proc/self/clear_refs) and its rise over the
-            RSS before them; XLA's memory_analysis of the compiled step (arguments, outputs,
+            RSS before them (with several --conv-impl in one process, glibc may keep one's
+            freed heap and hide the next one's peak: bench_process.py measures one model per
+            process); XLA's memory_analysis of the compiled step (arguments, outputs,
             temporaries)
   flops     cost_analysis()['flops'] of the compiled step (of the first --conv-impl for all:
             a scan body counts once there); achieved FLOP/s as a share of the peak: the best
@@ -42,12 +44,14 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-# Big temporaries go straight to mmap and back to the OS when freed (a fixed threshold turns
-# glibc's adaptive one off), so one implementation's freed buffers do not hide the next
-# one's peak RSS. Must be set before the process starts: re-exec once.
-if os.environ.get("MALLOC_MMAP_THRESHOLD_") is None and __name__ == "__main__":
-    os.environ["MALLOC_MMAP_THRESHOLD_"] = str(1 << 20)
-    os.execv(sys.executable, [sys.executable, *sys.argv])
+# glibc's allocator runs as train.py and the PyTorch reference run it (its defaults). Until
+# 2026-12-20 this script re-executed itself with MALLOC_MMAP_THRESHOLD_=1048576, so that every
+# freed buffer went back to the OS at once: then each step faulted in 2.5 GiB of fresh pages
+# (632k minor faults against 115k) and ran 17-50 % slower than the same step in train.py's
+# process (docs/performance.md, "The benchmark's allocator"). Set the variable yourself to
+# measure that way; `meta.malloc_env` records it.
+MALLOC_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX",
+              "MALLOC_TOP_PAD_", "GLIBC_TUNABLES")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -533,6 +537,7 @@ def main() -> None:
         "device": f"{dev.platform} ({dev.device_kind})",
         "jax": jax.__version__,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "malloc_env": {k: os.environ[k] for k in MALLOC_ENV if k in os.environ},
         "compiler_options": parse_options(args.xla_option),
         "load_start": loadavg(),
     }

@@ -197,19 +197,19 @@ def test_measured_rule():
     # the stem on RGB: lax's throughout
     assert conv_impl.measured_plan(G(1, (320, 1024), (7, 7), 3, 64, (2, 2), "float32")) == \
         conv_impl.XLA_PLAN
-    # the P3 head conv: lax's forward and input gradient, per-tap weight gradient; one
-    # im2col product as the inference forward
-    assert conv_impl.measured_plan(G(1, (40, 128), (3, 3), 256, 256, (1, 1), "float32")) == \
-        P("xla", "xla", "taps", "im2col")
+    # the P3 head conv: lax's forward and input gradient, per-tap weight gradient; lax's
+    # forward in inference too (no Plan.infer: measured faster in the whole model)
+    p3 = conv_impl.measured_plan(G(1, (40, 128), (3, 3), 256, 256, (1, 1), "float32"))
+    assert p3 == P("xla", "xla", "taps") and p3.primal == "xla"
     # a map smaller than the kernel (P7 at 160x512): no lax forward or input gradient
     assert conv_impl.measured_plan(G(8, (2, 4), (3, 3), 256, 256, (1, 1), "float32")) == \
-        P("taps", "taps", "im2col", "im2col")
-    # bfloat16: the training forward in inference too (products measured slower there)
+        P("taps", "taps", "im2col")
+    # bfloat16: the training forward in inference too
     assert conv_impl.measured_plan(
         G(1, (40, 128), (3, 3), 256, 256, (1, 1), "bfloat16")).primal == "xla"
-    # a patch matrix too large for one product: per-tap products in inference too
-    assert conv_impl.measured_plan(
-        G(8, (80, 256), (3, 3), 64, 64, (1, 1), "float32")).primal == "taps"
+    # layer1 at batch 8: lax's forward and input gradient, per-tap weight gradient
+    assert conv_impl.measured_plan(G(8, (80, 256), (3, 3), 64, 64, (1, 1), "float32")) == \
+        P("xla", "xla", "taps")
 
 
 def test_inference_forward_is_the_primal():
@@ -452,7 +452,7 @@ def test_distinanet_matmul_wgrad_same_params_and_gradients(monkeypatch):
         g = grads(build_model(dataclasses.replace(frozen, conv_impl=impl)), True)
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
             _close(b, a, rel=1e-4)
-    # Inference: auto's primal runs product forwards (Plan.infer), the same outputs.
+    # Inference: auto's primal (its training forward), the same outputs.
     ref = jax.jit(lambda v: build_model(cfg).apply(v, x, train=False))(variables)
     got = jax.jit(lambda v: build_model(dataclasses.replace(cfg, conv_impl="auto")).apply(
         v, x, train=False))(variables)

@@ -391,10 +391,10 @@ def _measured_rule(g: Geometry) -> Plan:
     dx = "taps" if tiny or (strided and g.cin >= 128) or g.cin >= 512 else "xla"
     # Few rows: one long-K product; many rows: one product per tap (1.3-2.2x XLA's).
     dw = "im2col" if n <= 400 else "taps"
-    # Inference (float32, where it was measured): products for every k x k forward. In the
-    # whole compiled model the forward ran 4-18 % faster than with lax's (ResNet-18/50,
-    # 320x1024, three windows), though per shape it does not; in training, lax's forward
-    # pairs better with the backward passes. bfloat16 products are slower than bfloat16
-    # lax.conv on this CPU, so bfloat16 keeps the training forward.
-    infer = _product_forward(g) if g.dtype == "float32" else None
-    return Plan(fwd, dx, dw, infer=infer)
+    # Inference runs the training forward (no Plan.infer). Product forwards for inference
+    # were the rule from 2026-12-19 until a benchmark flaw was found: measured in a process
+    # whose glibc handed every freed buffer straight back to the OS, they looked 4-18 %
+    # faster. With glibc's defaults (train.py's, predict's) lax's forward is 4-21 % faster
+    # in the whole model (ResNet-18/50 at 320x1024, ResNet-18 at 160x512 batch 8; A/B in
+    # one process, docs/performance.md, "The benchmark's allocator").
+    return Plan(fwd, dx, dw)
