@@ -94,6 +94,11 @@ def measure_peak(n: int = 4096, runs: int = 5, dtype: Any = jnp.float32) -> floa
     return 2.0 * n**3 / min(ts)
 
 
+def malloc_env() -> dict[str, str]:
+    """The glibc allocator settings of this process's environment (MALLOC_ENV that are set)."""
+    return {k: os.environ[k] for k in MALLOC_ENV if k in os.environ}
+
+
 def rss_mib() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -537,7 +542,7 @@ def main() -> None:
         "device": f"{dev.platform} ({dev.device_kind})",
         "jax": jax.__version__,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "malloc_env": {k: os.environ[k] for k in MALLOC_ENV if k in os.environ},
+        "malloc_env": malloc_env(),
         "compiler_options": parse_options(args.xla_option),
         "load_start": loadavg(),
     }

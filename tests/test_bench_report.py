@@ -6,7 +6,12 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import runpy
+import sys
 from pathlib import Path
+
+import pytest
 
 HERE = Path(__file__).resolve().parent
 
@@ -122,3 +127,28 @@ def test_profile_step_names_and_counts_each_thunk():
     assert flops == 2 * 64 * 16 * 4
     assert prof.kind_of("dot_general.7", layer, what) == "products inside scans (per-tap forms)"
     assert prof.kind_of("copy.1", "", "") == "other (elementwise, norms, loss, copies)"
+
+
+def test_bench_model_runs_under_the_callers_allocator(monkeypatch):
+    """bench_model.py no longer re-executes itself with MALLOC_MMAP_THRESHOLD_ (which made its
+    steps 31-51 % slower than train.py's): run as a script it keeps the environment it was
+    given, and its meta records the allocator variables that are set."""
+    script = HERE.parent / "benchmarks/bench_model.py"
+    for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX",
+              "MALLOC_TOP_PAD_", "GLIBC_TUNABLES"):
+        monkeypatch.delenv(k, raising=False)
+
+    def no_exec(*a, **k):
+        raise AssertionError(f"bench_model.py re-executed itself: {a}")
+
+    monkeypatch.setattr(os, "execv", no_exec)
+    monkeypatch.setattr(sys, "argv", [str(script), "--help"])
+    monkeypatch.syspath_prepend(str(script.parent))
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(script), run_name="__main__")
+    assert exit_.value.code == 0
+    assert "MALLOC_MMAP_THRESHOLD_" not in os.environ
+    mod = runpy.run_path(str(script), run_name="bench_model_under_test")
+    assert mod["malloc_env"]() == {}
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "2")
+    assert mod["malloc_env"]() == {"MALLOC_ARENA_MAX": "2"}
