@@ -58,6 +58,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from distinajax import config as config_lib  # noqa: E402
+from distinajax import xla_options  # noqa: E402
 from distinajax.anchors import AnchorGenerator  # noqa: E402
 from distinajax.decode import make_decode_fn  # noqa: E402
 from distinajax.evaluation.postprocess import to_detections  # noqa: E402
@@ -209,8 +210,15 @@ class Setup:
         self.rec["init_s"] = time.perf_counter() - t0
         step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
                                anchors.boxes, Matcher.from_config(cfg.anchors),
-                               xla_scheduler=cfg.train.xla_scheduler)
+                               xla_scheduler=cfg.train.xla_scheduler,
+                               xla_ynnpack=cfg.train.xla_ynnpack)
         self.rec["xla_scheduler"] = cfg.train.xla_scheduler
+        self.rec["xla_ynnpack"] = cfg.train.xla_ynnpack
+        # Inference compiles as predict.py's forward does (its scheduler and kernel library),
+        # plus any --xla-option.
+        infer_opts = xla_options.compiler_options(
+            cfg.train.xla_scheduler, cfg.train.xla_ynnpack, "inference")
+        self.infer_options = {**(infer_opts or {}), **(self.compiler_options or {})} or None
         t0 = time.perf_counter()
         self.step = step.lower(state, batch).compile(compiler_options=self.compiler_options)
         self.rec["compile_s"] = time.perf_counter() - t0
@@ -253,15 +261,15 @@ class Setup:
 
         t0 = time.perf_counter()
         self._infer = jax.jit(run).lower(variables, batch["image"]).compile(
-            compiler_options=self.compiler_options)
+            compiler_options=self.infer_options)
         self.rec["infer_compile_s"] = time.perf_counter() - t0
         # The same work in three timed parts (for the profile of where inference goes).
         self._forward = jax.jit(lambda v, x: model.apply(v, x, train=False)).lower(
-            variables, batch["image"]).compile(compiler_options=self.compiler_options)
+            variables, batch["image"]).compile(compiler_options=self.infer_options)
         out = self._forward(variables, batch["image"])
         self._decode = jax.jit(lambda out: decode(
             {**out, "cls_logits": out["cls_logits"] + shift})).lower(out).compile(
-            compiler_options=self.compiler_options)
+            compiler_options=self.infer_options)
         self._variables = variables
         n = batch["image"].shape[0]
         scale = canvas[1] / 1242.0  # KITTI-size originals
@@ -453,8 +461,10 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
             fns["dw", form] = (jax.jit(lambda x, g, f=form, st=st, p=p, kk=(k, k):
                                        conv_matmul.weight_grad(x, g, kk, st, p, DIL, None, f)
                                        .astype(cdt)), (x, g))
+        copts = parse_options(args.xla_option) or None  # as the step's compile gets them
         for (part, form), (f, ops) in fns.items():
-            t = statistics.median(_median_time(lambda f=f, ops=ops: f(*ops), args.layer_runs))
+            c = f.lower(*ops).compile(compiler_options=copts)
+            t = statistics.median(_median_time(lambda c=c, ops=ops: c(*ops), args.layer_runs))
             rec[f"{part}_{form}_ms"] = 1e3 * t
         geo = conv_impl.Geometry(e["x"][0], tuple(e["x"][1:3]), (k, k), e["x"][-1], e["cout"],
                                  st, jnp.dtype(cdt).name)
@@ -518,7 +528,7 @@ def main() -> None:
                    help="time each conv shape alone (fwd / dx / dw) instead of the model")
     p.add_argument("--layer-runs", type=int, default=5)
     p.add_argument("--xla-option", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="XLA compiler options for the step and inference compiles, e.g. "
+                   help="XLA compiler options for the step, inference and --layers compiles, e.g. "
                         "xla_cpu_enable_concurrency_optimized_scheduler=false")
     p.add_argument("--preset", default="", help="config preset or file (default: DistinaNet)")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",

@@ -10,6 +10,7 @@ what the later one adds. `torch_reference.py --parts` prints the same stages for
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -27,6 +28,7 @@ from distinajax.models import build_model
 from distinajax.models.distinanet import COMPUTE_DTYPES
 from distinajax.models.fpn import FPN
 from distinajax.models.resnet import ResNet
+from distinajax.xla_options import compiler_options
 
 
 def _median(fn, runs: int) -> float:
@@ -61,13 +63,16 @@ def profile(depth: int, canvas: tuple[int, int], batch: int, runs: int,
     def sub(name):
         return {c: v[c][name] for c in v if name in v[c]}
 
-    f_bb = jax.jit(lambda x: backbone.apply(sub("backbone"), x, False))
-    f_fpn = jax.jit(lambda x: fpn.apply(sub("fpn"), backbone.apply(sub("backbone"), x, False)))
-    f_full = jax.jit(lambda x: model.apply(v, x, train=False))
+    # Every stage compiles as predict.py's forward does (scheduler, kernel library).
+    jit = functools.partial(jax.jit, compiler_options=compiler_options(
+        cfg.train.xla_scheduler, cfg.train.xla_ynnpack, "inference"))
+    f_bb = jit(lambda x: backbone.apply(sub("backbone"), x, False))
+    f_fpn = jit(lambda x: fpn.apply(sub("fpn"), backbone.apply(sub("backbone"), x, False)))
+    f_full = jit(lambda x: model.apply(v, x, train=False))
     anchors = AnchorGenerator.from_config(cfg.anchors, mc.levels)(canvas)
     decode = make_decode_fn(anchors.boxes, anchors.levels, canvas,
                             pre_nms_topk=cfg.eval.pre_nms_topk)
-    f_dec = jax.jit(lambda x: decode(model.apply(v, x, train=False)))
+    f_dec = jit(lambda x: decode(model.apply(v, x, train=False)))
     ec = cfg.eval
 
     def with_nms():

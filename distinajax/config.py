@@ -47,6 +47,10 @@ REMATS = ("none", "backbone", "heads", "all")
 # memory (fewest live buffers), concurrency, default (XLA's own); auto: memory on CPU, the
 # backend's own elsewhere.
 XLA_SCHEDULERS = ("auto", "memory", "concurrency", "default")
+# train.xla_ynnpack: whether XLA's CPU backend runs convolutions, products and reductions on
+# YNNPACK (distinajax.xla_options): auto (not in programs without gradients, where XLA's own
+# kernels measured 11-17 % faster; the train step as XLA compiles it), on, off.
+XLA_YNNPACK = ("auto", "on", "off")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
 SCHEDULES = ("constant", "cosine")
@@ -316,11 +320,17 @@ class TrainConfig:
     # "The memory-optimised scheduler"). A CPU compiler option: other backends compile with
     # their own scheduler.
     xla_scheduler: str = "auto"
+    # XLA_YNNPACK: YNNPACK for the CPU backend's convolutions or not, per program. "auto" keeps
+    # the evaluation step and predict's forward off it (11-17 % faster inference, ResNet-18/50;
+    # docs/performance.md, "YNNPACK or XLA's own kernels") and the train step on it. A CPU
+    # compiler option: other backends ignore it.
+    xla_ynnpack: str = "auto"
 
     def __post_init__(self) -> None:
         _check_choice("train", "early_stop_mode", self.early_stop_mode, ("auto", "min", "max"))
         _check_choice("train", "early_stop_metric", self.early_stop_metric, VAL_METRICS)
         _check_choice("train", "xla_scheduler", self.xla_scheduler, XLA_SCHEDULERS)
+        _check_choice("train", "xla_ynnpack", self.xla_ynnpack, XLA_YNNPACK)
         _check_range("train", self, {
             "seed": ">=0", "batch_size": ">=1", "epochs": ">=1", "max_steps": ">=0",
             "steps_per_epoch": ">=0", "eval_every_epochs": ">=1", "eval_every_steps": ">=0",

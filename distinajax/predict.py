@@ -191,7 +191,8 @@ class Predictor:
         self._variables = variables
         self.camera_aware = bool(self.config.model.camera_aware)
         self._to_metres = camera_to_metres(self.config)  # None for a plain run
-        self._forward = make_predict_fn(model, self.config.train.xla_scheduler)
+        self._forward = make_predict_fn(model, self.config.train.xla_scheduler,
+                                        self.config.train.xla_ynnpack)
         self._decode = make_decode_fn(anchors.boxes, anchors.levels, self.canvas,
                                       pre_nms_topk=self.config.eval.pre_nms_topk)
         # nms: 'auto' | 'device' | 'host', default the run's eval.nms (distinajax.nms).

@@ -68,7 +68,8 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
     step = make_eval_step(model, loss_fn, anchors.boxes,
                           Matcher.from_config(config.anchors), decode_fn=decode,
                           to_metres=camera_to_metres(config),
-                          xla_scheduler=config.train.xla_scheduler)
+                          xla_scheduler=config.train.xla_scheduler,
+                          xla_ynnpack=config.train.xla_ynnpack)
     return step, decode
 
 
@@ -173,7 +174,8 @@ def _time_inference(model, variables: dict, decode, batches: list[dict],
     if len(batches) == 1:  # a split of one full batch: time that batch again once compiled
         batches = batches * 2
     ec = config.eval
-    predict = make_predict_fn(model, config.train.xla_scheduler)  # as predict.py compiles it
+    predict = make_predict_fn(model, config.train.xla_scheduler,  # as predict.py compiles it
+                              config.train.xla_ynnpack)
     times = []
     for i, dev in enumerate(batches):
         t0 = time.perf_counter()

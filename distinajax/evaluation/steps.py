@@ -11,13 +11,13 @@ import jax.numpy as jnp
 from distinajax.boxes import BoxCoder
 from distinajax.evaluation.nms_free import distance_stats
 from distinajax.matching import Matcher, assign_targets
-from distinajax.memory import xla_scheduler_options
+from distinajax.xla_options import compiler_options
 
 
 def make_eval_step(
     model, loss_fn: Callable, anchors: jax.Array, matcher: Matcher,
     decode_fn: Callable | None = None, to_metres: Callable | None = None,
-    xla_scheduler: str = "auto",
+    xla_scheduler: str = "auto", xla_ynnpack: str = "auto",
 ) -> Callable[[dict, dict], tuple]:
     """Jitted validation step: per-image losses (padding images weighted 0) and the sums of
     the NMS-free distance metrics -> (loss sums, distance sums[, decoded]). Divide loss sums
@@ -25,7 +25,8 @@ def make_eval_step(
     (decode.make_decode_fn) the same forward pass also returns the top-k detections.
     to_metres: a camera-aware model's `distinajax.focal.make_to_metres`, applied with the
     batch's `focal` [B] before everything else: losses, distances and sigmas in metres.
-    xla_scheduler: the CPU compiler's operation order (`memory.xla_scheduler_options`)."""
+    xla_scheduler, xla_ynnpack: the CPU compiler's operation order and kernel library
+    (`xla_options.compiler_options`, as a program without gradients)."""
     anchors = jnp.asarray(anchors)
     coder = BoxCoder()
 
@@ -54,11 +55,13 @@ def make_eval_step(
             return sums, stats
         return sums, stats, decode_fn(outputs)
 
-    return jax.jit(step, compiler_options=xla_scheduler_options(xla_scheduler))
+    return jax.jit(step, compiler_options=compiler_options(xla_scheduler, xla_ynnpack,
+                                                           "inference"))
 
 
-def make_predict_fn(model, xla_scheduler: str = "auto") -> Callable:
+def make_predict_fn(model, xla_scheduler: str = "auto", xla_ynnpack: str = "auto"
+                    ) -> Callable:
     """Jitted forward pass in inference mode: (variables, images) -> outputs (compiled with
-    the CPU scheduler `xla_scheduler` names: `memory.xla_scheduler_options`)."""
+    the CPU scheduler and kernel library these name: `xla_options.compiler_options`)."""
     return jax.jit(lambda variables, images: model.apply(variables, images, train=False),
-                   compiler_options=xla_scheduler_options(xla_scheduler))
+                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "inference"))

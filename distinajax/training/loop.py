@@ -298,7 +298,8 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
                                  Matcher.from_config(config.anchors),
                                  skip_nonfinite=tc.skip_nonfinite,
                                  to_metres=camera_to_metres(config),
-                                 xla_scheduler=tc.xla_scheduler)
+                                 xla_scheduler=tc.xla_scheduler,
+                                 xla_ynnpack=tc.xla_ynnpack)
     mode = config_lib.metric_mode(tc.early_stop_metric, tc.early_stop_mode)
     dataset = pipeline.build_train_dataset(
         train_frames, config.data, seed=run_seed, batch_size=tc.batch_size // jax.process_count(),

@@ -14,8 +14,8 @@ import optax
 
 from distinajax.boxes import BoxCoder
 from distinajax.matching import Matcher, assign_targets
-from distinajax.memory import xla_scheduler_options
 from distinajax.runs.state import TrainState
+from distinajax.xla_options import compiler_options
 
 LOSS_TERMS = ("cls", "box", "distance")
 
@@ -42,6 +42,7 @@ def make_train_step(
     donate: bool = True,
     to_metres: Callable[[dict, jax.Array], dict] | None = None,
     xla_scheduler: str = "auto",
+    xla_ynnpack: str = "auto",
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """Builds the jitted step: value_and_grad of the total loss, clip + Adam update.
 
@@ -51,6 +52,8 @@ def make_train_step(
 
     xla_scheduler: config.XLA_SCHEDULERS, the CPU compiler's operation order
     (`distinajax.memory.xla_scheduler_options`; "auto": memory-optimised on CPU).
+    xla_ynnpack: config.XLA_YNNPACK, whether the CPU backend's kernels are YNNPACK's
+    (`distinajax.xla_options`; "auto": XLA's default for a train step).
 
     Returned metrics: loss, cls, box, distance (0 for a model without a distance output,
     `model.variant=retinanet`), num_pos, grad_norm, learning_rate, and
@@ -101,4 +104,4 @@ def make_train_step(
         return new_state, metrics
 
     return jax.jit(step, donate_argnums=(0,) if donate else (),
-                   compiler_options=xla_scheduler_options(xla_scheduler))
+                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "train"))

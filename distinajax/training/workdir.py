@@ -20,13 +20,14 @@ class RunExistsError(UsageError, RuntimeError):
 
 # Fields that may differ between a run's config.json and the config given with --resume:
 # they change how long or how verbosely the run goes on, or how its steps are compiled
-# (train.xla_scheduler: the same numbers, bit for bit), not what it trains. Changing the
+# (train.xla_scheduler: the same numbers, bit for bit; train.xla_ynnpack: the same to float32
+# round-off), not what it trains. Changing the
 # length recomputes the learning-rate schedule for the new total (logged). Not
 # `data.workers`: grain's iterator state is laid out per worker (a 2-worker state does not
 # restore into a 0-worker iterator), so the data position needs the same worker count.
 SAFE_ON_RESUME = (
     "train.epochs", "train.max_steps", "train.patience", "train.progress", "train.log_every",
-    "train.xla_scheduler", "data.worker_buffer", "eval.batch_size", "eval.nms",
+    "train.xla_scheduler", "train.xla_ynnpack", "data.worker_buffer", "eval.batch_size", "eval.nms",
 )
 
 
