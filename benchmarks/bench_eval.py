@@ -20,6 +20,7 @@ prints the candidates per image above the threshold and the detections kept.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -29,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from distinajax import xla_options
 from distinajax.anchors import AnchorGenerator
 from distinajax.boxes import BOX_STDS, DWH_CLAMP
 from distinajax.config import AnchorConfig, ModelConfig
@@ -123,7 +125,9 @@ def main() -> None:
     kth = np.sort(logits, axis=1)[:, -max(args.candidates, 1)]
     shift = float(np.log(args.score / (1 - args.score)) - np.median(kth))
 
-    @jax.jit
+    # Compiled as evaluate.py's forward is (scheduler, kernel library: distinajax.xla_options).
+    @functools.partial(jax.jit, compiler_options=xla_options.compiler_options(
+        "auto", "auto", "inference"))
     def forward(v, x):
         out = model.apply(v, x, train=False)
         return {**out, "cls_logits": out["cls_logits"] + shift}
