@@ -15,9 +15,10 @@ alternately:
                                       ResNet-18 160x512 b8   6.983 / 6.639 s
 
 Outputs agree to float32 round-off (5.7e-6 of the largest). So `train.xla_ynnpack="auto"`
-compiles programs that take no gradient (the evaluation step, predict's forward) without
-YNNPACK and the train step with it (XLA's default, where no difference was measured).
-"on" and "off" force one choice for every program.
+compiles programs that take no gradient (the evaluation step, predict's forward, the
+loader of exported models) without YNNPACK and the train step with it (XLA's default,
+where no consistent difference was measured). "on" and "off" force one choice for every
+program.
 
 The option is experimental in XLA and may be renamed. Whether this jaxlib accepts it is
 probed once per process: "auto" falls back to XLA's default where it does not (logged), "off"

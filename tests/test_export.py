@@ -4,6 +4,7 @@ model path and the host NMS, symbolic batch, cpu and cuda lowered, the format ch
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -65,6 +66,19 @@ def test_exported_matches_model_path(exported):
     assert out2["labels"].dtype == np.int32 and out2["valid"].dtype == bool
     assert out2["valid"].all()  # 50 candidates at threshold 0: 20 kept per image
     assert set(np.unique(out2["levels"])) <= {3, 4}
+
+
+def test_loaded_export_compiles_as_predict_does(exported):
+    """The loader's jit carries predict's CPU compile options (XLA's own kernels there)."""
+    from distinajax import xla_options
+
+    _, _, _, model, images = exported
+    if jax.default_backend() != "cpu" or not xla_options.ynn_option_supported():
+        pytest.skip("a CPU compiler option this jaxlib lacks")
+    text = model._call.lower(model.variables, jnp.asarray(images)).compile().as_text()
+    assert '"__ynn_fusion"' not in text
+    plain = jax.jit(model.exported.call).lower(model.variables, jnp.asarray(images))
+    assert '"__ynn_fusion"' in plain.compile().as_text()  # what the option takes away
 
 
 def test_export_metadata_and_checks(exported):

@@ -34,6 +34,7 @@ import numpy as np
 from flax import traverse_util
 
 from distinajax import config as config_lib
+from distinajax import xla_options
 from distinajax.config import Config
 
 # /2: the exported function includes the device NMS (outputs [b, D] with `valid`);
@@ -185,7 +186,10 @@ class ExportedInference:
                                "platforms)")
         self.variables = jax.device_put(variables)  # once: every call reuses them
         self.camera_aware = bool(meta.get("camera_aware", False))
-        self._call = jax.jit(exported.call)
+        # Compiled as predict's forward is (memory scheduler, XLA's own CPU kernels:
+        # distinajax.xla_options), whatever the exporting run's settings were.
+        self._call = jax.jit(exported.call, compiler_options=xla_options.compiler_options(
+            "auto", "auto", "inference"))
 
     @property
     def config(self) -> Config:
