@@ -13,6 +13,7 @@ alternately:
   train step, auto conv_impl          ResNet-18 320x1024 b1  3.075 / 3.117 s (12 rounds)
                                       ResNet-50 320x1024 b1  5.201 / 5.320 s
                                       ResNet-18 160x512 b8   6.983 / 6.639 s
+                                      ResNet-50 160x512 b8  10.008 / 10.596 s
 
 Outputs agree to float32 round-off (5.7e-6 of the largest). So `train.xla_ynnpack="auto"`
 compiles programs that take no gradient (the evaluation step, predict's forward, the
