@@ -1,7 +1,8 @@
 """The paper's main model (Table I): ResNet-101 DistinaNet with the Bottleneck distance head.
 
 Huber distance loss (delta 0.5), Adam lr 5e-5, batch 1, up to 200 epochs with early stopping
-(patience 20 on validation distance MAE), KITTI at the reference's 320x1024 canvas.
+(patience 20 validations on validation mAP, `train.early_stop_metric`; the reference has no
+early stopping), KITTI at the reference's 320x1024 canvas.
 
 Command:  python train.py --config distinanet --data /path/to/kitti/training
 Expected: the paper reports MAE 0.645 m, RMSE 1.200, MRE 0.030, RMSLE 0.053, mAP 0.811 with

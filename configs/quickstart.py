@@ -6,7 +6,8 @@ checkpoint on the test split with the paper's protocol, next to a pinhole baseli
 (f * H_class / h_box on the same detections).
 
 Command:  python train.py            (the same as: python train.py --config quickstart)
-Expected: about 15 minutes on a 2-core CPU; see README.md for the numbers it reached.
+Expected: about 20-27 minutes on a 2-core CPU (train, validate and the test evaluation);
+see README.md for the numbers it reached.
 """
 
 from distinajax.config import (

@@ -11,12 +11,17 @@ from distinajax.errors import cli_entry
 
 
 def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
-    cfg = config_lib.load_preset(args.config or "quickstart")
+    run_cfg = Path(args.workdir or "") / "config.json"
+    if args.config:
+        cfg = config_lib.load_preset(args.config)
+    elif getattr(args, "resume", False) and args.workdir and run_cfg.exists():
+        # --resume --set train.epochs=N: the run's own config with the change, whatever
+        # preset it was made from (not quickstart's, which differs from most runs)
+        cfg = config_lib.load(run_cfg)
+    else:
+        cfg = config_lib.load_preset("quickstart")
     if getattr(args, "data", None):
-        kind = cfg.data.dataset
-        if kind == "synthetic":  # a real root given to a synthetic preset means KITTI
-            kind = "kitti"
-        cfg = config_lib.replace(cfg, data={"root": args.data, "dataset": kind})
+        cfg = config_lib.with_data_root(cfg, args.data)
     cfg = config_lib.apply_overrides(cfg, args.set or [])
     from distinajax.data.datasets import classes_from_data
 
@@ -28,7 +33,7 @@ def train_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="train.py", description="Train DistinaNet.")
     p.add_argument("--config", default=None,
                    help="preset in configs/ or a .py path (default quickstart; with --resume "
-                        "the run's own config)")
+                        "the run's own config.json, with any --set applied to it)")
     p.add_argument("--workdir", default=None, help="run directory (default runs/<config>)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a config field (repeatable)")
@@ -85,8 +90,11 @@ def evaluate_main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", default="test", help="train, val or test")
     p.add_argument("--data", default=None, help="override the dataset root")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="override an evaluation/data field (repeatable)")
-    p.add_argument("--out", default=None, help="output folder (default RUN/eval_<split>)")
+                   help="override an eval.* field or where the data is (data.root, "
+                        "data.split_dir, ...; config.EVAL_OVERRIDES), repeatable")
+    p.add_argument("--out", default=None,
+                   help="output folder (default RUN/eval_<split>; one holding another "
+                        "evaluation's results is kept, and FOLDER_1, _2, ... used)")
     args = p.parse_args(argv)
     enable_compilation_cache()
     from distinajax.evaluation.runner import evaluate_run

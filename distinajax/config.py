@@ -408,6 +408,14 @@ def validate_for_training(config: Config) -> None:
             "(model.num_classes follows it) or fix model.num_classes")
 
 
+def with_data_root(config: Config, root: str) -> Config:
+    """`--data ROOT` of train.py and evaluate.py: read ROOT. A synthetic preset then reads it
+    as KITTI (the generator's sets are in KITTI's layout); KITTI and CSV configs keep their
+    kind. Never a generator's output folder: `--data` names data to read."""
+    kind = "kitti" if config.data.dataset == "synthetic" else config.data.dataset
+    return replace(config, data={"root": str(root), "dataset": kind})
+
+
 def replace(config: Config, **sections: Mapping[str, Any]) -> Config:
     """Returns `config` with fields of named sections replaced: replace(c, model={'depth': 50})."""
     updates: dict[str, Any] = {}
@@ -482,6 +490,32 @@ def _coerce(text: str, annotation: Any, where: str) -> Any:
             return _coerce(text, members[0], where)
         raise ConfigError(f"{where}: union-typed fields cannot be set from the command line")
     raise ConfigError(f"{where}: unsupported field type {annotation!r}")
+
+
+# What evaluate.py and `convert export` may change on a trained run (`--set`): where the data
+# is and how evaluation runs; not what the model was trained on (anchors, resize, canvas,
+# classes, distance target, the seed that made the split), which would still restore and
+# then give wrong boxes and distances without an error.
+EVAL_OVERRIDES = (
+    "data.dataset", "data.root", "data.csv_classes", "data.cache_dir", "data.split_dir",
+    "data.train_split", "data.val_split", "data.test_split", "data.class_map",
+    "data.default_focal", "data.max_boxes", "data.max_ignore", "data.workers",
+    "data.worker_buffer", "model.conv_impl", "model.dtype", "train.xla_scheduler",
+    "train.xla_ynnpack",
+)
+
+
+def check_eval_overrides(overrides: Sequence[str], tool: str = "evaluate.py") -> None:
+    """Raises ConfigError for a `--set` of a trained run that is not eval.* or EVAL_OVERRIDES."""
+    for item in overrides:
+        path = item.split("=", 1)[0].strip()
+        if path.startswith("eval.") or path in EVAL_OVERRIDES:
+            continue
+        raise ConfigError(
+            f"{tool} --set {item}: {path} is part of what the run was trained with (the "
+            "checkpoint would restore and then give wrong boxes or distances); a trained run "
+            f"can change eval.* and {', '.join(EVAL_OVERRIDES)}. To change {path}, train a "
+            "new run")
 
 
 def apply_overrides(config: Config, overrides: Sequence[str]) -> Config:

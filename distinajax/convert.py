@@ -25,7 +25,6 @@ file downloaded elsewhere into) the ImageNet weights cache, verified. See docs/i
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -70,7 +69,8 @@ def _import_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config field (repeatable; wins over everything)")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace DIR/checkpoints if it exists")
+                   help="DIR holds a run or converted model: move it aside to "
+                        "DIR.replaced-TIME (nothing is deleted) and write the new one")
     return p
 
 
@@ -168,8 +168,12 @@ def import_main(argv: Sequence[str], log=print) -> int:
             sd, model_variables(cfg, abstract=True), mode=mode, dont_load=args.dont_load,
             strict=not args.non_strict, source=str(args.src),
             fresh_init=lambda: model_variables(cfg))
-        if args.overwrite and ckpts.exists():
-            shutil.rmtree(ckpts)  # only after the conversion worked
+        if args.overwrite and (ckpts.exists() or (out / "config.json").exists()):
+            # only after the conversion worked; moved, never deleted (it may be a training
+            # run's folder with its best checkpoint)
+            from distinajax.training.workdir import move_aside
+
+            log(f"--overwrite: moved the previous {out} to {move_aside(out)}")
         save_converted(out, variables, cfg, report)
     except (UserError, WeightImportError, ConfigError, FileNotFoundError, FileExistsError,
             ValueError) as e:
@@ -199,6 +203,7 @@ def export_main(argv: Sequence[str], log=print) -> int:
         return 2
     try:
         config = config_lib.load(Path(args.workdir) / "config.json")
+        config_lib.check_eval_overrides(args.set, "convert export")
         config = config_lib.apply_overrides(config, args.set)
         config, model, variables, step = restore_run(args.workdir, args.checkpoint, config)
         path = export_inference(variables, config, args.out, platforms=platforms,

@@ -97,6 +97,27 @@ DISTANCE_LOSSES: dict[str, DistanceLoss] = {
 }
 
 
+# loss.distance_loss of a run given a function that no import path reaches (a lambda, a
+# local function, one defined in __main__ or a notebook): recorded as this prefix + its name.
+UNIMPORTABLE = "unimportable:"
+
+
+def distance_loss_path(fn: str | DistanceLoss) -> str:
+    """What config.json records for `train_and_evaluate(distance_loss=fn)`: a name as it is,
+    a function as "module:qualname" when that import path gives the same function back
+    (so `--resume` and `evaluate.py` rebuild the same loss), else UNIMPORTABLE + its name."""
+    if isinstance(fn, str):
+        return fn
+    module, qual = getattr(fn, "__module__", None), getattr(fn, "__qualname__", None)
+    if module and qual and module != "__main__" and "<" not in qual and "." not in qual:
+        try:
+            if getattr(importlib.import_module(module), qual) is fn:
+                return f"{module}:{qual}"
+        except (ImportError, AttributeError):
+            pass
+    return UNIMPORTABLE + str(qual or repr(fn))
+
+
 def resolve_distance_loss(
     loss: str | DistanceLoss, *, huber_delta: float = 0.5, smoothl1_beta: float = 1.0
 ) -> DistanceLoss:
@@ -109,6 +130,13 @@ def resolve_distance_loss(
         return functools.partial(smooth_l1_loss, beta=smoothl1_beta)
     if loss in DISTANCE_LOSSES:
         return DISTANCE_LOSSES[loss]
+    if loss.startswith(UNIMPORTABLE):
+        raise ConfigError(
+            f"loss.distance_loss={loss!r}: this run was trained with a distance loss passed "
+            "as a Python function that no import path reaches, so it cannot be rebuilt from "
+            "config.json; pass it again (train_and_evaluate(None, workdir, resume=True, "
+            "distance_loss=fn)), or define it in an importable module and record "
+            "'module:function'")
     if ":" in loss:
         module_name, attr = loss.split(":", 1)
         try:

@@ -118,8 +118,21 @@ def run_row(cfg: Config, workdir: Path, log: Callable[[str], None]) -> dict:
     from distinajax.training.loop import train_and_evaluate
 
     results_file = workdir / "eval_test" / "results.json"
+    key, key_file = config_key(cfg), workdir / "row_key.txt"
+    old = key_file.read_text().strip() if key_file.exists() else key
+    if old != key:
+        # The row's folder holds a run of another config (other --epochs or --scale, an
+        # edited row): reusing or resuming it would report that run under this config.
+        # Moved aside whole, so nothing is lost and find_same_config still finds it.
+        aside = workdir.with_name(f"{workdir.name}.{old}")
+        n = 1
+        while aside.exists():
+            aside, n = workdir.with_name(f"{workdir.name}.{old}.{n}"), n + 1
+        workdir.rename(aside)
+        log(f"  {workdir.name}: its folder held a run of another config (key {old}); "
+            f"moved it to {aside}, training this config anew")
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "row_key.txt").write_text(config_key(cfg) + "\n")
+    key_file.write_text(key + "\n")
     if results_file.exists():
         log(f"  {workdir.name}: done before, reusing {results_file}")
         return json.loads(results_file.read_text())

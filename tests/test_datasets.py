@@ -255,3 +255,34 @@ def test_a_partial_set_of_split_files_is_never_overwritten(tmp_path):
         load_splits(DataConfig(dataset="kitti", root=str(root)), split_out=tmp_path / "run",
                     log=lambda s: None)
     assert not (tmp_path / "run").exists()
+
+
+def test_a_run_keeps_the_split_it_trained_with(tmp_path):
+    """A run's folder records the split it read from the data root. Continued or evaluated
+    later (run_split_first), it keeps that split even after the root's split files were
+    replaced (before, the root's new files won: test frames could be training frames)."""
+    from distinajax.data import synthetic
+    from distinajax.data.splits import make_split, read_split, write_split
+
+    root, run = tmp_path / "data", tmp_path / "run"
+    synthetic.generate(root, frames=20, seed=16)
+    cfg = DataConfig(dataset="kitti", root=str(root))
+    logs: list[str] = []
+    first, _ = load_splits(cfg, split_out=run, log=logs.append)
+    recorded = {s: read_split(run, s) for s in ("train", "val", "test")}
+    assert recorded == {s: [f.frame_id for f in first[s]] for s in recorded}
+    ids = sorted(i for v in recorded.values() for i in v)
+    write_split(root, make_split(ids, seed=3))  # someone re-splits the root
+    again, _ = load_splits(cfg, split_out=run, log=logs.append, run_split_first=True)
+    assert {s: [f.frame_id for f in again[s]] for s in again} == recorded
+    assert any("the run's own split" in line and "differ" in line for line in logs)
+    # other data, nothing written: a split made in memory, the run's folder untouched
+    other = tmp_path / "other"
+    synthetic.generate(other, frames=20, seed=17)
+    for s in ("train", "val", "test"):
+        (other / f"{s}.txt").unlink()
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    got, _ = load_splits(DataConfig(dataset="kitti", root=str(other)), split_out=None,
+                         log=logs.append, write_split_files=False)
+    assert sum(len(v) for v in got.values()) == 20 and not list(other.glob("*.txt"))
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before

@@ -796,6 +796,14 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     init3 = init_variables_from(imagenet.as_uri(), run_cfg, tmpl, log=None)  # file:// URL
     assert same_tree(init3, init2)
     assert convert.import_main(argv, log=logs.append) == 2  # never overwrites silently
+    # --overwrite moves the old folder aside whole (it may be a training run's), never deletes
+    old_files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    assert convert.import_main([*argv, "--overwrite"], log=logs.append) == 0
+    aside = [p for p in out.parent.iterdir() if p.name.startswith(out.name + ".replaced-")]
+    assert len(aside) == 1
+    assert sorted(p.relative_to(aside[0]) for p in aside[0].rglob("*") if p.is_file()) \
+        == old_files
+    assert (out / "config.json").exists() and any((out / "checkpoints").iterdir())
 
 
 def test_cli_takes_an_imagenet_checkpoint_without_backbone_only(narrow, tmp_path):

@@ -654,3 +654,23 @@ def test_fuzz_mutated_real_lines(shared_data):
         check_parse(text, image_size, target, class_map)
 
     run()
+
+
+def test_split_command_never_replaces_split_files_silently(tmp_path, capsys):
+    """`data split ROOT` over existing split files: refused, nothing changes; with
+    --overwrite the old files are kept beside the new ones (runs may have trained on them)."""
+    labels = {f"{i:06d}": "" for i in range(20)}
+    root = make_root(tmp_path, labels)
+    assert main(["split", str(root)]) == 0
+    first = {p.name: p.read_text() for p in root.glob("*.txt")}
+    assert sorted(first) == ["test.txt", "train.txt", "val.txt"]
+    capsys.readouterr()
+    assert main(["split", str(root), "--seed", "3"]) == 1
+    err = capsys.readouterr().err
+    assert "already exist" in err and "--overwrite" in err and "nothing was written" in err
+    assert {p.name: p.read_text() for p in root.glob("*.txt")} == first
+    assert main(["split", str(root), "--seed", "3", "--overwrite"]) == 0
+    kept = sorted(root.glob("*.txt.replaced-*"))
+    assert len(kept) == 3 and {p.name.split(".replaced-")[0]: p.read_text()
+                               for p in kept} == first
+    assert (root / "train.txt").read_text() != first["train.txt"]

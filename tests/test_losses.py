@@ -341,3 +341,29 @@ def test_loss_config_validates_and_binds() -> None:
     _, default = jax.jit(make_detection_loss(LossConfig()))(out, tgt)
     _, want = hand_detection_loss(out, tgt, 1.0)
     assert float(default["distance"]) == pytest.approx(want["distance"], rel=1e-5)
+
+
+def test_a_distance_loss_passed_in_code_is_recorded_so_resume_rebuilds_it(tiny_config,
+                                                                        tmp_path) -> None:
+    """train_and_evaluate(distance_loss=fn) writes fn's import path into config.json (it
+    wrote "huber" before, so `--resume` silently went on with Huber). A function no import
+    path reaches is recorded as unimportable, and rebuilding it from config.json says what
+    to do instead of training with another loss."""
+    from distinajax import config as config_lib
+    from distinajax.training.loop import setup_run
+
+    assert losses.distance_loss_path(losses.l1_loss) == "distinajax.losses:l1_loss"
+    assert losses.distance_loss_path("l2") == "l2"
+    assert losses.resolve_distance_loss("distinajax.losses:l1_loss") is losses.l1_loss
+    unnamed = losses.distance_loss_path(lambda p, t: jnp.abs(p - t))
+    assert unnamed.startswith(losses.UNIMPORTABLE)
+    with pytest.raises(ConfigError, match="pass it again"):
+        losses.resolve_distance_loss(unnamed)
+    with pytest.raises(ConfigError, match="pass it again"):
+        LossConfig(distance_loss=unnamed).distance_loss and losses.make_detection_loss(
+            LossConfig(distance_loss=unnamed))
+    run = setup_run(tiny_config, tmp_path / "run", resume=False, overwrite=False,
+                    distance_loss=losses.l1_loss, log=lambda s: None)
+    run.ckpt.close()
+    saved = config_lib.load(tmp_path / "run" / "config.json")
+    assert saved.loss.distance_loss == "distinajax.losses:l1_loss"

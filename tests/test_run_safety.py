@@ -194,3 +194,34 @@ def test_paper_preset_defaults_to_imagenet_and_refuses_it_with_group_norm(tmp_pa
                        "--set", "model.norm=group", "--workdir", str(tmp_path / "run")])
     line = _one_error_line(capsys)
     assert code == 2 and "model.norm=group" in line and "model.backbone_weights=" in line
+
+
+def test_resume_set_applies_to_the_runs_own_config(tiny_config, tmp_path, capsys):
+    """`--resume --set train.epochs=N` (README) changes the run's own config.json, whatever
+    preset made it; before, the --set went onto quickstart's config, which differs from a
+    tiny or paper run in dozens of fields, and the resume was refused."""
+    run = _fake_run(tmp_path / "run", tiny_config)
+    code = train_main(["--workdir", str(run), "--resume", "--set", "train.epochs=7",
+                       "--print-config"])
+    shown = json.loads(capsys.readouterr().out)
+    assert code == 0
+    want = config_lib.to_dict(config_lib.replace(tiny_config, train={"epochs": 7}))
+    assert shown == json.loads(json.dumps(want))
+    got = prepare_workdir(run, config_lib.from_dict(shown), resume=True, overwrite=False,
+                          log=lambda s: None)
+    assert got.train.epochs == 7
+
+
+@pytest.mark.parametrize("item", ["anchors.size_factor=2.0", "data.canvas=64,128",
+                                  "data.min_side=100", "model.depth=34", "train.seed=3"])
+def test_evaluate_refuses_set_of_what_the_model_was_trained_with(tiny_config, tmp_path,
+                                                                  capsys, item):
+    """evaluate.py --set of an anchor, resize, model or split-seed field restores fine and
+    then gives wrong boxes and distances: refused in one line naming the field; eval.* and
+    where the data is stay allowed."""
+    run = _fake_run(tmp_path / "run", tiny_config)
+    code = evaluate_main(["--workdir", str(run), "--set", item])
+    line = _one_error_line(capsys)
+    assert code == 2 and item.split("=")[0] in line and "train a new run" in line
+    config_lib.check_eval_overrides(["eval.score_threshold=0.3", "data.root=/x",
+                                     "data.split_dir=/y", "train.xla_ynnpack=off"])

@@ -228,3 +228,27 @@ def test_finished_row_results_are_read_back_into_the_table(tmp_path, monkeypatch
     assert trained == []
     assert "| CBAM | 0.500 | 0.788 | 1.250 | 0.817 | 0.050 | 0.037 |" in text
     assert (tmp_path / "table4" / "table4.csv").read_text().count("\n") == 6
+
+
+def test_a_row_folder_of_another_config_is_moved_aside_not_reused(tmp_path, monkeypatch):
+    """Rerunning a row with another config (here --epochs) must not report the earlier run:
+    the folder is moved aside whole and the row trains again; the earlier run stays
+    findable by its key (rerunning the first config reuses it)."""
+    trained = _fake_training(monkeypatch)
+    sweep.run_sweep("table4", scale="quick", out=tmp_path, only=["BaseConv"],
+                    log=lambda s: None)
+    row = sweep._row_dir(tmp_path, "table4", "BaseConv")
+    first_key = (row / "row_key.txt").read_text().strip()
+    logs: list[str] = []
+    sweep.run_sweep("table4", scale="quick", out=tmp_path, only=["BaseConv"], epochs=3,
+                    log=logs.append)
+    assert trained == ["table4/BaseConv", "table4/BaseConv"]
+    aside = row.with_name(f"BaseConv.{first_key}")
+    assert (aside / "eval_test").is_dir() and (aside / "row_key.txt").read_text().strip() \
+        == first_key
+    assert (row / "row_key.txt").read_text().strip() != first_key
+    assert any("moved it to" in line and "another config" in line for line in logs)
+    md = sweep.run_sweep("table4", scale="quick", out=tmp_path, only=["BaseConv"],
+                         log=lambda s: None)
+    assert "same config as table4/BaseConv." + first_key in md.read_text()
+    assert len(trained) == 2

@@ -98,6 +98,41 @@ def test_corrupt_latest_checkpoint_falls_back(reference_run, tmp_path, capsys):
     assert summary["steps"] == 8  # resumed at the previous checkpoint (6) and redid 2 steps
 
 
+def test_resume_before_the_first_checkpoint_loads_the_pretrained_weights(reference_run,
+                                                                          tmp_path):
+    """A run killed before its first checkpoint has config.json and no checkpoint. --resume
+    then starts it as a new run of that config would: with model.backbone_weights loaded,
+    not a random backbone (the paper preset's frozen BatchNorm would then be an identity)."""
+    from distinajax.training.loop import restore_run_state, setup_run
+
+    cfg, ref_dir, _ = reference_run
+    _, _, ref_vars, _ = restore_run(ref_dir, "best")  # what a run folder as weights gives
+    cfg = config_lib.replace(cfg, model={"backbone_weights": str(ref_dir)})
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    config_lib.save(cfg, run_dir / "config.json")
+    logs: list[str] = []
+    run = setup_run(None, run_dir, resume=True, overwrite=False, distance_loss=None,
+                    log=logs.append)
+    fresh = [np.asarray(x) for x in jax.tree.leaves(run.state.params["backbone"])]
+    ref = [np.asarray(x) for x in jax.tree.leaves(ref_vars["params"]["backbone"])]
+    assert not all(np.array_equal(a, b) for a, b in zip(fresh, ref, strict=True))
+    assert restore_run_state(run) == 0
+    got = [np.asarray(x) for x in jax.tree.leaves(run.state.params["backbone"])]
+    assert all(np.array_equal(a, b) for a, b in zip(got, ref, strict=True))
+    assert any("no usable checkpoint" in line and "as a new run" in line for line in logs)
+    # and a config a new run would refuse is refused here too, saying why
+    frozen = config_lib.replace(cfg, model={"backbone_weights": "", "norm": "frozen"})
+    bad_dir = tmp_path / "frozen"
+    bad_dir.mkdir()
+    config_lib.save(frozen, bad_dir / "config.json")
+    run = setup_run(None, bad_dir, resume=True, overwrite=False, distance_loss=None,
+                    log=lambda s: None)
+    with pytest.raises(config_lib.ConfigError, match="no checkpoint to continue from"):
+        restore_run_state(run)
+    run.ckpt.close()
+
+
 def test_early_stopping(tiny_config, tmp_path):
     # The anchor recall depends on the ground truth and the anchors only, never on the
     # model: as a "min" metric it cannot improve after the first validation.

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from distinajax.config import DISTANCE_TARGETS, KITTI_CLASSES
 from distinajax.data import coverage
@@ -89,6 +91,9 @@ def _parser() -> argparse.ArgumentParser:
         default=(0.7, 0.1, 0.2),
         help="train,val,test fractions (default 0.7,0.1,0.2)",
     )
+    split.add_argument("--overwrite", action="store_true",
+                       help="replace existing split files (the old ones are kept as "
+                            "NAME.txt.replaced-TIME)")
     coverage.add_parser(commands)
     return parser
 
@@ -133,7 +138,20 @@ def _split(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     split = make_split(ids, seed=args.seed, fractions=args.fractions)
-    out = args.out or args.root
+    out = Path(args.out or args.root)
+    present = [out / f"{name}.txt" for name in split if (out / f"{name}.txt").exists()]
+    if present and not args.overwrite:
+        # runs trained on this root may read these files: replacing them would change those
+        # runs' splits (their folders keep a copy since 2026-12-20; older ones do not)
+        print(f"error: {', '.join(str(p) for p in present)} already exist: pass --overwrite "
+              "to replace them (the old files are kept beside them), or --out DIR for new "
+              "split files elsewhere; nothing was written", file=sys.stderr)
+        return 1
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for p in present:
+        kept = p.with_name(f"{p.name}.replaced-{stamp}")
+        p.rename(kept)
+        print(f"kept the old {p.name} as {kept}")
     for path in write_split(out, split):
         print(f"{path}: {len(split[path.stem])} frames")
     return 0

@@ -30,11 +30,13 @@ SPLITS = ("train", "val", "test")
 _KITTI_LAYOUT = "KITTI's training layout (image_2/, label_2/, calib/)"
 
 
-def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None] = print) -> Path:
+def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None] = print,
+                     *, replace: bool = True) -> Path:
     """Generates the synthetic set into its cache folder unless a complete one is there.
 
     The folder must be new, empty or made by the generator; any other raises DatasetError
     before a file is written (e.g. `--set data.root=KITTI` with a synthetic preset).
+    replace=False (evaluation): a complete set made with other settings is refused too.
     """
     from distinajax.data import synthetic
 
@@ -42,6 +44,18 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
     root = Path(data_cfg.root or data_cfg.cache_dir)
     if synthetic.is_complete(root, frames=data_cfg.synthetic_frames, seed=seed):
         return root
+    manifest = synthetic.read_manifest(root)
+    if not replace and manifest is not None and manifest.get("complete", True) is True:
+        key = manifest.get("key", {})
+        settings = ", ".join(f"{k}={key.get(k)}" for k in ("frames", "seed", "camera",
+                                                           "layouts_csv") if key.get(k))
+        raise DatasetError(
+            f"{field}={root} holds a complete generated set made with other settings "
+            f"({settings}) than this run's (frames={data_cfg.synthetic_frames}, seed={seed}); "
+            f"evaluation does not replace it. To evaluate on that set, pass --data {root} "
+            "(read as KITTI); to evaluate on the run's own scenes, point "
+            f"--set {field}=... at a new folder (they are regenerated there); nothing was "
+            "written")
     try:
         synthetic.check_output_folder(root)
     except synthetic.ForeignFolderError as e:
@@ -64,11 +78,29 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
     return root
 
 
+def _has_split(folder: Path | None) -> bool:
+    return folder is not None and all(split_path(folder, s).exists() for s in SPLITS)
+
+
 def _split_ids(all_ids: Sequence[str], split_dir: Path, split_out: Path | None, seed: int,
-               log: Callable[[str], None], source: str) -> tuple[dict[str, list[str]], Path]:
-    for candidate in (split_dir, split_out):
-        if candidate is not None and all(split_path(candidate, s).exists() for s in SPLITS):
-            return {s: read_split(candidate, s) for s in SPLITS}, candidate
+               log: Callable[[str], None], source: str, *, run_split_first: bool = False,
+               write: bool = True) -> tuple[dict[str, list[str]], Path]:
+    # A run continued or evaluated keeps the split it trained with (recorded in its folder),
+    # whatever split files were written into the data root since.
+    order = (split_out, split_dir) if run_split_first else (split_dir, split_out)
+    for candidate in order:
+        if _has_split(candidate):
+            ids = {s: read_split(candidate, s) for s in SPLITS}
+            other = split_dir if candidate == split_out else None
+            if other is not None and _has_split(other) and any(
+                    read_split(other, s) != ids[s] for s in SPLITS):
+                log(f"using the run's own split ({candidate}, the one it trained with); the "
+                    f"split files in {other} differ from it")
+            if write and split_out is not None and candidate != split_out and not any(
+                    split_path(split_out, s).exists() for s in SPLITS):
+                write_split(split_out, ids)  # recorded: later changes to the root's files
+                # cannot change this run's split
+            return ids, candidate
     split = make_split(list(all_ids), seed=seed)
     empty = [s for s in SPLITS if not split[s]]
     if empty:  # checked before writing: an empty split file would fail every later run
@@ -77,6 +109,10 @@ def _split_ids(all_ids: Sequence[str], split_dir: Path, split_out: Path | None, 
             f"{'/'.join(empty)} empty; add frames, or write train.txt/val.txt/test.txt "
             f"(one frame id a line) and give their folder with --set data.split_dir=DIR"
         )
+    if not write:  # evaluating other data: its split, made in memory, written nowhere
+        log(f"no split files in {split_dir}: made a 70/10/20 split with seed {seed} "
+            f"({len(split['train'])}/{len(split['val'])}/{len(split['test'])}), not written")
+        return split, split_dir
     target = split_out or split_dir
     for folder in dict.fromkeys((split_dir, target)):
         present = [s for s in SPLITS if split_path(folder, s).exists()]
@@ -144,8 +180,20 @@ def load_splits(
     split_out: str | Path | None = None,
     on_error: str = "raise",
     log: Callable[[str], None] = print,
+    replace_generated: bool = True,
+    run_split_first: bool = False,
+    write_split_files: bool = True,
 ) -> tuple[dict[str, list[FrameAnnotation]], dict]:
     """-> ({split: frames}, info) where info records root, split folder and read summary.
+
+    The split: the split files of data.split_dir (default: the root), else those in
+    `split_out` (a run's folder), else a 70/10/20 split made with `seed` and written to
+    `split_out`; the one used is recorded in `split_out`. run_split_first: `split_out`'s
+    first (a resumed or evaluated run keeps its own split). write_split_files=False: nothing
+    is written (evaluating other data).
+
+    replace_generated=False: a synthetic config never regenerates over a complete set made
+    with other settings (`ensure_synthetic(replace=False)`); evaluation passes it.
 
     Every image is decoded once (`verify_images=True`): with on_error="collect" a damaged
     one is counted in the split's summary and its frame skipped; with "raise" it is an error
@@ -157,7 +205,7 @@ def load_splits(
              "test": data_cfg.test_split}
     if data_cfg.dataset in ("synthetic", "kitti"):
         if data_cfg.dataset == "synthetic":
-            root = ensure_synthetic(data_cfg, seed, log)
+            root = ensure_synthetic(data_cfg, seed, log, replace=replace_generated)
         else:
             root = _kitti_root(data_cfg)
         all_ids = list_frame_ids(root)
@@ -167,12 +215,14 @@ def load_splits(
                                "labelled frames")
         split_dir = Path(data_cfg.split_dir) if data_cfg.split_dir else root
         ids, used_dir = _split_ids(all_ids, split_dir, Path(split_out) if split_out else None,
-                                   seed, log, str(root))
+                                   seed, log, str(root), run_split_first=run_split_first,
+                                   write=write_split_files)
         out: dict[str, list[FrameAnnotation]] = {}
         summaries = {}
         for s in splits:
             name = names.get(s, s)
-            wanted = ids[name] if name in ids else _read_named_split(used_dir, name)
+            wanted = ids[name] if name in ids else _read_named_split(
+                split_dir if split_path(split_dir, name).exists() else used_dir, name)
             frames, summary = read_kitti(
                 root, classes=data_cfg.classes, class_map=data_cfg.class_map,
                 distance_target=data_cfg.distance_target, frame_ids=wanted,
@@ -202,11 +252,13 @@ def load_splits(
             split_out or Path(data_cfg.root).parent)
         ids, used_dir = _split_ids(sorted(by_id), split_dir,
                                    Path(split_out) if split_out else None, seed, log,
-                                   str(data_cfg.root))
+                                   str(data_cfg.root), run_split_first=run_split_first,
+                                   write=write_split_files)
         out = {}
         for s in splits:
             name = names.get(s, s)
-            wanted = ids[name] if name in ids else _read_named_split(used_dir, name)
+            wanted = ids[name] if name in ids else _read_named_split(
+                split_dir if split_path(split_dir, name).exists() else used_dir, name)
             chosen = [by_id[i] for i in wanted if i in by_id]
             if not chosen:
                 raise DatasetError(

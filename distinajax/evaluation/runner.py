@@ -3,6 +3,7 @@ and the NMS-free path, time inference, and write JSON, a table and plots."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -27,7 +28,7 @@ from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_eval_step, make_predict_fn
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.focal import make_to_metres
-from distinajax.losses import make_detection_loss
+from distinajax.losses import UNIMPORTABLE, make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.memory import release_freed_memory
 from distinajax.models.distinanet import has_distance, has_uncertainty
@@ -63,8 +64,13 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
     if resolve_nms(ec.nms) == "device":
         decode = with_device_nms(decode, score_threshold=ec.score_threshold,
                                  iou_threshold=ec.nms_iou, max_detections=ec.max_detections)
+    loss_cfg = config.loss
+    if loss_cfg.distance_loss.startswith(UNIMPORTABLE):
+        # a function passed in code that config.json cannot name: the reported loss's
+        # distance term is then Huber's (evaluate_run says so); detections are unaffected
+        loss_cfg = dataclasses.replace(loss_cfg, distance_loss="huber")
     loss_fn = loss_fn or make_detection_loss(
-        config.loss, uncertainty=config.model.distance_uncertainty)
+        loss_cfg, uncertainty=config.model.distance_uncertainty)
     step = make_eval_step(model, loss_fn, anchors.boxes,
                           Matcher.from_config(config.anchors), decode_fn=decode,
                           to_metres=camera_to_metres(config),
@@ -199,6 +205,28 @@ def _time_inference(model, variables: dict, decode, batches: list[dict],
     }
 
 
+def _results_folder(out: Path, run: dict[str, Any], log: Callable[[str], None]) -> Path:
+    """`out`, unless it holds the results of another evaluation (another checkpoint step,
+    split or data; the sweep and train.py read RUN/eval_test/results.json as the run's test
+    result): then the first free `out_1`, `out_2`, ... Re-evaluating the same thing
+    refreshes its folder."""
+    same = ("step", "split", "data")
+    candidate, n = out, 0
+    while (candidate / "results.json").exists():
+        try:
+            prior = json.loads((candidate / "results.json").read_text()).get("run", {})
+        except (OSError, ValueError):
+            prior = {}
+        if all(prior.get(k, run[k]) == run[k] for k in same):  # files of before: no "data"
+            break
+        n += 1
+        candidate = out.with_name(f"{out.name}_{n}")
+    if candidate != out:
+        log(f"note: {out / 'results.json'} holds another evaluation (checkpoint step, split "
+            f"or data); writing {candidate / 'results.json'}")
+    return candidate
+
+
 def evaluate_run(
     workdir: str | Path,
     *,
@@ -211,18 +239,35 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluates a run on a split; writes results.json and plots into out_dir."""
     workdir = Path(workdir)
-    config = config_lib.load(workdir / "config.json")
-    if data_root:
-        config = config_lib.replace(config, data={"root": data_root})
+    config = trained = config_lib.load(workdir / "config.json")
+    config_lib.check_eval_overrides(overrides)
+    if data_root:  # as train.py's --data: read that folder (a generated set as KITTI)
+        config = config_lib.with_data_root(config, data_root)
     config = config_lib.apply_overrides(config, overrides)
     config, model, variables, step = restore_run(workdir, checkpoint, config)
+    # Evaluation may regenerate a run's missing scenes (the same seed gives the same set) but
+    # never replaces a complete set made with other settings: other runs may be using it.
+    where = ("dataset", "root", "split_dir", "csv_classes", "cache_dir")
+    own = all(getattr(config.data, k) == getattr(trained.data, k) for k in where)
+    # The run's own data: the split it trained with (its folder's copy first). Other data:
+    # that data's split files, or a split made in memory; nothing written into the run.
     splits, _ = load_splits(config.data, seed=config.train.seed, splits=(split,),
-                            split_out=workdir, on_error="collect", log=log)
+                            split_out=workdir if own else None, on_error="collect", log=log,
+                            replace_generated=False, run_split_first=own,
+                            write_split_files=own)
     frames = require_focals(splits[split], config, log)
+    if config.loss.distance_loss.startswith(UNIMPORTABLE):
+        log(f"loss.distance_loss={config.loss.distance_loss!r} cannot be rebuilt from "
+            "config.json: the reported loss uses Huber's distance term (the metrics do not "
+            "depend on it)")
     results = evaluate_frames(config, model, variables, frames, log=log)
     results["run"] = {"workdir": str(workdir), "checkpoint": str(checkpoint), "step": step,
-                      "split": split, "frames": len(frames), "config": config.name}
-    out = Path(out_dir) if out_dir else workdir / f"eval_{split}"
+                      "split": split, "frames": len(frames), "config": config.name,
+                      "data": {"dataset": config.data.dataset,
+                               "root": config.data.root or config.data.cache_dir,
+                               "split_dir": config.data.split_dir}}
+    out = _results_folder(Path(out_dir) if out_dir else workdir / f"eval_{split}",
+                          results["run"], log)
     out.mkdir(parents=True, exist_ok=True)
     curves = results.pop("pr_curves", None)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")

@@ -33,7 +33,7 @@ from distinajax.data import pipeline
 from distinajax.data.datasets import classes_from_data, load_splits
 from distinajax.data.focal_sources import require_focals
 from distinajax.errors import UserError
-from distinajax.losses import make_detection_loss
+from distinajax.losses import distance_loss_path, make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.memory import release_freed_memory
 from distinajax.optim import make_optimizer
@@ -212,6 +212,8 @@ class Run:
     steps_per_epoch: int
     total_steps: int
     init_seconds: float
+    tx: Any = None  # the optimiser: a resume that finds no checkpoint re-initialises with it
+    run_seed: int = 16
     skipped: int = 0
 
     def describe(self) -> str:
@@ -254,6 +256,9 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
     if not resume:
         config = classes_from_data(config)
         config_lib.validate_for_training(config)
+        if distance_loss is not None:  # config.json records it: --resume rebuilds the loss
+            config = config_lib.replace(
+                config, loss={"distance_loss": distance_loss_path(distance_loss)})
     tc = config.train
     loss_fn = make_detection_loss(config.loss, distance_loss,
                                   uncertainty=config.model.distance_uncertainty)
@@ -265,7 +270,8 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
     workdir.mkdir(parents=True, exist_ok=True)
     with main_process_first("load_splits"):  # generated data and split files: made once
         splits, info = load_splits(config.data, seed=tc.seed, split_out=workdir,
-                                   splits=("train", "val"), on_error="collect", log=log)
+                                   splits=("train", "val"), on_error="collect", log=log,
+                                   run_split_first=resume)
     for name, summary in info["summaries"].items():
         if not summary.ok:
             log(f"data problems in split {name}:\n{summary.format()}")
@@ -316,6 +322,7 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
         iterator=pipeline.make_iterator(dataset, workers=config.data.workers,
                                         buffer=config.data.worker_buffer),
         steps_per_epoch=steps_per_epoch, total_steps=total_steps, init_seconds=init_seconds,
+        tx=tx, run_seed=run_seed,
     )  # fmt: skip
 
 
@@ -344,8 +351,20 @@ def restore_run_state(run: Run) -> int:
     step to go on from; the state, data position and early stopping are put back in `run`."""
     restored = run.ckpt.restore_latest_good(run.state, iterator=run.iterator)
     if restored is None:
+        # A run killed before its first checkpoint: start it as a new run would, with its
+        # pretrained backbone (setup skipped loading it, expecting a checkpoint).
         run.log(f"--resume: no usable checkpoint in {run.ckpt.directory}; starting from "
-                "scratch")
+                "scratch, as a new run of this config")
+        try:
+            config_lib.validate_for_training(run.config)
+        except config_lib.ConfigError as e:
+            raise config_lib.ConfigError(
+                f"{e} (--resume found no checkpoint to continue from, so the run would "
+                "start from scratch)") from None
+        if run.config.model.backbone_weights:
+            _, state = _initial_state(run.config, run.tx, run.run_seed, from_weights=True,
+                                      log=run.log)
+            run.state = jax.device_put(state, NamedSharding(run.mesh, P()))
         return 0
     step, state, meta = restored  # the iterator is at the saved position
     run.state = jax.device_put(state, NamedSharding(run.mesh, P()))

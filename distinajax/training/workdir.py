@@ -49,6 +49,18 @@ def run_exists(workdir: Path) -> bool:
             or (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())))
 
 
+def move_aside(folder: Path) -> Path:
+    """Renames `folder` to `<folder>.replaced-<time>` (never over an existing path) and
+    returns the new path: how every --overwrite keeps what it replaces."""
+    aside = folder.with_name(f"{folder.name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}")
+    n = 1
+    while aside.exists():
+        aside = aside.with_name(f"{aside.name}-{n}")
+        n += 1
+    shutil.move(str(folder), str(aside))
+    return aside
+
+
 def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overwrite: bool,
                     log: Callable[[str], None]) -> Config:
     """Guards a run folder and returns the config to train with.
@@ -84,12 +96,7 @@ def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overw
             raise RunExistsError(
                 f"{workdir} already holds a run; continue it with --resume, train into another "
                 "--workdir, or pass --overwrite to move the old run aside (nothing is deleted)")
-        aside = workdir.with_name(f"{workdir.name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}")
-        n = 1
-        while aside.exists():
-            aside = aside.with_name(f"{aside.name}-{n}")
-            n += 1
-        shutil.move(str(workdir), str(aside))
+        aside = move_aside(workdir)
         log(f"--overwrite: moved the previous run to {aside}")
     return config
 
