@@ -23,7 +23,9 @@ differs), then measures:
 
 Synthetic batch: normal-noise images with 3 boxes per image. One config is cheap; a full
 sweep is --depths 18 50 101 --canvas 320x1024 160x512 --batch 1 8. `--layers` instead times
-every convolution shape of the model alone (forward, input gradient, weight gradient).
+every convolution shape of the model alone: forward, input gradient and weight gradient
+compiled as the train step is, and the forward alone compiled as predict's forward is (with
+`train.xla_ynnpack=auto`, without YNNPACK), in every form (xla, im2col, taps).
 
     .venv/bin/python benchmarks/bench_model.py --depths 18 50 --canvas 320x1024 --batch 1 \
         --out /tmp/bench_model.json
@@ -407,7 +409,11 @@ def collect_conv_shapes(cfg: config_lib.Config, bsz: int) -> list[dict[str, Any]
     jaxpr = jax.make_jaxpr(lambda v, x: model.apply(v, x, train=False))(variables, x)
     found: dict[tuple, int] = {}
     _walk_convs(jaxpr.jaxpr, found)
-    return [{"x": lhs, "k": rhs[0], "cout": rhs[3], "s": st[0], "p": pad[0][0], "count": n}
+    image = (bsz, *cfg.data.canvas, 3)
+    # dx_needed: no step takes the gradient of the image, so the stem's input gradient never
+    # runs (timed all the same, left out of the totals)
+    return [{"x": lhs, "k": rhs[0], "cout": rhs[3], "s": st[0], "p": pad[0][0], "count": n,
+             "dx_needed": tuple(lhs) != image}
             for (lhs, rhs, st, pad), n in found.items()]
 
 
@@ -424,11 +430,16 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
     cfg = config_lib.replace(base_config(args), model={"depth": depth},
                              data={"canvas": canvas})
     shapes = collect_conv_shapes(cfg, bsz)
+    extra = parse_options(args.xla_option)
+    copts = {prog: {**(xla_options.compiler_options(cfg.train.xla_scheduler,
+                                                    cfg.train.xla_ynnpack, prog) or {}),
+                    **extra} or None
+             for prog in xla_options.PROGRAMS}
     # Operands in the compute dtype, as nn.Conv's promote_dtype passes them.
     cdt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
     rows = []
-    tot = {impl: {"fwd": 0.0, "dx": 0.0, "dw": 0.0} for impl in PLANNED}
-    best = {"fwd": 0.0, "dx": 0.0, "dw": 0.0}
+    tot = {impl: {"fwd": 0.0, "dx": 0.0, "dw": 0.0, "infer": 0.0} for impl in PLANNED}
+    best = {"fwd": 0.0, "dx": 0.0, "dw": 0.0, "infer": 0.0}
     dn = conv_impl.DIMS
     for e in shapes:
         k = e["k"]
@@ -461,9 +472,16 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
             fns["dw", form] = (jax.jit(lambda x, g, f=form, st=st, p=p, kk=(k, k):
                                        conv_matmul.weight_grad(x, g, kk, st, p, DIL, None, f)
                                        .astype(cdt)), (x, g))
-        copts = parse_options(args.xla_option) or None  # as the step's compile gets them
+        if st != (1, 1):  # lax's weight gradient at stride 1 after space-to-depth
+            fns["dw", "s2d"] = (jax.jit(lambda x, w, g, st=st, p=p: conv_impl.weight_grad_s2d(
+                x, g, w.shape[:2], st, p)), (x, w, g))
+        # fwd / dx / dw compile as the train step does, "infer" (the forward alone) as
+        # predict's forward does (train.xla_scheduler / xla_ynnpack), plus any --xla-option.
+        for form in conv_impl.PASS_FORMS:
+            fns["infer", form] = fns["fwd", form]
         for (part, form), (f, ops) in fns.items():
-            c = f.lower(*ops).compile(compiler_options=copts)
+            c = f.lower(*ops).compile(compiler_options=copts["inference" if part == "infer"
+                                                              else "train"])
             t = statistics.median(_median_time(lambda c=c, ops=ops: c(*ops), args.layer_runs))
             rec[f"{part}_{form}_ms"] = 1e3 * t
         geo = conv_impl.Geometry(e["x"][0], tuple(e["x"][1:3]), (k, k), e["x"][-1], e["cout"],
@@ -471,19 +489,24 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
         for impl, planner in PLANNED.items():
             plan = conv_impl.Plan(*planner(geo))
             rec[f"{impl}_plan"] = "/".join(plan.passes)  # fwd/dx/dw/inference forward
-            for part, form in zip(("fwd", "dx", "dw"), plan.passes[:3], strict=True):
-                tot[impl][part] += rec[f"{part}_{form}_ms"] / 1e3 * e["count"]
+            for part, form in zip(("fwd", "dx", "dw", "infer"), plan.passes, strict=True):
+                if part != "dx" or e["dx_needed"]:
+                    tot[impl][part] += rec[f"{part}_{form}_ms"] / 1e3 * e["count"]
         for part in best:
-            best[part] += min(rec[f"{part}_{f}_ms"] for f in conv_impl.PASS_FORMS) / 1e3 \
-                * e["count"]
+            if part == "dx" and not e["dx_needed"]:
+                continue
+            best[part] += min(rec[f"{part}_{f}_ms"] for f in conv_impl.DW_FORMS
+                              if f"{part}_{f}_ms" in rec) / 1e3 * e["count"]
         rows.append(rec)
         log(f"  {e['x']} k{k} s{e['s']} -> {e['cout']} x{e['count']} ({flops / 1e9:.2f} GFLOP)"
             + "".join(f"  {part} " + "/".join(f"{rec[f'{part}_{f}_ms']:.1f}"
                                              for f in conv_impl.PASS_FORMS)
-                      for part in ("fwd", "dx", "dw"))
-            + f"  ms (xla/im2col/taps); measured plan {rec['measured_plan']}")
+                      for part in ("fwd", "dx", "dw", "infer"))
+            + "  ms (xla/im2col/taps)"
+            + (f", dw s2d {rec['dw_s2d_ms']:.1f}" if "dw_s2d_ms" in rec else "")
+            + f"; measured plan {rec['measured_plan']}")
     tot["best_per_pass"] = best
-    return rows, tot
+    return rows, tot, copts
 
 
 # ----------------------------------------------------------------------------- output
@@ -570,10 +593,11 @@ def main() -> None:
                 for dtype in args.dtype:
                     log(f"ResNet-{depth} {h}x{w} batch {bsz} {dtype} (load {loadavg()})")
                     if args.layers:
-                        lrows, tot = bench_layers(depth, (h, w), bsz, dtype, args, log)
+                        lrows, tot, copts = bench_layers(depth, (h, w), bsz, dtype, args,
+                                                         log)
                         layer_out.append({"depth": depth, "canvas": cv, "batch": bsz,
                                           "dtype": dtype, "layers": lrows, "totals_s": tot,
-                                          "load": loadavg()})
+                                          "compiler_options": copts, "load": loadavg()})
                         log(f"  totals (s, x occurrences): {json.dumps(tot)}")
                         continue
                     rows.extend(bench_config(depth, (h, w), bsz, dtype, args.conv_impl,
@@ -599,10 +623,11 @@ def main() -> None:
         for lo in layer_out:
             print(f"\nResNet-{lo['depth']} {lo['canvas']} batch {lo['batch']} {lo['dtype']}: "
                   "convolution time per step, s (each shape x its occurrences)")
-            print("| impl | forward | input grad | weight grad | total |\n|---|---|---|---|---|")
+            print("| impl | forward | input grad | weight grad | train total | inference "
+                  "forward |\n|---|---|---|---|---|---|")
             for impl, t in lo["totals_s"].items():
                 print(f"| {impl} | {t['fwd']:.3f} | {t['dx']:.3f} | {t['dw']:.3f} | "
-                      f"{sum(t.values()):.3f} |")
+                      f"{t['fwd'] + t['dx'] + t['dw']:.3f} | {t['infer']:.3f} |")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"meta": meta, "rows": rows, "layers": layer_out}, f, indent=1,

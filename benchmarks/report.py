@@ -23,6 +23,14 @@ of the per-round medians:
         --torch-variants float32 bfloat16-cl --torch-python /tmp/torchvenv/bin/python \
         --skip pipeline eval --out-dir bench_report
 
+Where the time goes, per convolution: `--layers` times each convolution shape of the model
+alone on both sides (forward, input gradient, weight gradient, and the inference forward)
+and adds a table per configuration, sorted by the gap to PyTorch:
+
+    .venv/bin/python benchmarks/report.py --depths 18 50 --canvas 320x1024 --batch 1 \
+        --layers --skip model pipeline eval --torch-python /tmp/torchvenv/bin/python \
+        --threads 2 --out-dir bench_report/layers
+
 `--render-only` rebuilds report.md from the JSON files already in --out-dir. Compare only
 numbers from one report: the machine's load moves every timing (each part records it).
 """
@@ -146,6 +154,110 @@ def render_rounds(out: Path) -> list[str]:
     return [*lines, ""]
 
 
+def _options(copts: dict | None) -> str:
+    """{"train": {k: v}, "inference": {...}} -> "train `k=v`; inference `k=v`"."""
+    if not copts:
+        return "XLA's defaults"
+    return "; ".join(f"{prog} " + (", ".join(f"`{k}={v!r}`" for k, v in (o or {}).items())
+                                   or "none") for prog, o in copts.items())
+
+
+PLAN_KEY = {"auto": "measured"}  # conv_impl -> bench_model's plan name (on CPU)
+
+
+def _canvas(text: str) -> tuple[int, int]:
+    h, w = text.lower().split("x")
+    return int(h), int(w)
+
+
+def _passes(ms: tuple[float, float, float], dx_on: bool) -> str:
+    """fwd / dx / dw in ms, dx as "–" where it never runs (the image's gradient)."""
+    return " / ".join("–" if i == 1 and not dx_on else f"{v:.1f}" for i, v in enumerate(ms))
+
+
+def render_layers(out: Path, impl: str = "auto") -> list[str]:
+    """Per convolution shape (from layers.json of `bench_model.py --layers`, and
+    torch_layers.json of `torch_reference.py --layers-from`): the passes in the forms
+    `impl`'s plan runs against PyTorch's, times their uses per step, sorted by the train
+    step's gap."""
+    jl = _load(out / "layers.json")
+    if not jl or not jl.get("layers"):
+        return []
+    tl = _load(out / "torch_layers.json") or {"layers": []}
+    plan_key = PLAN_KEY.get(impl, impl)
+    lines = []
+    for grp in jl["layers"]:
+        tgrp = next((g for g in tl["layers"] if (g["depth"], g["canvas"], g["batch"])
+                     == (grp["depth"], grp["canvas"], grp["batch"])), None)
+        trows = {(tuple(r["x"]), r["k"], r["cout"], r["s"], r["p"]): r
+                 for r in (tgrp or {}).get("rows", [])}
+        table = []
+        tot = dict.fromkeys(("jt", "tt", "ji", "ti"), 0.0)
+        have_torch = True
+        for e in grp["layers"]:
+            fwd, dx, dw, inf = e[f"{plan_key}_plan"].split("/")
+            # the stem's input gradient (the image's) never runs in a step: left out
+            dx_on = e.get("dx_needed", tuple(e["x"][1:3]) != _canvas(grp["canvas"]))
+            j = (e[f"fwd_{fwd}_ms"], e[f"dx_{dx}_ms"] if dx_on else 0.0, e[f"dw_{dw}_ms"])
+            # bench_model before 2026-12-20 timed no separate inference forward
+            ji = e.get(f"infer_{inf}_ms", e[f"fwd_{inf}_ms"])
+            t = trows.get((tuple(e["x"]), e["k"], e["cout"], e["s"], e["p"]))
+            n = e["count"]
+            tt = None if t is None else (t["fwd_ms"], t["dx_ms"] if dx_on else 0.0,
+                                         t["dw_ms"])
+            have_torch &= tt is not None
+            tot["jt"] += sum(j) * n
+            tot["ji"] += ji * n
+            if tt:
+                tot["tt"] += sum(tt) * n
+                tot["ti"] += tt[0] * n
+            gap = None if tt is None else (sum(j) - sum(tt)) * n
+            table.append((gap if gap is not None else sum(j) * n, (
+                f"| {tuple(e['x'])} | {e['k']}x{e['k']} s{e['s']} | {e['cout']} | {n} | "
+                f"{e[f'{plan_key}_plan']} | " + _passes(j, dx_on) + " | "
+                + ("–" if tt is None else _passes(tt, dx_on)) + " | "
+                f"{sum(j) * n:.1f} | {_f(tt and sum(tt) * n, '.1f')} | {_f(gap, '+.1f')} | "
+                f"{ji * n:.1f} | {_f(tt and tt[0] * n, '.1f')} | "
+                f"{_f(tt and (ji - tt[0]) * n, '+.1f')} |")))
+        table.sort(key=lambda r: -r[0])
+        tm = (tl.get("meta") or {})
+        lines += [f"## Per convolution: where the time goes (ResNet-{grp['depth']}, "
+                  f"{grp['canvas']}, batch {grp['batch']}, {grp['dtype']})", "",
+                  f"Each convolution shape of the model alone, medians in ms. JAX runs the "
+                  f"forms of `conv_impl={impl}`'s plan (fwd/dx/dw/inference forward: xla = "
+                  "lax's, im2col / taps = matrix products), fwd/dx/dw compiled as the train "
+                  "step is, the inference forward as predict's forward is (compiler options: "
+                  f"{_options(grp.get('compiler_options'))}). PyTorch: "
+                  "`torch.nn.functional.conv2d` "
+                  "and `torch.nn.grad.conv2d_input` / `conv2d_weight`, "
+                  f"{tm.get('threads', '?')} threads"
+                  + (", channels_last" if tm.get("channels_last") else ", NCHW") + ". "
+                  "\"x uses\" is per step (the heads run once per pyramid level); the stem's input "
+                  "gradient (the image's) runs in no step and is left out. Sorted by "
+                  "the train gap (JAX - PyTorch, fwd + dx + dw, x uses). A whole step is not "
+                  "the sum: kernels overlap on the cores and the step has other work; compare "
+                  "these totals with each other, and the step times above with the step times.",
+                  "",
+                  "| input (B, H, W, Cin) | kernel | Cout | uses | plan | JAX fwd / dx / dw | "
+                  "torch fwd / dx / dw | JAX train x uses | torch x uses | train gap | JAX "
+                  "infer x uses | torch fwd x uses | infer gap |", "|" + "---|" * 13]
+        lines += [row for _, row in table]
+        lines.append(
+            f"| **total** | | | | | | | **{tot['jt']:.0f}** | "
+            f"**{_f(tot['tt'] if have_torch else None, '.0f')}** | "
+            f"**{_f(tot['jt'] - tot['tt'] if have_torch else None, '+.0f')}** | "
+            f"**{tot['ji']:.0f}** | **{_f(tot['ti'] if have_torch else None, '.0f')}** | "
+            f"**{_f(tot['ji'] - tot['ti'] if have_torch else None, '+.0f')}** |")
+        if have_torch and tot["tt"]:
+            lines += ["", f"Convolutions alone, JAX / PyTorch: train {tot['jt'] / tot['tt']:.2f}x"
+                      f", inference forward {tot['ji'] / tot['ti']:.2f}x."]
+        elif not tgrp:
+            lines += ["", "No PyTorch side (run with --torch-python)."]
+        lines += ["", "What was tried to close these gaps, with the measurements: "
+                  "docs/performance.md, \"What was tried\".", ""]
+    return lines
+
+
 def render(out: Path) -> str:
     model, torch = _load(out / "model.json"), _load(out / "torch.json")
     pipe, ev = _load(out / "pipeline.json"), _load(out / "eval.json")
@@ -236,6 +348,7 @@ def render(out: Path) -> str:
                          f"{1000 * r['forward'] / n:.1f} | {1000 * r['post'] / n:.1f} |")
         lines.append("")
     lines += render_rounds(out)
+    lines += render_layers(out)
     text = "\n".join(lines) + "\n"
     (out / "report.md").write_text(text)
     return text
@@ -263,6 +376,9 @@ def main() -> None:
     p.add_argument("--out-dir", default="bench_report")
     p.add_argument("--memory", action="store_true",
                    help="also one process per depth and implementation for peak memory")
+    p.add_argument("--layers", action="store_true",
+                   help="also each convolution shape alone, JAX (bench_model.py --layers) "
+                        "and PyTorch (torch_reference.py --layers-from): where the time goes")
     p.add_argument("--render-only", action="store_true")
     args = p.parse_args()
     out = Path(args.out_dir).resolve()
@@ -293,10 +409,19 @@ def main() -> None:
                           *args.canvas, "--batch", *args.batch, "--runs", "1", "--no-infer",
                           "--conv-impl", impl, "--out", str(out / f"mem_{d}_{impl}.json")],
                          out / f"mem_{d}_{impl}.log")
-        if args.torch_python and not args.rounds:
+        if args.torch_python and not args.rounds and "model" not in args.skip:
             _run([args.torch_python, str(HERE / "torch_reference.py"), *grid,
                   "--threads", args.threads, "--omp-wait-policy", args.omp_wait_policy,
                   "--out", str(out / "torch.json")], out / "torch.log")
+        if args.layers:
+            _run([py, str(HERE / "bench_model.py"), "--layers", "--depths", *args.depths,
+                  "--canvas", *args.canvas, "--batch", *args.batch, "--dtype", "float32",
+                  "--out", str(out / "layers.json")], out / "layers.log")
+            if args.torch_python:
+                _run([args.torch_python, str(HERE / "torch_reference.py"), "--layers-from",
+                      str(out / "layers.json"), "--threads", args.threads,
+                      "--omp-wait-policy", args.omp_wait_policy,
+                      "--out", str(out / "torch_layers.json")], out / "torch_layers.log")
         if "pipeline" not in args.skip:
             _run([py, str(HERE / "bench_pipeline.py"), "--workers", "0", "2",
                   "--canvas", args.canvas[0], "--out", str(out / "pipeline.json")],

@@ -8,6 +8,8 @@ classification and box heads (4 x conv3x3 + ReLU, 256 wide) + the bottleneck dis
 train   one step: forward, IoU matching of the anchors to a few boxes, focal + smooth-L1 +
         Huber losses, backward, global-norm clip 0.1, Adam (as make_train_step)
 infer   eval-mode forward, top-1000 decode and class-wise batched NMS on the same tensors
+layers  (--layers-from JSON) each convolution shape of a `bench_model.py --layers` file
+        alone: forward, input gradient, weight gradient
 
 Median of --runs after --warmup, at torch.set_num_threads(--threads, default: all CPUs: what
 XLA's CPU client uses); --omp-wait-policy sets OpenMP's waiting (see its help). --device cuda
@@ -275,6 +277,70 @@ def timed(fn, runs, warmup, sync=lambda: None):
     return ts
 
 
+def time_layers(spec: dict, runs: int, warmup: int, channels_last: bool, torch) -> list[dict]:
+    """Every convolution shape of one `bench_model.py --layers` group, in PyTorch: forward,
+    input gradient and weight gradient (what autograd's convolution backward runs), float32,
+    NCHW (or channels_last), ms medians. The shapes come from the JAX file, so the two sides
+    time exactly the same convolutions."""
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    g_ = torch.Generator().manual_seed(0)
+    rows = []
+    with torch.no_grad():
+        for e in spec["layers"]:
+            b, h, w, cin = e["x"]
+            k, s, pad, cout = e["k"], e["s"], e["p"], e["cout"]
+            x = torch.randn(b, cin, h, w, generator=g_).contiguous(memory_format=fmt)
+            wt = torch.randn(cout, cin, k, k, generator=g_).contiguous(memory_format=fmt)
+            y = torch.nn.functional.conv2d(x, wt, stride=s, padding=pad)
+            if list(y.shape) != [e["y"][0], e["y"][3], e["y"][1], e["y"][2]]:
+                raise SystemExit(f"layer {e}: torch's output is {list(y.shape)} (NCHW), JAX's "
+                                 f"{e['y']} (NHWC): the padding or stride differs")
+            gy = torch.randn(y.shape, generator=g_).contiguous(memory_format=fmt)
+            fns = {
+                "fwd": lambda x=x, wt=wt, s=s, pad=pad: torch.nn.functional.conv2d(
+                    x, wt, stride=s, padding=pad),
+                "dx": lambda x=x, wt=wt, gy=gy, s=s, pad=pad: torch.nn.grad.conv2d_input(
+                    x.shape, wt, gy, stride=s, padding=pad),
+                "dw": lambda x=x, wt=wt, gy=gy, s=s, pad=pad: torch.nn.grad.conv2d_weight(
+                    x, wt.shape, gy, stride=s, padding=pad),
+            }
+            rec = {key: e[key] for key in ("x", "k", "cout", "s", "p", "count")}
+            for part, fn in fns.items():
+                rec[f"{part}_ms"] = 1e3 * statistics.median(timed(fn, runs, warmup))
+            rows.append(rec)
+            print(f"  torch {e['x']} k{k} s{s} -> {cout} x{e['count']}: " + " ".join(
+                f"{part} {rec[f'{part}_ms']:.1f}" for part in fns) + " ms", flush=True)
+    return rows
+
+
+def main_layers(args, torch, threads: int) -> None:
+    with open(args.layers_from) as f:
+        groups = json.load(f).get("layers") or []
+    if not groups:
+        raise SystemExit(f"{args.layers_from} has no 'layers' groups: write it with "
+                         "benchmarks/bench_model.py --layers --out FILE")
+    out = {"meta": {"date": dt.datetime.now().isoformat(timespec="seconds"),
+                    "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
+                    "torch": torch.__version__, "threads": threads,
+                    "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                    "channels_last": args.channels_last,
+                    "load_start": [round(x, 2) for x in os.getloadavg()]},
+           "layers": []}
+    for grp in groups:
+        if grp.get("dtype", "float32") != "float32":
+            print(f"skipping the {grp['dtype']} group: only float32 layers are timed here",
+                  flush=True)
+            continue
+        print(f"torch ResNet-{grp['depth']} {grp['canvas']} batch {grp['batch']}", flush=True)
+        out["layers"].append({key: grp[key] for key in ("depth", "canvas", "batch")}
+                             | {"rows": time_layers(grp, args.runs, args.warmup,
+                                                    args.channels_last, torch)})
+    out["meta"]["load_end"] = [round(x, 2) for x in os.getloadavg()]
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--depths", type=int, nargs="+", default=[18])
@@ -301,6 +367,9 @@ def main() -> None:
     p.add_argument("--channels-last", action="store_true",
                    help="model and images in torch.channels_last (NHWC) memory format, as "
                         "PyTorch recommends for CPU bfloat16 (oneDNN's fast path)")
+    p.add_argument("--layers-from", default="", metavar="JSON",
+                   help="time each convolution of a `bench_model.py --layers --out JSON` file "
+                        "alone (forward, input and weight gradient) instead of the model")
     p.add_argument("--out", default="")
     args = p.parse_args()
     if args.omp_wait_policy:  # read when torch loads
@@ -309,6 +378,9 @@ def main() -> None:
     threads = args.threads or os.cpu_count()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    if args.layers_from:
+        main_layers(args, torch, threads)
+        return
     dev = torch.device(args.device)
     cuda = dev.type == "cuda"
     if cuda:

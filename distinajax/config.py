@@ -48,8 +48,9 @@ REMATS = ("none", "backbone", "heads", "all")
 # backend's own elsewhere.
 XLA_SCHEDULERS = ("auto", "memory", "concurrency", "default")
 # train.xla_ynnpack: whether XLA's CPU backend runs convolutions, products and reductions on
-# YNNPACK (distinajax.xla_options): auto (not in programs without gradients, where XLA's own
-# kernels measured 11-17 % faster; the train step as XLA compiles it), on, off.
+# YNNPACK (distinajax.xla_options): auto (nothing of programs without gradients, where XLA's
+# own kernels measured 11-17 % faster; the train step's products and reductions but not its
+# convolutions), on (XLA's default), off (none).
 XLA_YNNPACK = ("auto", "on", "off")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
@@ -136,7 +137,7 @@ class ModelConfig:
     conv_impl: str = "xla"
     # Rematerialisation (REMATS): none | backbone (each ResNet block) | heads (each head, per
     # level) | all. The same parameters and gradients, less peak memory, more compute
-    # (docs/performance.md, "Rematerialisation").
+    # (docs/performance.md, "The settings").
     remat: str = "none"
     # none | laplace | gaussian: the distance head also predicts a log-scale per anchor
     # (sigma in metres) and the distance loss is that distribution's NLL (losses.py).
@@ -322,8 +323,10 @@ class TrainConfig:
     xla_scheduler: str = "auto"
     # XLA_YNNPACK: YNNPACK for the CPU backend's convolutions or not, per program. "auto" keeps
     # the evaluation step and predict's forward off it (11-17 % faster inference, ResNet-18/50;
-    # docs/performance.md, "YNNPACK or XLA's own kernels") and the train step on it. A CPU
-    # compiler option: other backends ignore it.
+    # docs/performance.md, "YNNPACK or XLA's own kernels") and the train step's convolutions
+    # (with conv_impl=auto's stem weight gradient, 6 % faster for ResNet-18 at 320x1024, the
+    # same elsewhere; "The stem's weight gradient"). A CPU compiler option: other backends
+    # ignore it.
     xla_ynnpack: str = "auto"
 
     def __post_init__(self) -> None:

@@ -152,3 +152,57 @@ def test_bench_model_runs_under_the_callers_allocator(monkeypatch):
     assert mod["malloc_env"]() == {}
     monkeypatch.setenv("MALLOC_ARENA_MAX", "2")
     assert mod["malloc_env"]() == {"MALLOC_ARENA_MAX": "2"}
+
+
+def _layer(x, k, cout, s, p, count, jax_ms, plan="xla/xla/taps/xla", infer_ms=None):
+    """One bench_model --layers row: every pass in every form (ms), auto's plan."""
+    row = {"x": x, "k": k, "cout": cout, "s": s, "p": p, "count": count,
+           "measured_plan": plan}
+    for part in ("fwd", "dx", "dw"):
+        for form in ("xla", "im2col", "taps"):
+            row[f"{part}_{form}_ms"] = jax_ms[part] * (1.0 if form in plan else 9.0)
+    if infer_ms is not None:
+        for form in ("xla", "im2col", "taps"):
+            row[f"infer_{form}_ms"] = infer_ms
+    return row
+
+
+def test_layers_table_joins_shapes_and_sorts_by_gap(tmp_path):
+    """report --layers: each shape's passes in auto's plan forms against PyTorch's same
+    shape, times its uses; rows sorted by the train gap; totals and ratios; an old layers
+    file without inference timings falls back to the forward's."""
+    rep = _report()
+    big = _layer([1, 40, 128, 256], 3, 256, 1, 1, 11, {"fwd": 60, "dx": 50, "dw": 60},
+                 infer_ms=55.0)
+    small = _layer([1, 5, 16, 256], 3, 256, 1, 1, 10, {"fwd": 1, "dx": 2, "dw": 1},
+                   plan="taps/taps/im2col/taps")  # no infer_* keys: forward's (1.0)
+    (tmp_path / "layers.json").write_text(json.dumps({"meta": META, "layers": [
+        {"depth": 18, "canvas": "320x1024", "batch": 1, "dtype": "float32",
+         "compiler_options": {"train": {}, "inference": {"k": ""}},
+         "layers": [small, big]}]}))
+    torch_rows = [{"x": [1, 40, 128, 256], "k": 3, "cout": 256, "s": 1, "p": 1, "count": 11,
+                   "fwd_ms": 50.0, "dx_ms": 45.0, "dw_ms": 65.0},
+                  {"x": [1, 5, 16, 256], "k": 3, "cout": 256, "s": 1, "p": 1, "count": 10,
+                   "fwd_ms": 1.0, "dx_ms": 1.0, "dw_ms": 1.5}]
+    (tmp_path / "torch_layers.json").write_text(json.dumps({"meta": {"threads": 2}, "layers": [
+        {"depth": 18, "canvas": "320x1024", "batch": 1, "rows": torch_rows}]}))
+    lines = rep.render_layers(tmp_path)
+    head = next(i for i, row in enumerate(lines) if row.startswith("| input"))
+    assert lines[head + 1].count("---") == lines[head].count("|") - 1
+    first, second, total = lines[head + 2], lines[head + 3], lines[head + 4]
+    # big: JAX (60 + 50 + 60) x 11 = 1870, torch 160 x 11 = 1760, gap +110 -> first
+    assert "| (1, 40, 128, 256) |" in first and "| 60.0 / 50.0 / 60.0 |" in first
+    assert "| 1870.0 | 1760.0 | +110.0 | 605.0 | 550.0 | +55.0 |" in first
+    # small: (1 + 2 + 1) x 10 = 40 against 35 -> +5; inference falls back to fwd 1.0
+    assert "| 40.0 | 35.0 | +5.0 | 10.0 | 10.0 | +0.0 |" in second
+    assert "**1910**" in total and "**1795**" in total and "**+115**" in total
+    assert "**615**" in total and "**560**" in total
+    assert any("train 1.06x, inference forward 1.10x" in row for row in lines)
+    assert any("inference `k=''`" in row for row in lines)
+    # without the torch side: JAX columns only, and the report says so
+    (tmp_path / "torch_layers.json").unlink()
+    lines = rep.render_layers(tmp_path)
+    assert "No PyTorch side (run with --torch-python)." in lines
+    assert "**1910** | **–** |" in lines[next(i for i, r in enumerate(lines)
+                                              if r.startswith("| **total**"))]
+    assert rep.render_layers(tmp_path / "nothing") == []

@@ -180,12 +180,42 @@ def test_matmul_and_auto_plans():
         for hw, b in (((80, 256), 1), ((20, 64), 8), ((3, 8), 1)):
             plan = conv_impl.measured_plan(
                 conv_impl.Geometry(b, hw, (k, k), cin, cout, (s, s), "float32"))
-            assert all(p in conv_impl.PASS_FORMS for p in plan.passes)
+            fwd, dx, dw, primal = plan.passes
+            assert {fwd, dx, primal} <= set(conv_impl.PASS_FORMS)
+            assert dw in conv_impl.DW_FORMS and (dw != "s2d" or s > 1)
     bad = functools.partial(conv_impl.conv_general_dilated_planned,
                             planner=lambda g: conv_impl.Plan("xla", "fft", "xla"))
     x, w = _data(1, 1, 6, 6, 3, 2, 2)
     with pytest.raises(ValueError, match="fft"):
         bad(x, w, (1, 1), "SAME", dimension_numbers=DIMS)
+
+
+@pytest.mark.parametrize("case", [(7, 2, (3, 3), 3, 8), (3, 2, (1, 1), 4, 6),
+                                  (1, 2, (0, 0), 20, 12), (5, 3, (2, 2), 3, 4),
+                                  (4, 2, (1, 2), 3, 5)],
+                         ids=lambda c: "k{}s{}p{}c{}-{}".format(*c))
+def test_s2d_weight_gradient_matches_lax(case):
+    """dw="s2d" (lax's weight gradient at stride 1 after space-to-depth) equals lax's
+    strided weight gradient to float32 round-off: stride 2 and 3, kernels that the stride
+    divides and that it does not, even and odd sizes, asymmetric padding."""
+    k, s, (lo, hi), cin, cout = case
+    plan = conv_impl.Plan("xla", "xla", "s2d")
+    for size in ((17, 22), (16, 16)):
+        x, w = _data(7, 2, *size, k, cin, cout)
+        pads = ((lo, hi), (hi, lo))
+        probe = jnp.asarray(np.random.default_rng(3).normal(size=_ref(x, w, s, pads).shape),
+                            jnp.float32)
+        fn = functools.partial(conv_impl.conv_general_dilated_planned, window_strides=(s, s),
+                               padding=pads, dimension_numbers=DIMS, planner=lambda g: plan)
+        got = _grads(fn, x, w, probe)
+        want = _grads(lambda x, w, pads=pads: _ref(x, w, s, pads), x, w, probe)
+        for a, b in zip(got, want, strict=True):
+            _close(a, b)
+    x, w = _data(7, 1, 8, 8, 3, 3, 4)
+    for strides, dil in (((1, 1), None), ((2, 2), (2, 2))):
+        bad = functools.partial(conv_impl.conv_general_dilated_planned, planner=lambda g: plan)
+        with pytest.raises(ValueError, match="s2d"):
+            bad(x, w, strides, "SAME", rhs_dilation=dil, dimension_numbers=DIMS)
 
 
 def test_measured_rule():
@@ -194,8 +224,12 @@ def test_measured_rule():
     # every 1x1: one product per pass
     assert conv_impl.measured_plan(G(1, (80, 256), (1, 1), 64, 256, (1, 1), "float32")) == \
         P("im2col", "im2col", "im2col")
-    # the stem on RGB: lax's throughout
+    # the stem on RGB: lax's forward; its weight gradient at stride 1 after space-to-depth
+    # (21.8 against 92-135 ms in any other form, on XLA's own kernels)
     assert conv_impl.measured_plan(G(1, (320, 1024), (7, 7), 3, 64, (2, 2), "float32")) == \
+        P("xla", "xla", "s2d")
+    # CBAM's 2-channel 7x7 at stride 1: lax's throughout
+    assert conv_impl.measured_plan(G(1, (40, 128), (7, 7), 2, 1, (1, 1), "float32")) == \
         conv_impl.XLA_PLAN
     # the P3 head conv: lax's forward and input gradient, per-tap weight gradient; lax's
     # forward in inference too (no Plan.infer: measured faster in the whole model)

@@ -9,17 +9,19 @@ from distinajax import xla_options
 from distinajax.xla_options import YNN_OPTION, compiler_options, ynnpack_options
 
 OFF = {YNN_OPTION: ""}
+CONVS_OFF = {YNN_OPTION: "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"}
 MEMORY = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 
 
 @pytest.fixture
 def supported(monkeypatch):
-    monkeypatch.setattr(xla_options, "ynn_option_supported", lambda: True)
+    monkeypatch.setattr(xla_options, "ynn_option_supported", lambda value="": True)
 
 
 def test_choices_per_program_and_backend(supported):
     assert ynnpack_options("auto", "inference", "cpu") == OFF
-    assert ynnpack_options("auto", "train", "cpu") is None  # XLA's default for a train step
+    # a train step: convolutions on XLA's own kernels, products and reductions on YNNPACK
+    assert ynnpack_options("auto", "train", "cpu") == CONVS_OFF
     assert ynnpack_options("off", "train", "cpu") == OFF
     assert ynnpack_options("off", "inference", "cpu") == OFF
     for program in ("train", "inference"):
@@ -34,7 +36,7 @@ def test_choices_per_program_and_backend(supported):
 
 def test_compiler_options_merge_scheduler_and_library(supported):
     assert compiler_options("auto", "auto", "inference", "cpu") == {**MEMORY, **OFF}
-    assert compiler_options("auto", "auto", "train", "cpu") == MEMORY
+    assert compiler_options("auto", "auto", "train", "cpu") == {**MEMORY, **CONVS_OFF}
     assert compiler_options("default", "off", "train", "cpu") == OFF
     assert compiler_options("default", "on", "inference", "cpu") is None
     assert compiler_options("auto", "off", "inference", "gpu") is None
@@ -42,7 +44,7 @@ def test_compiler_options_merge_scheduler_and_library(supported):
 
 def test_a_jaxlib_without_the_option(monkeypatch):
     """auto falls back to XLA's default; an explicit off says what to set instead."""
-    monkeypatch.setattr(xla_options, "ynn_option_supported", lambda: False)
+    monkeypatch.setattr(xla_options, "ynn_option_supported", lambda value="": False)
     assert ynnpack_options("auto", "inference", "cpu") is None
     assert compiler_options("auto", "auto", "inference", "cpu") == MEMORY
     with pytest.raises(ValueError, match=r"train\.xla_ynnpack='off'.*'auto' or 'on'"):
@@ -67,6 +69,7 @@ def test_this_jaxlib_accepts_the_option():
         pytest.skip("a CPU compiler option")
     xla_options.ynn_option_supported.cache_clear()
     assert xla_options.ynn_option_supported()
+    assert xla_options.ynn_option_supported(xla_options.CONVOLUTIONS_OFF)
 
 
 def _ynn_fusions(compiled) -> int:
@@ -75,7 +78,8 @@ def _ynn_fusions(compiled) -> int:
 
 def test_the_choice_reaches_every_compiled_program(tiny_config):
     """With "auto", predict's forward and the evaluation step compile with no YNNPACK fusion
-    and the train step with them; "on" keeps predict's forward on YNNPACK. Outputs agree to
+    and the train step with fewer of them than under "on" (its convolutions left); "on"
+    keeps predict's forward on YNNPACK. Outputs agree to
     float32 round-off."""
     import jax
     import numpy as np
@@ -121,6 +125,13 @@ def test_the_choice_reaches_every_compiled_program(tiny_config):
         "ignore_boxes": np.zeros((1, 1, 4), np.float32),
         "ignore_valid": np.zeros((1, 1), bool), "valid": np.ones((1,), bool),
     }
-    assert _ynn_fusions(step.lower(state, batch).compile()) > 0
+    fusions = {}
+    for choice in ("auto", "on"):
+        step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
+                               anchors.boxes, Matcher.from_config(cfg.anchors), donate=False,
+                               xla_ynnpack=choice)
+        fusions[choice] = _ynn_fusions(step.lower(state, batch).compile())
+    # auto: the train step's convolutions leave YNNPACK (its products stay)
+    assert fusions["on"] > fusions["auto"]
     eval_step, _ = make_evaluation_steps(config_lib.replace(cfg, eval={"nms": "host"}), model)
     assert _ynn_fusions(eval_step.lower(state.variables(), batch).compile()) == 0

@@ -140,6 +140,34 @@ def _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type
     )
 
 
+def weight_grad_s2d(x, g, kernel_hw, strides, pads, precision=None,
+                    preferred_element_type=None) -> jax.Array:
+    """dL/dW [kh, kw, Cin, Cout] of a strided convolution (stride s, no dilation) as lax's
+    weight gradient of the same convolution rewritten at stride 1 (space-to-depth): the
+    padded input [B, Ho' * s, Wo' * s, Cin] -> [B, Ho', Wo', s * s * Cin], the kernel ->
+    ceil(k / s) taps of s * s * Cin channels, the taps beyond k dropped at the end. For few
+    input channels (the stem on RGB) XLA's own kernels run this far faster than the strided
+    weight gradient (docs/performance.md, "The stem's weight gradient")."""
+    (sh, sw), (kh, kw) = strides, kernel_hw
+    b, h, w, cin = x.shape
+    _, ho, wo, cout = g.shape
+    qh, qw = -(-kh // sh), -(-kw // sw)
+    hp, wp = (ho - 1 + qh) * sh, (wo - 1 + qw) * sw  # the padded rows the output reads
+    (top, _), (left, _) = pads
+    zero = jnp.zeros((), x.dtype)
+    # lax.pad crops where the high padding is negative: rows no output reads.
+    xp = lax.pad(x, zero, ((0, 0, 0), (top, hp - h - top, 0), (left, wp - w - left, 0),
+                           (0, 0, 0)))
+    xs = xp.reshape(b, hp // sh, sh, wp // sw, sw, cin).transpose(0, 1, 3, 2, 4, 5)
+    xs = xs.reshape(b, hp // sh, wp // sw, sh * sw * cin)
+    k0 = jnp.zeros((qh, qw, sh * sw * cin, cout), x.dtype)  # linear in it: the value is unused
+    _, vjp_w = jax.vjp(lambda k: _plain_conv(xs, k, (1, 1), ((0, 0), (0, 0)), (1, 1),
+                                             precision, preferred_element_type), k0)
+    (d,) = vjp_w(g)
+    d = d.reshape(qh, qw, sh, sw, cin, cout).transpose(0, 2, 1, 3, 4, 5)
+    return d.reshape(qh * sh, qw * sw, cin, cout)[:kh, :kw]
+
+
 def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None):
     """dL/dW [kh, kw, Cin, Cout] (float32) of a convolution from its input x [B, H, W, Cin]
     and output gradient g [B, Ho, Wo, Cout], as plain matrix products: one im2col product
@@ -173,6 +201,9 @@ class Plan(NamedTuple):
 
 XLA_PLAN = Plan("xla", "xla", "xla")
 PASS_FORMS = ("xla", *conv_matmul.FORMS)
+# Weight-gradient forms: also "s2d", lax's at stride 1 after space-to-depth (strided
+# convolutions without dilation only; weight_grad_s2d).
+DW_FORMS = (*PASS_FORMS, "s2d")
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
@@ -206,6 +237,9 @@ def _core_bwd(strides, pads, dilation, precision, preferred_element_type, plan, 
         _, vjp_w = jax.vjp(lambda b: _plain_conv(
             x, b, strides, pads, dilation, precision, preferred_element_type), w)
         (dw,) = vjp_w(g)
+    elif plan.dw == "s2d":
+        dw = weight_grad_s2d(x, g, w.shape[:2], strides, pads, precision,
+                             preferred_element_type)
     else:
         dw = conv_matmul.weight_grad(x, g, w.shape[:2], strides, pads, dilation, precision,
                                      plan.dw)
@@ -277,7 +311,7 @@ def _product_forward(g: Geometry) -> str:
 
 def measured_plan(g: Geometry) -> Plan:
     """auto on CPU: per pass, the form measured fastest for this geometry
-    (docs/performance.md, "Per convolution, every form")."""
+    (docs/performance.md, section `conv_impl="matmul"` and `"auto"`)."""
     return _measured_rule(g)
 
 
@@ -329,9 +363,13 @@ def conv_general_dilated_planned(
     plan = Plan(*planner(geo))
     if plan.passes == XLA_PLAN.passes:  # lax's own, no custom VJP around it
         return _plain_conv(lhs, rhs, strides, pads, dilation, precision, pet)
-    for part in plan.passes:
-        if part not in PASS_FORMS:
-            raise ValueError(f"plan {plan} for {geo}: {part!r} is not one of {PASS_FORMS}")
+    for i, part in enumerate(plan.passes):
+        forms = DW_FORMS if i == 2 else PASS_FORMS
+        if part not in forms:
+            raise ValueError(f"plan {plan} for {geo}: {part!r} is not one of {forms}")
+    if plan.dw == "s2d" and (strides == (1, 1) or dilation != (1, 1)):
+        raise ValueError(f"plan {plan} for {geo}: dw='s2d' is for strided convolutions "
+                         f"without kernel dilation (strides {strides}, dilation {dilation})")
     return _conv_core(lhs, rhs, strides, pads, dilation, precision, pet, plan)
 
 
@@ -380,8 +418,13 @@ def _measured_rule(g: Geometry) -> Plan:
     are fast except for many channels on few rows and for strided ones."""
     if g.kernel_hw == (1, 1):  # one plain product in every pass: 1.1-3.7x fwd/dx, 2.5-16x dw
         return Plan("im2col", "im2col", "im2col")
-    if g.cin <= IM2COL_MAX_CIN:  # the stem on RGB, CBAM's 2-channel 7x7: lax's throughout
-        return XLA_PLAN
+    if g.cin <= IM2COL_MAX_CIN:
+        # The stem on RGB: lax's forward and input gradient, and its strided weight gradient
+        # at stride 1 after space-to-depth (21.8 ms against 92-135 ms in every other form,
+        # with the train step's convolutions on XLA's own kernels: train.xla_ynnpack=auto;
+        # on YNNPACK it is 155 ms, docs/performance.md "The stem's weight gradient").
+        # CBAM's 2-channel 7x7 (stride 1): lax's throughout.
+        return Plan("xla", "xla", "s2d") if g.strides != (1, 1) else XLA_PLAN
     strided = g.strides != (1, 1)
     n = g.rows
     # An output map smaller than the kernel (P7 at 160x512: 2x4) sends XLA's forward and
