@@ -328,51 +328,35 @@ def _snapshot(folder):
     return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
-def test_evaluate_data_reads_a_generated_set_and_never_regenerates_it(trained_run, tmp_path):
+def test_evaluate_data_reads_a_generated_set_and_never_regenerates_it(evaluated, tmp_path):
     """evaluate.py --data OTHER on a run trained on generated scenes reads OTHER as KITTI, as
     train.py's --data does; before, it kept data.dataset=synthetic and regenerated OTHER in
-    place with the run's settings (a x0.6-camera test set became in-domain scenes). Pointing
-    data.root of the run's synthetic config at a set made with other settings is refused,
-    and nothing in that folder changes."""
+    place with the run's settings (a x0.6-camera test set became in-domain scenes). Its
+    results go beside the run's own (RUN/eval_test/results.json is the run's test result,
+    for train.py and the sweep): eval_test_1, said in the log; evaluating the same thing
+    again refreshes its own folder. Pointing data.root of the run's synthetic config at a
+    set made with other settings is refused, and nothing in that folder changes."""
     from distinajax.data import synthetic
     from distinajax.data.records import DatasetError
     from distinajax.evaluation.runner import evaluate_run
 
-    workdir, _ = trained_run
+    workdir, _, saved, _ = evaluated
+    own = (workdir / "eval_test" / "results.json").read_text()
     other = tmp_path / "other_camera"
     synthetic.generate(other, frames=10, seed=17)
     before = _snapshot(other)
-    results = evaluate_run(workdir, split="test", data_root=str(other),
-                           out_dir=tmp_path / "eval_other", log=lambda s: None)
+    logs: list[str] = []
+    results = evaluate_run(workdir, split="test", data_root=str(other), log=logs.append)
     assert _snapshot(other) == before
-    test_ids = (other / "test.txt").read_text().split()
-    assert results["run"]["frames"] == len(test_ids)
+    assert results["run"]["frames"] == len((other / "test.txt").read_text().split())
+    assert (workdir / "eval_test" / "results.json").read_text() == own
+    moved = json.loads((workdir / "eval_test_1" / "results.json").read_text())
+    assert moved["run"]["data"]["root"] == str(other)
+    assert any("holds another evaluation" in line for line in logs)
+    evaluate_run(workdir, split="test", data_root=str(other), log=logs.append)  # refreshed
+    assert not (workdir / "eval_test_2").exists()
     with pytest.raises(DatasetError, match="evaluation does not replace it") as err:
         evaluate_run(workdir, split="test", overrides=[f"data.root={other}"],
                      out_dir=tmp_path / "eval_refused", log=lambda s: None)
     assert f"--data {other}" in str(err.value)
     assert _snapshot(other) == before
-
-
-def test_evaluate_never_overwrites_another_evaluations_results(trained_run, tmp_path):
-    """RUN/eval_test/results.json is the run's test result (train.py, the sweep). Evaluating
-    other data into the default folder writes eval_test_1 and says so; evaluating the same
-    thing again refreshes its own folder."""
-    from distinajax.data import synthetic
-    from distinajax.evaluation.runner import evaluate_run
-
-    workdir, _ = trained_run
-    evaluate_run(workdir, split="test", log=lambda s: None)
-    own = (workdir / "eval_test" / "results.json").read_text()
-    other = tmp_path / "other"
-    synthetic.generate(other, frames=10, seed=18)
-    logs: list[str] = []
-    evaluate_run(workdir, split="test", data_root=str(other), log=logs.append)
-    assert (workdir / "eval_test" / "results.json").read_text() == own
-    moved = json.loads((workdir / "eval_test_1" / "results.json").read_text())
-    assert moved["run"]["data"]["root"] == str(other)
-    assert any("holds another evaluation" in line for line in logs)
-    evaluate_run(workdir, split="test", log=logs.append)  # the same evaluation: refreshed
-    assert not (workdir / "eval_test_2").exists()
-    assert json.loads((workdir / "eval_test" / "results.json").read_text())["run"]["data"] \
-        == json.loads(own)["run"]["data"]
