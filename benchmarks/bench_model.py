@@ -475,6 +475,9 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
         if st != (1, 1):  # lax's weight gradient at stride 1 after space-to-depth
             fns["dw", "s2d"] = (jax.jit(lambda x, w, g, st=st, p=p: conv_impl.weight_grad_s2d(
                 x, g, w.shape[:2], st, p)), (x, w, g))
+        else:  # one product over the shifts of the output gradient
+            fns["dw", "gcol"] = (jax.jit(lambda x, w, g, p=p: conv_impl.weight_grad_gcol(
+                x, g, w.shape[:2], p, DIL)), (x, w, g))
         # fwd / dx / dw compile as the train step does, "infer" (the forward alone) as
         # predict's forward does (train.xla_scheduler / xla_ynnpack), plus any --xla-option.
         for form in conv_impl.PASS_FORMS:
@@ -503,7 +506,8 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
                                              for f in conv_impl.PASS_FORMS)
                       for part in ("fwd", "dx", "dw", "infer"))
             + "  ms (xla/im2col/taps)"
-            + (f", dw s2d {rec['dw_s2d_ms']:.1f}" if "dw_s2d_ms" in rec else "")
+            + "".join(f", dw {f} {rec[f'dw_{f}_ms']:.1f}" for f in ("s2d", "gcol")
+                      if f"dw_{f}_ms" in rec)
             + f"; measured plan {rec['measured_plan']}")
     tot["best_per_pass"] = best
     return rows, tot, copts

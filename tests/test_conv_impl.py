@@ -218,6 +218,34 @@ def test_s2d_weight_gradient_matches_lax(case):
             bad(x, w, strides, "SAME", rhs_dilation=dil, dimension_numbers=DIMS)
 
 
+@pytest.mark.parametrize("case", [(3, ((1, 1), (1, 1)), 1, 8, 9), (5, ((2, 1), (0, 3)), 1, 5, 4),
+                                  (3, ((2, 2), (2, 2)), 2, 4, 3), (3, ((-1, 1), (1, 0)), 1, 3, 2)],
+                         ids=["3x3", "5x5-asym", "dilated", "negative-pad"])
+def test_gcol_weight_gradient_matches_lax(case):
+    """dw="gcol" (one product of the padded input with the k*k shifts of the output
+    gradient) equals lax's weight gradient to float32 round-off: 3x3 and 5x5, asymmetric
+    and negative padding, kernel dilation, even and odd sizes; stride 2 is refused."""
+    k, pads, dil, cin, cout = case
+    plan = conv_impl.Plan("xla", "xla", "gcol")
+    fn = functools.partial(conv_impl.conv_general_dilated_planned, window_strides=(1, 1),
+                           padding=pads, rhs_dilation=(dil, dil), dimension_numbers=DIMS,
+                           planner=lambda g: plan)
+
+    def ref(x, w):
+        return lax.conv_general_dilated(x, w, (1, 1), pads, rhs_dilation=(dil, dil),
+                                        dimension_numbers=DIMS)
+
+    for size in ((17, 22), (16, 16)):
+        x, w = _data(9, 2, *size, k, cin, cout)
+        probe = jnp.asarray(np.random.default_rng(4).normal(size=ref(x, w).shape),
+                            jnp.float32)
+        for a, b in zip(_grads(fn, x, w, probe), _grads(ref, x, w, probe), strict=True):
+            _close(a, b)
+    with pytest.raises(ValueError, match="gcol"):
+        functools.partial(conv_impl.conv_general_dilated_planned, planner=lambda g: plan)(
+            x, w, (2, 2), "SAME", dimension_numbers=DIMS)
+
+
 def test_measured_rule():
     """auto's CPU rule on the cases it was measured on (docs/performance.md)."""
     G, P = conv_impl.Geometry, conv_impl.Plan
@@ -235,6 +263,11 @@ def test_measured_rule():
     # forward in inference too (no Plan.infer: measured faster in the whole model)
     p3 = conv_impl.measured_plan(G(1, (40, 128), (3, 3), 256, 256, (1, 1), "float32"))
     assert p3 == P("xla", "xla", "taps") and p3.primal == "xla"
+    # the heads' output layers at P3 (256 -> 9 / 36): one product over dy's shifts; 72
+    # output channels keep the per-tap products
+    for cout, dw in ((9, "gcol"), (36, "gcol"), (72, "taps")):
+        assert conv_impl.measured_plan(G(1, (40, 128), (3, 3), 256, cout, (1, 1),
+                                         "float32")) == P("xla", "xla", dw)
     # a map smaller than the kernel (P7 at 160x512): no lax forward or input gradient
     assert conv_impl.measured_plan(G(8, (2, 4), (3, 3), 256, 256, (1, 1), "float32")) == \
         P("taps", "taps", "im2col")

@@ -168,6 +168,33 @@ def weight_grad_s2d(x, g, kernel_hw, strides, pads, precision=None,
     return d.reshape(qh * sh, qw * sw, cin, cout)[:kh, :kw]
 
 
+def weight_grad_gcol(x, g, kernel_hw, pads, dilation, precision=None) -> jax.Array:
+    """dL/dW [kh, kw, Cin, Cout] of a stride-1 convolution as ONE product over the padded
+    input: dW = Xp^T @ Gp, where Gp [B * Hp * Wp, kh * kw * Cout] holds the k*k shifts of the
+    output gradient (Gp[u, (i, j, o)] = g[u - (i, j) * dilation, o], zero outside). The patch
+    matrix is built from g, not x, so it is small when Cout is (the heads' output layers:
+    256 -> 9 / 36), and x is read once instead of k*k times. P3's 3x3 256 -> 9 weight
+    gradient: 4.1 ms against 14.9 for the per-tap products (docs/performance.md, "The
+    output layers' weight gradient")."""
+    (kh, kw), (dh, dw) = kernel_hw, dilation
+    b = x.shape[0]
+    cout = g.shape[-1]
+    zero = jnp.zeros((), x.dtype)
+    xp = lax.pad(x, zero, ((0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)))
+    _, hp, wp, cin = xp.shape
+    _, ho, wo, _ = g.shape
+    eh, ew = (kh - 1) * dh, (kw - 1) * dw  # hp - ho, wp - wo
+    gz = lax.pad(g.astype(x.dtype), zero, ((0, 0, 0), (eh, hp - ho, 0), (ew, wp - wo, 0),
+                                           (0, 0, 0)))
+    shifts = [lax.slice(gz, (0, eh - i * dh, ew - j * dw, 0),
+                        (b, eh - i * dh + hp, ew - j * dw + wp, cout))
+              for i in range(kh) for j in range(kw)]
+    gp = jnp.concatenate(shifts, axis=-1).reshape(b * hp * wp, kh * kw * cout)
+    d = lax.dot_general(xp.reshape(b * hp * wp, cin), gp, (((0,), (0,)), ((), ())),
+                        precision=precision, preferred_element_type=jnp.float32)
+    return d.reshape(cin, kh, kw, cout).transpose(1, 2, 0, 3)
+
+
 def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None):
     """dL/dW [kh, kw, Cin, Cout] (float32) of a convolution from its input x [B, H, W, Cin]
     and output gradient g [B, Ho, Wo, Cout], as plain matrix products: one im2col product
@@ -202,8 +229,9 @@ class Plan(NamedTuple):
 XLA_PLAN = Plan("xla", "xla", "xla")
 PASS_FORMS = ("xla", *conv_matmul.FORMS)
 # Weight-gradient forms: also "s2d", lax's at stride 1 after space-to-depth (strided
-# convolutions without dilation only; weight_grad_s2d).
-DW_FORMS = (*PASS_FORMS, "s2d")
+# convolutions without dilation only; weight_grad_s2d), and "gcol", one product over the
+# shifts of the output gradient (stride 1 only; weight_grad_gcol).
+DW_FORMS = (*PASS_FORMS, "s2d", "gcol")
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
@@ -237,6 +265,8 @@ def _core_bwd(strides, pads, dilation, precision, preferred_element_type, plan, 
         _, vjp_w = jax.vjp(lambda b: _plain_conv(
             x, b, strides, pads, dilation, precision, preferred_element_type), w)
         (dw,) = vjp_w(g)
+    elif plan.dw == "gcol":
+        dw = weight_grad_gcol(x, g, w.shape[:2], pads, dilation, precision)
     elif plan.dw == "s2d":
         dw = weight_grad_s2d(x, g, w.shape[:2], strides, pads, precision,
                              preferred_element_type)
@@ -370,6 +400,9 @@ def conv_general_dilated_planned(
     if plan.dw == "s2d" and (strides == (1, 1) or dilation != (1, 1)):
         raise ValueError(f"plan {plan} for {geo}: dw='s2d' is for strided convolutions "
                          f"without kernel dilation (strides {strides}, dilation {dilation})")
+    if plan.dw == "gcol" and strides != (1, 1):
+        raise ValueError(f"plan {plan} for {geo}: dw='gcol' is for stride-1 convolutions "
+                         f"(strides {strides})")
     return _conv_core(lhs, rhs, strides, pads, dilation, precision, pet, plan)
 
 
@@ -432,8 +465,11 @@ def _measured_rule(g: Geometry) -> Plan:
     tiny = min(g.out_hw) < min(g.kernel_hw)
     fwd = "taps" if tiny or (strided and n >= 80) or g.cin >= 512 else "xla"
     dx = "taps" if tiny or (strided and g.cin >= 128) or g.cin >= 512 else "xla"
-    # Few rows: one long-K product; many rows: one product per tap (1.3-2.2x XLA's).
-    dw = "im2col" if n <= 400 else "taps"
+    # Few rows: one long-K product; many rows: one product per tap (1.3-2.2x XLA's); few
+    # output channels at stride 1 (the heads' 256 -> 9 / 36 output layers): one product over
+    # the shifts of the output gradient, 2-3.6x the taps (4.1 / 14.9 ms and 9.3 / 20.1 ms at
+    # P3; 72 channels there lose, 39.5 / 25.6).
+    dw = "im2col" if n <= 400 else "gcol" if not strided and g.cout <= 36 else "taps"
     # Inference runs the training forward (no Plan.infer). Product forwards for inference
     # were the rule from 2026-12-19 until a benchmark flaw was found: measured in a process
     # whose glibc handed every freed buffer straight back to the OS, they looked 4-18 %
