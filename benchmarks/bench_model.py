@@ -64,6 +64,7 @@ from distinajax import xla_options  # noqa: E402
 from distinajax.anchors import AnchorGenerator  # noqa: E402
 from distinajax.decode import make_decode_fn  # noqa: E402
 from distinajax.evaluation.postprocess import to_detections  # noqa: E402
+from distinajax.hardware import cpu_identity  # noqa: E402
 from distinajax.losses import make_detection_loss  # noqa: E402
 from distinajax.matching import Matcher  # noqa: E402
 from distinajax.models import conv_impl  # noqa: E402
@@ -575,6 +576,7 @@ def main() -> None:
         "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
         "host": platform.node(),
         "cpu": _cpu_model(),
+        "cpu_identity": cpu_identity(),  # family, model and the vector/matrix flags
         "cpus": os.cpu_count(),
         "device": f"{dev.platform} ({dev.device_kind})",
         "jax": jax.__version__,

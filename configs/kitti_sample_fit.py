@@ -38,7 +38,7 @@ def get_config() -> Config:
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),
         data=DataConfig(dataset="kitti", root="", min_side=608, max_side=1024,
                         canvas=(320, 1024), max_boxes=32, max_ignore=16, hflip_prob=0.0,
-                        workers=0),
+                        workers=0, allow_split_overlap=True),  # train = val = test
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=30,
                           clip_norm=0.1),
         train=TrainConfig(seed=16, batch_size=2, epochs=40, eval_every_epochs=10,

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from distinajax import config as config_lib
 from distinajax.errors import cli_entry
+from distinajax.runs.run_folder import RunFolder
 
 
 def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
@@ -25,7 +26,10 @@ def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
     cfg = config_lib.apply_overrides(cfg, args.set or [])
     from distinajax.data.datasets import classes_from_data
 
-    return classes_from_data(cfg)  # a CSV class list sets data.classes and num_classes
+    # a CSV class list sets data.classes and num_classes; a num_classes given with --set
+    # must agree with them (whatever its value, so the default's 8 too)
+    given = any(item.split("=", 1)[0].strip() == "model.num_classes" for item in args.set or [])
+    return classes_from_data(cfg, num_classes_given=given or None)
 
 
 @cli_entry("train.py")
@@ -37,7 +41,9 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--workdir", default=None, help="run directory (default runs/<config>)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a config field (repeatable)")
-    p.add_argument("--data", default=None, help="dataset root (KITTI layout or CSV file)")
+    p.add_argument("--data", default=None,
+                   help="dataset root (KITTI layout), or a .csv annotations file (read with "
+                        "data.dataset=csv; the class list from data.csv_classes)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --workdir from its latest checkpoint")
     p.add_argument("--overwrite", action="store_true",
@@ -66,6 +72,10 @@ def train_main(argv: list[str] | None = None) -> int:
 
     if jax.process_index() > 0:  # several processes: process 0 reports
         return 0
+    if summary.get("already_finished"):
+        results = RunFolder(workdir).eval_dir("test") / "results.json"
+        if args.no_eval or results.exists():  # nothing trained: nothing to evaluate anew
+            return 0
     v = summary.get("last_validation", {})
     best = summary["best"]
     print(f"done: {summary['steps']} steps; last validation mAP {v.get('val/mAP')}, "
@@ -88,7 +98,8 @@ def evaluate_main(argv: list[str] | None = None) -> int:
     p.add_argument("--workdir", required=True, help="the run directory of train.py")
     p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
     p.add_argument("--split", default="test", help="train, val or test")
-    p.add_argument("--data", default=None, help="override the dataset root")
+    p.add_argument("--data", default=None,
+                   help="override the dataset root (KITTI layout, or a .csv annotations file)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override an eval.* field or where the data is (data.root, "
                         "data.split_dir, ...; config.EVAL_OVERRIDES), repeatable")

@@ -9,8 +9,8 @@ error lists the valid values.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
+import math
 import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from distinajax.errors import UsageError
+from distinajax.presets import PresetError, get_config_value, short_repr
+from distinajax.presets import known_presets as known_presets  # where it always was
 
 KITTI_CLASSES = (
     "Car",
@@ -75,7 +77,15 @@ def _check_choice(section: str, name: str, value: Any, choices: Sequence[Any]) -
 
 def _check_range(section: str, obj: Any, rules: Mapping[str, str]) -> None:
     """rules: field -> one of '>0', '>=0', '>=1', '[0,1]', '(0,1]', '(0,1)', applied to a
-    number or to every element of a tuple. The message names the field and the range."""
+    number or to every element of a tuple. The message names the field and the range.
+    First, any float of `obj` that is not finite is an error, ruled or not (every section
+    calls this): `inf` passes '>0' and would train on, `nan` fails every rule unclearly."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if any(isinstance(v, float) and not math.isfinite(v)
+               for v in (value if isinstance(value, tuple) else (value,))):
+            raise ConfigError(f"{section}.{f.name}={value!r} is not a finite number; give a "
+                              "finite value")
     tests: dict[str, Callable[[float], bool]] = {
         ">0": lambda v: v > 0, ">=0": lambda v: v >= 0, ">=1": lambda v: v >= 1,
         "[0,1]": lambda v: 0 <= v <= 1, "(0,1]": lambda v: 0 < v <= 1,
@@ -242,6 +252,9 @@ class DataConfig:
     train_split: str = "train"
     val_split: str = "val"
     test_split: str = "test"
+    # The train split may share frames with val/test only on purpose (fitting the same
+    # frames); otherwise a score on trained frames would pass for one on new frames.
+    allow_split_overlap: bool = False
     min_side: int = 608
     max_side: int = 1024
     canvas: tuple[int, int] = (320, 1024)  # (H, W) every image is padded to
@@ -414,8 +427,12 @@ def validate_for_training(config: Config) -> None:
 def with_data_root(config: Config, root: str) -> Config:
     """`--data ROOT` of train.py and evaluate.py: read ROOT. A synthetic preset then reads it
     as KITTI (the generator's sets are in KITTI's layout); KITTI and CSV configs keep their
-    kind. Never a generator's output folder: `--data` names data to read."""
-    kind = "kitti" if config.data.dataset == "synthetic" else config.data.dataset
+    kind. A `.csv` file is CSV annotations (data.dataset=csv, its class list from
+    data.csv_classes). Never a generator's output folder: `--data` names data to read."""
+    if str(root).lower().endswith(".csv"):
+        kind = "csv"
+    else:
+        kind = "kitti" if config.data.dataset == "synthetic" else config.data.dataset
     return replace(config, data={"root": str(root), "dataset": kind})
 
 
@@ -501,10 +518,10 @@ def _coerce(text: str, annotation: Any, where: str) -> Any:
 # then give wrong boxes and distances without an error.
 EVAL_OVERRIDES = (
     "data.dataset", "data.root", "data.csv_classes", "data.cache_dir", "data.split_dir",
-    "data.train_split", "data.val_split", "data.test_split", "data.class_map",
-    "data.default_focal", "data.max_boxes", "data.max_ignore", "data.workers",
-    "data.worker_buffer", "model.conv_impl", "model.dtype", "train.xla_scheduler",
-    "train.xla_ynnpack",
+    "data.train_split", "data.val_split", "data.test_split", "data.allow_split_overlap",
+    "data.class_map", "data.default_focal", "data.max_boxes", "data.max_ignore",
+    "data.workers", "data.worker_buffer", "model.conv_impl", "model.dtype",
+    "train.xla_scheduler", "train.xla_ynnpack",
 )
 
 
@@ -582,10 +599,9 @@ def from_dict(data: Mapping[str, Any]) -> Config:
 
 def save(config: Config, path: str | Path) -> None:
     """Writes config.json atomically (a kill never leaves half a file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    from distinajax.files import atomic_write_text
+
+    atomic_write_text(path, json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
 
 
 def load(path: str | Path) -> Config:
@@ -608,35 +624,17 @@ def load(path: str | Path) -> Config:
         raise ConfigError(f"{path}: invalid config ({e})") from None
 
 
-def known_presets() -> list[str]:
-    """Names of the presets shipped in the `configs` package."""
-    import importlib.resources
-
-    root = importlib.resources.files("configs")
-    return sorted(p.name[:-3] for p in root.iterdir()
-                  if p.name.endswith(".py") and not p.name.startswith("_"))
-
-
 def load_preset(name_or_path: str) -> Config:
     """Calls `get_config()` of the preset `configs.<name>` (installed with the package, so
-    any install has them) or of a `.py` file given by path."""
-    path = Path(name_or_path)
-    if path.suffix == ".py":
-        if not path.exists():
-            raise ConfigError(f"config file {path} not found")
-        spec = importlib.util.spec_from_file_location(f"distinajax_preset_{path.stem}", path)
-        assert spec and spec.loader
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    else:
-        try:
-            module = importlib.import_module(f"configs.{name_or_path}")
-        except ModuleNotFoundError as e:
-            if e.name not in (f"configs.{name_or_path}", "configs") and not (
-                    e.name and f"configs.{name_or_path}".startswith(e.name + ".")):
-                raise  # the preset exists but imports something missing: a real error
-            raise ConfigError(f"config preset {name_or_path!r} not found; known presets: "
-                              f"{known_presets()} (or give a path to a .py file)") from None
-    if not callable(getattr(module, "get_config", None)):
-        raise ConfigError(f"config {name_or_path!r} has no get_config() function")
-    return module.get_config()
+    any install has them) or of a `.py` file given by path (`distinajax.presets`). A file
+    that does not compile, raises, or returns no Config is a ConfigError naming it."""
+    try:
+        config, where = get_config_value(name_or_path)
+    except PresetError as e:
+        raise ConfigError(str(e)) from None
+    if not isinstance(config, Config):
+        raise ConfigError(
+            f"{where}: get_config() returned {type(config).__name__} {short_repr(config)}, "
+            "not a distinajax.config.Config; return one, e.g. "
+            "config.replace(config.load_preset('quickstart'), train={'epochs': 5})")
+    return config

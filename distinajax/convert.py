@@ -134,6 +134,11 @@ def _source_path(args: argparse.Namespace, log) -> Path:
     return weights_lib.resolve(args.src, depth, log=log)
 
 
+def _entries(folder: Path) -> list[Path]:
+    """What `folder` holds (sorted), [] when it is absent or empty."""
+    return sorted(folder.iterdir()) if folder.is_dir() else []
+
+
 def import_main(argv: Sequence[str], log=print) -> int:
     args = _import_parser().parse_args(list(argv))
     from distinajax.interop.torch_import import (
@@ -146,10 +151,15 @@ def import_main(argv: Sequence[str], log=print) -> int:
     from distinajax.runs.folder import save_converted
 
     out = Path(args.out)
-    ckpts = out / "checkpoints"
-    if ckpts.exists() and any(ckpts.iterdir()) and not args.overwrite:
-        print(f"error: {ckpts} already holds checkpoints; choose another --out or pass "
-              "--overwrite", file=sys.stderr)
+    # Anything already in --out may be the user's (a config.json of their own, a run): the
+    # conversion writes only into a new or empty folder, or moves the old one aside.
+    held = _entries(out)
+    if held and not args.overwrite:
+        print(f"error: {out} is not empty (holds {held[0].name}"
+              f"{f' and {len(held) - 1} more' if len(held) > 1 else ''}); convert writes "
+              "only into a new or empty folder: choose another --out, or pass --overwrite "
+              f"to move {out} aside to {out.name}.replaced-TIME (nothing is deleted)",
+              file=sys.stderr)
         return 2
     try:
         src = _source_path(args, log)
@@ -168,10 +178,10 @@ def import_main(argv: Sequence[str], log=print) -> int:
             sd, model_variables(cfg, abstract=True), mode=mode, dont_load=args.dont_load,
             strict=not args.non_strict, source=str(args.src),
             fresh_init=lambda: model_variables(cfg))
-        if args.overwrite and (ckpts.exists() or (out / "config.json").exists()):
+        if args.overwrite and held:
             # only after the conversion worked; moved, never deleted (it may be a training
             # run's folder with its best checkpoint)
-            from distinajax.training.workdir import move_aside
+            from distinajax.files import move_aside
 
             log(f"--overwrite: moved the previous {out} to {move_aside(out)}")
         save_converted(out, variables, cfg, report)

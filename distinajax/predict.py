@@ -52,6 +52,7 @@ import numpy as np
 from distinajax.anchors import AnchorGenerator
 from distinajax.config import NMS_SETTINGS
 from distinajax.data.focal_sources import check_focal, read_sidecar_focal
+from distinajax.data.images import link_problem
 from distinajax.data.pipeline import preprocess_image
 from distinajax.data.records import DataFormatError
 from distinajax.decode import make_decode_fn
@@ -84,22 +85,27 @@ def collect_inputs(inputs: Sequence[str]) -> list[Path]:
     """Expands files, folders and glob patterns into a list of image/video paths.
 
     Order: as given, folders and globs sorted; duplicates dropped. Raises FileNotFoundError
-    for an input that names nothing, ValueError for a file of an unknown kind.
+    for an input that names nothing (or a symlink that leads to no file), ValueError for a
+    file of an unknown kind. A folder's image or video link that leads to no file is kept,
+    so that reading it reports it by name.
     """
     out: list[Path] = []
     seen: set[Path] = set()
 
     def add(path: Path) -> None:
-        key = path.resolve()
+        key = path.absolute() if link_problem(path) else path.resolve()  # a loop: no target
         if key not in seen:
             seen.add(key)
             out.append(path)
 
     for item in inputs:
         path = Path(item).expanduser()
+        problem = link_problem(path)
+        if problem:
+            raise FileNotFoundError(f"{path}: {problem}")
         if path.is_dir():
             for p in sorted(path.iterdir()):
-                if p.is_file() and (is_image(p) or is_video(p)):
+                if (p.is_file() or p.is_symlink()) and (is_image(p) or is_video(p)):
                     add(p)
         elif path.is_file():
             if not (is_image(path) or is_video(path)):
@@ -115,6 +121,11 @@ def collect_inputs(inputs: Sequence[str]) -> list[Path]:
             for m in matches:
                 add(m)
     return out
+
+
+def unreadable_image(path: Path) -> str:
+    """Why an image could not be read: the symlink's problem, or that it does not decode."""
+    return link_problem(path) or "cannot read or decode the image"
 
 
 def read_image_bgr(path: Path) -> np.ndarray | None:
@@ -372,7 +383,7 @@ def predict_images(
         for p in chunk:
             bgr = read_image_bgr(p)
             if bgr is None:
-                errors.append(f"{p}: cannot read or decode the image")
+                errors.append(f"{p}: {unreadable_image(p)}")
                 log(f"warning: {errors[-1]}; skipped")
                 continue
             loaded.append((p, bgr))
@@ -501,7 +512,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not paths:
-        print("error: no images or videos in the inputs", file=sys.stderr)
+        print(f"error: {', '.join(args.inputs)}: no images ({', '.join(IMAGE_SUFFIXES)}) or "
+              f"videos ({', '.join(VIDEO_SUFFIXES)}) in {'it' if len(args.inputs) == 1 else 'them'}"
+              "; give image or video files, a folder of them or a quoted glob pattern",
+              file=sys.stderr)
         return 2
     checkpoint: str | int = int(args.checkpoint) if args.checkpoint.isdigit() else args.checkpoint
     try:

@@ -30,6 +30,7 @@ from typing import Any
 from distinajax import config as config_lib
 from distinajax.config import Config
 from distinajax.errors import cli_entry
+from distinajax.files import atomic_write, atomic_write_text
 
 COLUMNS = ("mAP", "MAE", "MRE", "RMSE", "RMSLE")
 
@@ -132,7 +133,7 @@ def run_row(cfg: Config, workdir: Path, log: Callable[[str], None]) -> dict:
         log(f"  {workdir.name}: its folder held a run of another config (key {old}); "
             f"moved it to {aside}, training this config anew")
     workdir.mkdir(parents=True, exist_ok=True)
-    key_file.write_text(key + "\n")
+    atomic_write_text(key_file, key + "\n")
     if results_file.exists():
         log(f"  {workdir.name}: done before, reusing {results_file}")
         return json.loads(results_file.read_text())
@@ -141,8 +142,8 @@ def run_row(cfg: Config, workdir: Path, log: Callable[[str], None]) -> dict:
     train_and_evaluate(cfg, workdir, resume=resume, log=log)
     results = evaluate_run(workdir, checkpoint="best", split="test", log=log)
     results["wall_seconds"] = time.time() - t0
-    (workdir / "eval_test" / "results.json").write_text(
-        json.dumps({k: v for k, v in results.items() if k != "pr_curves"}, indent=2) + "\n")
+    atomic_write_text(workdir / "eval_test" / "results.json", json.dumps(
+        {k: v for k, v in results.items() if k != "pr_curves"}, indent=2) + "\n")
     return results
 
 
@@ -254,8 +255,8 @@ def render_table(spec: dict, rows: list[tuple[str, dict, dict | None]], scale: s
 
 def write_rendered(md_text: str, csv_rows: list[list[str]], md: Path, csv_path: Path) -> None:
     md.parent.mkdir(parents=True, exist_ok=True)
-    md.write_text(md_text)
-    with csv_path.open("w", newline="") as f:
+    atomic_write_text(md, md_text)
+    with atomic_write(csv_path, "w", newline="") as f:
         csv.writer(f).writerows(csv_rows)
 
 

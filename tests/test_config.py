@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 
 import pytest
 
@@ -102,3 +103,109 @@ def test_presets_load_from_the_installed_package_not_the_checkout_layout(tmp_pat
     assert "tiny configs" in out.stdout and "distinanet" in out.stdout
     with pytest.raises(config_lib.ConfigError, match="known presets"):
         config_lib.load_preset("no_such_preset")
+
+
+# ---------------------------------------------------------------------------------------------
+# Config files given by path, non-finite numbers, --data of a CSV file
+
+
+def _train_error(capsys, argv: list[str]) -> tuple[int, str]:
+    """train.py's exit code and its one stderr line (no traceback)."""
+    from distinajax.cli import train_main
+
+    code = train_main(argv)
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err and len(lines) == 1, err
+    return code, lines[0]
+
+
+def test_config_file_with_a_syntax_error_is_one_line_naming_file_and_line(tmp_path, capsys):
+    path = tmp_path / "mine.py"
+    path.write_text("from distinajax.config import Config\n\ndef get_config(:\n    return 1\n")
+    with pytest.raises(ConfigError, match=rf"^{path}:3: syntax error \(.+\)"):
+        config_lib.load_preset(str(path))
+    code, line = _train_error(capsys, ["--config", str(path), "--print-config"])
+    assert code == 2 and f"{path}:3: syntax error" in line
+
+
+def test_config_file_that_raises_names_the_file_line_and_exception(tmp_path, capsys):
+    path = tmp_path / "mine.py"
+    path.write_text("import os\nvalue = undefined_name + 1\n")
+    with pytest.raises(ConfigError, match=rf"^{path}:2: .*NameError.*undefined_name"):
+        config_lib.load_preset(str(path))
+    # raised inside get_config(): the line in the user's file, not in distinajax
+    path.write_text("from distinajax import config as c\n\n"
+                    "def get_config():\n    return c.replace(c.Config(), model={'colour': 1})\n")
+    with pytest.raises(ConfigError, match=rf"^{path}:4: .*unknown key.*colour"):
+        config_lib.load_preset(str(path))
+    code, line = _train_error(capsys, ["--config", str(path), "--print-config"])
+    assert code == 2 and f"{path}:4" in line and "colour" in line
+
+
+def test_get_config_returning_something_else_names_what_it_returned(tmp_path, capsys):
+    path = tmp_path / "mine.py"
+    path.write_text("def get_config():\n    return 42\n")
+    with pytest.raises(ConfigError, match=rf"{path}: get_config\(\) returned int 42, not a "
+                                          "distinajax.config.Config"):
+        config_lib.load_preset(str(path))
+    path.write_text("def get_config():\n    return {'model': 'x' * 500}\n")
+    with pytest.raises(ConfigError, match=r"returned dict \{'model': 'x") as info:
+        config_lib.load_preset(str(path))
+    assert len(str(info.value)) < 300  # the repr is shortened
+    code, line = _train_error(capsys, ["--config", str(path), "--print-config"])
+    assert code == 2 and "get_config() returned dict" in line
+
+
+def _float_fields() -> list[str]:
+    """section.key of every float-valued field (scalars and tuples of floats)."""
+    out = []
+    for section in config_lib.SECTIONS:
+        cls = type(getattr(config_lib.Config(), section))
+        for key, hint in typing.get_type_hints(cls).items():
+            if hint is float or float in typing.get_args(hint):
+                out.append(f"{section}.{key}")
+    return out
+
+
+@pytest.mark.parametrize("field", _float_fields())
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan"])
+def test_non_finite_values_are_refused_in_every_float_field(field, value):
+    hint = typing.get_type_hints(type(getattr(config_lib.Config(), field.split(".")[0])))[
+        field.split(".")[1]]
+    args = typing.get_args(hint)
+    text = value if hint is float or type(None) in args else ",".join(
+        [value] * (2 if args[-1] is not Ellipsis else 1))
+    with pytest.raises(ConfigError, match=rf"^{field.replace('.', '[.]')}=.*(finite|range)"):
+        config_lib.apply_overrides(config_lib.Config(), [f"{field}={text}"])
+
+
+def test_optim_learning_rate_inf_is_refused():
+    assert "optim.learning_rate" in _float_fields() and "data.scale_jitter" in _float_fields()
+    with pytest.raises(ConfigError, match=r"optim.learning_rate=inf is not a finite number"):
+        config_lib.apply_overrides(config_lib.Config(), ["optim.learning_rate=inf"])
+    with pytest.raises(ConfigError, match=r"anchors.ratios=.* is not a finite number"):
+        config_lib.replace(config_lib.Config(), anchors={"ratios": (1.0, float("inf"))})
+
+
+def test_data_of_a_csv_file_reads_it_as_csv(tmp_path):
+    ann = tmp_path / "ann.CSV"
+    cfg = config_lib.with_data_root(config_lib.load_preset("tiny"), str(ann))
+    assert (cfg.data.dataset, cfg.data.root) == ("csv", str(ann))
+    kitti = config_lib.with_data_root(config_lib.load_preset("tiny"), str(tmp_path))
+    assert (kitti.data.dataset, kitti.data.root) == ("kitti", str(tmp_path))
+    csv_cfg = config_lib.replace(config_lib.Config(), data={"dataset": "csv"})
+    assert config_lib.with_data_root(csv_cfg, str(tmp_path)).data.dataset == "csv"
+
+
+def test_train_data_of_a_csv_file_uses_its_class_list(tmp_path, capsys):
+    import json
+
+    from distinajax.cli import train_main
+
+    (tmp_path / "c.csv").write_text("Car,0\nCyclist,1\n")
+    assert train_main(["--config", "tiny", "--data", str(tmp_path / "ann.csv"), "--set",
+                       f"data.csv_classes={tmp_path / 'c.csv'}", "--print-config"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["data"]["dataset"] == "csv" and shown["data"]["classes"] == ["Car", "Cyclist"]
+    assert shown["model"]["num_classes"] == 2

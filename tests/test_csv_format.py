@@ -262,3 +262,15 @@ def test_unreadable_csv_is_reported(tmp_path):
     assert (info.value.path, info.value.field) == (str(ann), "row")
     with pytest.raises(ValueError, match="on_error"):
         read_csv_dataset(ann, cls, on_error="ignore")
+
+
+def test_symlink_loop_is_named_as_a_loop_not_a_missing_image(tmp_path):
+    ann, cls = dataset(tmp_path, ["images/a.png,10,5,50,30,Car,12.5",
+                                  "images/c.png,10,5,50,30,Car,12.5"])
+    loop = tmp_path / "images" / "c.png"
+    loop.symlink_to("c.png")
+    with pytest.raises(DataFormatError, match=r"c\.png: field 'image': is a symlink loop"):
+        read_csv_dataset(ann, cls)
+    frames, summary = read_csv_dataset(ann, cls, on_error="collect")
+    assert [f.frame_id for f in frames] == ["images/a.png"] and summary.rejected_frames == 1
+    assert "symlink loop" in summary.format() and "no image" not in summary.format()

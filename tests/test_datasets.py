@@ -205,7 +205,8 @@ def test_classes_from_csv_keep_the_reference_ids(tmp_path):
     (tmp_path / "split").mkdir()
     for name in ("train", "val", "test"):
         (tmp_path / "split" / f"{name}.txt").write_text("a.png\n")
-    data = config_lib.replace(resolved, data={"split_dir": str(tmp_path / "split")}).data
+    data = config_lib.replace(resolved, data={"split_dir": str(tmp_path / "split"),
+                                              "allow_split_overlap": True}).data
     frames, _ = load_splits(data, log=lambda s: None)
     assert frames["train"][0].labels.tolist() == [0, 4]  # label = id
     # A class list that disagrees with an explicit data.classes is an error, not a guess.
@@ -286,3 +287,74 @@ def test_a_run_keeps_the_split_it_trained_with(tmp_path):
                          log=logs.append, write_split_files=False)
     assert sum(len(v) for v in got.values()) == 20 and not list(other.glob("*.txt"))
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
+# ---------------------------------------------------------------------------------------------
+# Split files that share frames; image links that lead nowhere
+
+
+def _write_splits(folder: Path, split: dict[str, list[int]]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, ids in split.items():
+        (folder / f"{name}.txt").write_text("".join(f"{i:06d}\n" for i in ids))
+
+
+def test_train_frames_in_val_or_test_are_refused_unless_allowed(tmp_path):
+    from distinajax.data.splits import overlap_note
+
+    root = small_kitti(tmp_path / "kitti", 10)
+    _write_splits(tmp_path / "s", {"train": [0, 1, 2, 3, 4, 5], "val": [5, 6, 7],
+                                   "test": [3, 4, 8, 9]})
+    cfg = DataConfig(dataset="kitti", root=str(root), split_dir=str(tmp_path / "s"))
+    for splits in (("train", "val"), ("test",)):  # training, and evaluating the test split
+        with pytest.raises(DatasetError) as info:
+            load_splits(cfg, splits=splits, log=lambda s: None)
+        text = str(info.value)
+        assert str(tmp_path / "s" / "train.txt") in text and "test.txt" in text
+        assert "val.txt shares 1 frame" in text and "test.txt shares 2 frames" in text
+        assert "first: 000003, 000004" in text and "data.allow_split_overlap=true" in text
+    # a split named in the config counts as well (here val is train itself)
+    same = DataConfig(dataset="kitti", root=str(root), split_dir=str(tmp_path / "s"),
+                      val_split="train", test_split="train")
+    with pytest.raises(DatasetError, match="shares 6 frames"):
+        load_splits(same, splits=("train",), log=lambda s: None)
+    # other data than a run's own (evaluate.py --data): not the run's train split
+    _, info = load_splits(cfg, splits=("test",), log=lambda s: None, write_split_files=False)
+    assert info["split_overlap"] == {}
+    # allowed on purpose (fitting the same frames): read, and stated in the info
+    allowed = DataConfig(dataset="kitti", root=str(root), split_dir=str(tmp_path / "s"),
+                         allow_split_overlap=True)
+    frames, info = load_splits(allowed, log=lambda s: None)
+    assert [f.frame_id for f in frames["val"]] == ["000005", "000006", "000007"]
+    assert info["split_overlap"] == {"train&val": 1, "train&test": 2}
+    assert info["split_overlap_allowed"] is True
+    note = overlap_note(info)
+    assert note and "1 of the 3 val frames" in note and "2 of the 4 test frames" in note
+    # disjoint splits: nothing to state
+    _write_splits(tmp_path / "d", {"train": [0, 1, 2, 3], "val": [4, 5], "test": [6, 7]})
+    _, info = load_splits(DataConfig(dataset="kitti", root=str(root),
+                                     split_dir=str(tmp_path / "d")), log=lambda s: None)
+    assert info["split_overlap"] == {} and overlap_note(info) is None
+
+
+def test_the_sample_fit_preset_allows_its_train_equals_test_splits():
+    assert config_lib.load_preset("kitti_sample_fit").data.allow_split_overlap
+    assert not config_lib.load_preset("tiny").data.allow_split_overlap
+    config_lib.check_eval_overrides(["data.allow_split_overlap=true"])  # an older run's
+
+
+def test_symlink_loop_in_the_image_folder_is_named_as_such(tmp_path):
+    root = small_kitti(tmp_path / "kitti", 10)
+    _write_splits(root, {"train": [0, 1, 2, 3, 4, 5], "val": [6, 7], "test": [8, 9]})
+    loop = root / "image_2" / "000001.png"
+    loop.unlink()
+    loop.symlink_to(loop.name)  # points at itself
+    broken = root / "image_2" / "000002.png"
+    broken.unlink()
+    broken.symlink_to(tmp_path / "gone.png")
+    frames, info = load_splits(DataConfig(dataset="kitti", root=str(root)),
+                               on_error="collect", log=lambda s: None)
+    assert [f.frame_id for f in frames["train"]] == ["000000", "000003", "000004", "000005"]
+    problems = {p[0]: p[3] for p in info["summaries"]["train"].problems}
+    assert "symlink loop" in problems[str(loop)] and "no image" not in problems[str(loop)]
+    assert "broken symlink" in problems[str(broken)] and "gone.png" in problems[str(broken)]

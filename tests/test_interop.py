@@ -806,6 +806,27 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     assert (out / "config.json").exists() and any((out / "checkpoints").iterdir())
 
 
+def test_convert_refuses_a_folder_holding_the_users_files(tmp_path, capsys):
+    """Before, `convert --out DIR` replaced the user's own DIR/config.json, exit 0."""
+    from distinajax import convert
+
+    imagenet = random_state_dict(tv_resnet_shapes(18), np.random.default_rng(17))
+    src = write_pth(tmp_path / "resnet18-imagenet.pth", imagenet)
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "config.json").write_text('{"my": "settings"}\n')
+    argv = [str(src), "--out", str(out), "--config", "tiny", "--norm", "frozen"]
+    assert convert.import_main(argv, log=lambda s: None) == 2
+    err = capsys.readouterr().err
+    assert "not empty (holds config.json)" in err and "--overwrite" in err
+    assert sorted(p.name for p in out.iterdir()) == ["config.json"]
+    assert (out / "config.json").read_text() == '{"my": "settings"}\n'
+    assert convert.import_main([*argv, "--overwrite"], log=lambda s: None) == 0
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("mine.replaced-")]
+    assert len(aside) == 1 and (aside[0] / "config.json").read_text() == '{"my": "settings"}\n'
+    assert (out / "checkpoints").is_dir()
+
+
 def test_cli_takes_an_imagenet_checkpoint_without_backbone_only(narrow, tmp_path):
     """A backbone-only .pth: the ResNet is imported, the rest starts fresh, no flag needed;
     `--mode full` still refuses it with the hint."""

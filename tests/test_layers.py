@@ -11,7 +11,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "distinajax"
 # Lowest first. A module's layer is that of the longest prefix listed here.
 LAYERS: list[tuple[str, ...]] = [
     ("distinajax", "distinajax.errors", "distinajax.config", "distinajax.memory",  # base
-     "distinajax.xla_options"),
+     "distinajax.xla_options", "distinajax.files", "distinajax.hardware"),
     ("distinajax.boxes", "distinajax.anchors", "distinajax.matching",       # core math
      "distinajax.losses", "distinajax.decode", "distinajax.nms", "distinajax.optim",
      "distinajax.focal"),

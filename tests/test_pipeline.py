@@ -234,8 +234,9 @@ def test_overflow_keeps_largest_and_counts(frames, cfg):
     assert sel.ignore_dropped == 28 - MAX_IGNORE
     assert sel.boxes_to_ignore == int(np.sum(slots >= 20))
 
-    stats = P.overflow_stats(frames, cfg)
-    assert stats == P.OverflowStats(
+    # In the 16 slots given, counted; a dataset of these frames has a slot for all 28.
+    fixed = P.overflow_stats(frames, cfg, fit=False)
+    assert fixed == P.OverflowStats(
         frames=5,
         frames_over=1,
         boxes_dropped=8,
@@ -243,8 +244,13 @@ def test_overflow_keeps_largest_and_counts(frames, cfg):
         ignore_dropped=12,
         max_objects=40,
         max_ignore_regions=20,
+        ignore_slots=MAX_IGNORE,
     )
-    assert "12 ignore regions do not fit data.max_ignore=16" in stats.message(cfg)
+    assert "12 ignore regions do not fit data.max_ignore=16" in fixed.message(cfg)
+    stats = P.overflow_stats(frames, cfg)
+    assert stats == dataclasses.replace(fixed, boxes_to_ignore=8, ignore_dropped=0,
+                                        ignore_slots=28)
+    assert "raised from data.max_ignore=16 to 28" in stats.message(cfg)
     assert P.overflow_stats(frames[:3], cfg).message(cfg) == ""
     with pytest.raises(ValueError, match="max_boxes=32"):
         P.load_example(frame, cfg, strict=True)
@@ -276,18 +282,25 @@ def test_objects_beyond_max_boxes_are_ignored_never_background(frames):
     t = assign_targets(anchors.astype(np.float32), batch, Matcher())
     np.testing.assert_array_equal(t["labels"][0], [0, IGNORE, BACKGROUND])
 
-    # No free ignore slot: the object is left out and counted in the training log's note.
+    # No free ignore slot in one example: the object is left out (a dataset of the frames
+    # has a slot for it, below).
     frame2 = dataclasses.replace(frame, ignore_boxes=np.asarray([[0, 0, 400, 300]], np.float32))
     ex2 = P.load_example(frame2, cfg1)
     sel2 = P.select_targets(frame2, P.PipelineParams.from_config(cfg1))
     assert (sel2.boxes_dropped, sel2.boxes_to_ignore, sel2.ignore_dropped) == (1, 0, 1)
     np.testing.assert_allclose(ex2["ignore_boxes"][0] / ex2["scale"], [0, 0, 400, 300],
                                atol=1e-3)
+    fixed = P.overflow_stats([frame, frame2], cfg1, fit=False)
+    assert (fixed.boxes_dropped, fixed.boxes_to_ignore, fixed.ignore_dropped) == (2, 1, 1)
+    assert "1 ignore regions do not fit data.max_ignore=1" in fixed.message(cfg1)
     stats = P.overflow_stats([frame, frame2], cfg1)
-    assert (stats.boxes_dropped, stats.boxes_to_ignore, stats.ignore_dropped) == (2, 1, 1)
+    assert (stats.boxes_dropped, stats.boxes_to_ignore, stats.ignore_dropped) == (2, 2, 0)
     assert stats.message(cfg1).startswith(
-        "note: in 2 of 2 frames, 2 objects beyond data.max_boxes=1 are not targets (1 of")
-    assert "1 ignore regions do not fit data.max_ignore=1" in stats.message(cfg1)
+        "note: in 2 of 2 frames, 2 objects beyond data.max_boxes=1 are not targets; all are "
+        "ignore regions, never background")
+    batch = next(iter(P.build_eval_dataset([frame, frame2], cfg1, batch_size=2)))
+    np.testing.assert_allclose(batch["ignore_boxes"][1] / batch["scale"][1],
+                               [[0, 0, 400, 300], small], atol=1e-3)
 
 
 def test_degenerate_boxes_are_kept_and_clipped(tmp_path, frames, cfg):
@@ -322,7 +335,10 @@ def test_decode_failures_raise_data_format_error(tmp_path, frames, cfg):
 def test_eval_one_pass_padded_last_batch(frames, cfg):
     batches = list(P.build_eval_dataset(frames, cfg, batch_size=2))
     assert len(batches) == 3
-    expected = _expected_shapes(cfg)
+    # the ignore slots hold frame 3's 20 DontCare regions and 8 objects beyond max_boxes
+    fitted = P.fit_ignore_slots(frames, P.PipelineParams.from_config(cfg))
+    assert fitted.max_ignore == 28
+    expected = _expected_shapes(fitted)
     for b in batches:
         for key, (shape, dtype) in expected.items():
             assert b[key].shape == (2, *shape) and b[key].dtype == dtype, key
@@ -334,7 +350,7 @@ def test_eval_one_pass_padded_last_batch(frames, cfg):
     assert not last["box_valid"][1].any() and np.all(last["image"][1] == 0)
     # No augmentation: identical to load_example, in frame order.
     _assert_batches_equal(
-        {k: v[0] for k, v in batches[1].items()}, P.load_example(frames[2], cfg, index=2)
+        {k: v[0] for k, v in batches[1].items()}, P.load_example(frames[2], fitted, index=2)
     )
     assert len(list(P.build_eval_dataset(frames[:4], cfg, batch_size=2))) == 2
 
@@ -426,3 +442,56 @@ def test_real_kitti_frames(cfg):
         h, w = T.resized_size(*f.image_size, float(batch["scale"][i]), cfg.canvas)
         assert w == 1024 and 300 <= h <= 320
         assert np.all(batch["image"][i, h:] == 0)
+
+
+def test_every_object_beyond_max_boxes_gets_an_ignore_slot(tmp_path):
+    """A frame of 200 objects with max_boxes=24, max_ignore=8: the 176 objects beyond
+    max_boxes all become ignore regions (the slots are sized from the frames), so none of
+    their anchors trains as background; the batch shapes stay fixed for the frame list."""
+    from distinajax.matching import IGNORE, Matcher, assign_targets
+
+    h, w = 375, 1242
+    cols, rows = 20, 10
+    cell_w, cell_h = w // cols, h // rows
+    boxes = []
+    for k in range(cols * rows):  # disjoint boxes, each of its own size
+        x, y = (k % cols) * cell_w, (k // cols) * cell_h
+        side = 6 + (k * 7919) % 25
+        boxes.append([x + 2, y + 2, x + 2 + side, y + 2 + min(side, cell_h - 4)])
+    path = tmp_path / "crowd.png"
+    cv2.imwrite(str(path), np.full((h, w, 3), 90, np.uint8))
+    crowd = FrameAnnotation(
+        frame_id="crowd", image_path=str(path), image_size=(h, w),
+        boxes=np.asarray(boxes, np.float32), labels=np.zeros(200, np.int32),
+        distances=np.full(200, 30.0, np.float32),
+        ignore_boxes=np.asarray([[0, 0, 4, 4], [1200, 0, 1240, 3]], np.float32))
+    plain = dataclasses.replace(crowd, frame_id="plain", boxes=crowd.boxes[:3],
+                                labels=crowd.labels[:3], distances=crowd.distances[:3],
+                                ignore_boxes=np.zeros((0, 4), np.float32))
+    cfg = DataConfig(max_boxes=24, max_ignore=8, hflip_prob=0.0)
+    stats = P.overflow_stats([crowd, plain], cfg)
+    assert (stats.boxes_dropped, stats.boxes_to_ignore, stats.ignore_dropped) == (176, 176, 0)
+    assert stats.ignore_slots == 178  # 2 DontCare regions + 176 objects
+    note = stats.message(cfg)
+    assert "176 objects beyond data.max_boxes=24" in note and "never background" in note
+    assert "data.max_ignore=8 to 178" in note and "can train as background" not in note
+
+    train = P.build_train_dataset([crowd, plain], cfg, seed=0, batch_size=2)
+    batch = next(iter(train))
+    assert batch["ignore_boxes"].shape == (2, 178, 4) and batch["boxes"].shape == (2, 24, 4)
+    row = int(np.flatnonzero(batch["index"] == 0)[0])
+    assert batch["ignore_valid"][row].sum() == 178 and batch["box_valid"][row].sum() == 24
+    # every object that is not a target is an ignore region: its anchor is ignored
+    keep = T.select_largest(crowd.boxes, 24)
+    beyond = np.delete(crowd.boxes, keep, axis=0) * batch["scale"][row]
+    one = {k: np.asarray(batch[k][row : row + 1]) for k in
+           ("boxes", "labels", "distances", "box_valid", "ignore_boxes", "ignore_valid")}
+    labels = assign_targets(beyond.astype(np.float32), one, Matcher())["labels"][0]
+    assert np.all(np.asarray(labels) == IGNORE)
+    # evaluation sizes its slots from its own frames the same way: the same shapes here
+    ev = next(iter(P.build_eval_dataset([crowd, plain], cfg, batch_size=2)))
+    assert ev["ignore_boxes"].shape == (2, 178, 4) and ev["ignore_valid"][0].sum() == 178
+    # frames that fit keep the configured sizes, bit for bit as before
+    small = next(iter(P.build_eval_dataset([plain], cfg, batch_size=1)))
+    assert small["ignore_boxes"].shape == (1, 8, 4)
+    assert P.overflow_stats([plain], cfg).message(cfg) == ""

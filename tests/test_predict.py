@@ -212,3 +212,23 @@ def test_top_level_wrapper_help():
     res = subprocess.run([sys.executable, str(ROOT / "predict.py"), "--help"],
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert res.returncode == 0 and "--workdir" in res.stdout and "--max-detections" in res.stdout
+
+
+def test_an_empty_folder_and_symlink_loops_are_named(tmp_path, capsys):
+    from distinajax.predict import unreadable_image
+
+    empty = tmp_path / "frames"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("x")
+    assert main(["--workdir", str(tmp_path / "norun"), str(empty), "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{empty}: no images" in err and ".png" in err
+    loop = empty / "a.png"
+    loop.symlink_to("a.png")
+    assert collect_inputs([str(empty)]) == [loop]  # kept, so that it is reported by name
+    assert "symlink loop" in unreadable_image(loop)
+    assert main(["--workdir", str(tmp_path / "norun"), str(loop), "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{loop}: is a symlink loop" in err and "no such file" not in err

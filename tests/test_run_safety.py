@@ -62,7 +62,8 @@ def test_overwrite_moves_the_old_run_aside_intact(tiny_config, tmp_path):
         prepare_workdir(run, tiny_config, resume=False, overwrite=False, log=lambda s: None)
     prepare_workdir(run, tiny_config, resume=False, overwrite=True, log=lambda s: None)
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.replaced-")]
-    assert len(aside) == 1 and _snapshot(aside[0]) == before and not run.exists()
+    assert len(aside) == 1 and _snapshot(aside[0]) == before
+    assert list(run.iterdir()) == []  # the folder stays for the new run (and its lock)
 
 
 def test_resume_of_a_folder_without_a_run_fails_and_creates_nothing(tmp_path, capsys):
@@ -112,6 +113,47 @@ def test_class_count_must_match_the_class_list(tiny_config):
     cfg = config_lib.replace(tiny_config, model={"num_classes": 3})
     with pytest.raises(ConfigError, match="data.classes"):
         config_lib.validate_for_training(cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# model.num_classes given against the class list (kept apart from the tests at the end)
+
+
+def test_num_classes_given_against_the_class_list_is_refused(tiny_config, tmp_path, capsys):
+    """`--set model.num_classes=3` with 8 classes was silently replaced by 8 (and trained);
+    a class count given on the command line or in code must agree with the class list."""
+    from distinajax.data.datasets import classes_from_data
+    from distinajax.training.loop import train_and_evaluate
+
+    code = train_main(["--config", "tiny", "--set", "model.num_classes=3", "--print-config"])
+    line = _one_error_line(capsys)
+    assert code == 2 and "model.num_classes=3" in line and "8 names" in line
+    # given explicitly, even as the default's value, against a list of 2
+    code = train_main(["--config", "tiny", "--set", "data.classes=Car,Pedestrian",
+                       "--set", "model.num_classes=8", "--print-config"])
+    assert code == 2 and "model.num_classes=8" in _one_error_line(capsys)
+    # not given: it follows the class list, as before
+    assert train_main(["--config", "tiny", "--set", "data.classes=Car,Pedestrian",
+                       "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["model"]["num_classes"] == 2
+    assert train_main(["--config", "tiny", "--set", "data.classes=Car,Pedestrian",
+                       "--set", "model.num_classes=2", "--print-config"]) == 0
+    capsys.readouterr()
+    # library use: refused before any data is read or a folder is marked as a run
+    wrong = config_lib.replace(tiny_config, model={"num_classes": 3})
+    with pytest.raises(ConfigError, match=r"model.num_classes=3 .*8 names"):
+        classes_from_data(wrong)
+    with pytest.raises(ConfigError, match=r"model.num_classes=3"):
+        train_and_evaluate(wrong, tmp_path / "run")
+    assert not (tmp_path / "run" / "config.json").exists()
+    # a run's config.json (num_classes resolved) loads and resumes with --set unchanged
+    two = classes_from_data(config_lib.replace(tiny_config, data={"classes": ("Car", "Van")}))
+    assert two.model.num_classes == 2 and classes_from_data(two) == two
+    run = _fake_run(tmp_path / "two", two)
+    assert train_main(["--workdir", str(run), "--resume", "--set", "train.epochs=7",
+                       "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["model"]["num_classes"] == 2
+    assert classes_from_data(tiny_config) == tiny_config  # a preset that does not set it
 
 
 @pytest.mark.parametrize("override", [

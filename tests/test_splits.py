@@ -109,3 +109,50 @@ def test_split_command(tmp_path, capsys):
     assert len(read_split(root, "test")) == 7  # default --out is ROOT
     assert main(["split", str(tmp_path / "nowhere")]) == 1
     assert main(["split", str(root), "--fractions", "0.5,0.6,0.1"]) == 2
+
+
+@pytest.mark.parametrize(("fractions", "frames", "empty"), [
+    ("1,0,0", 30, "val and test"),
+    ("0.9,0.1,0", 30, "test"),
+    ("0.9,0.05,0.05", 10, "val and test"),  # floor(10 * 0.05) = 0
+])
+def test_split_command_refuses_fractions_that_leave_a_split_empty(tmp_path, capsys, fractions,
+                                                                  frames, empty):
+    root = tmp_path / "kitti"
+    (root / "label_2").mkdir(parents=True)
+    for i in range(frames):
+        (root / "label_2" / f"{i:06d}.txt").write_text("")
+    assert main(["split", str(root), "--fractions", fractions]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"--fractions {fractions}" in err
+    assert f"leaves {empty} empty" in err and f"{frames} frames" in err
+    assert "nothing was written" in err and not list(root.glob("*.txt"))
+
+
+@pytest.mark.parametrize("fractions", ["0.6,-0.1,0.5", "0.5,0.2,0.2", "nan,0.5,0.5",
+                                       "inf,0,0", "0.5,0.5"])
+def test_split_command_refuses_fractions_that_are_no_shares(tmp_path, capsys, fractions):
+    root = tmp_path / "kitti"
+    (root / "label_2").mkdir(parents=True)
+    for i in range(30):
+        (root / "label_2" / f"{i:06d}.txt").write_text("")
+    assert main(["split", str(root), "--fractions", fractions]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"--fractions {fractions}" in err
+    assert "nothing was written" in err and not list(root.glob("*.txt"))
+    with pytest.raises(ValueError, match="need 3 finite values >= 0 that sum to 1"):
+        make_split(range(30), fractions=[float(f) for f in fractions.split(",")])
+
+
+def test_write_split_is_atomic_per_file(tmp_path, monkeypatch):
+    write_split(tmp_path, {"train": ["a"], "val": ["b"]})
+    import os
+
+    def no_space(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", no_space)
+    with pytest.raises(OSError):
+        write_split(tmp_path, {"train": ["c", "d"], "val": ["e"]})
+    assert (tmp_path / "train.txt").read_text() == "a\n"  # the old file, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["train.txt", "val.txt"]

@@ -4,6 +4,7 @@ resumes exactly after SIGKILL, and shards over 2 simulated devices identically."
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -98,6 +99,87 @@ def test_corrupt_latest_checkpoint_falls_back(reference_run, tmp_path, capsys):
     assert summary["steps"] == 8  # resumed at the previous checkpoint (6) and redid 2 steps
 
 
+def test_resume_of_a_finished_run_says_so_and_changes_nothing(reference_run, tmp_path):
+    """Before, a resume of a finished run trained no step and rewrote summary.json with
+    an empty last_validation and no compile time."""
+    import shutil
+
+    cfg, ref_dir, ref_summary = reference_run
+    run = tmp_path / "run"
+    shutil.copytree(ref_dir, run)
+    before = {p.relative_to(run): p.read_bytes() for p in run.rglob("*")
+              if p.is_file() and p.name != "train.lock"}
+    lines: list[str] = []
+    summary = train_and_evaluate(None, run, resume=True, log=lines.append)
+    assert summary["already_finished"] and summary["steps"] == 8
+    assert summary["last_validation"] == json.loads(json.dumps(
+        ref_summary["last_validation"], default=str))
+    assert any("already finished" in line and "nothing changed" in line for line in lines)
+    after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*")
+             if p.is_file() and p.name != "train.lock"}
+    assert after == before
+    # a longer run goes on from there
+    longer = train_and_evaluate(_cfg(cfg, max_steps=10, eval_every_steps=4,
+                                     checkpoint_every_steps=2), run, resume=True,
+                                log=lambda s: None)
+    assert longer["steps"] == 10 and "already_finished" not in longer
+
+
+def test_evaluate_during_training_reads_the_latest_complete_step_and_writes_only_its_own(
+        reference_run, tmp_path):
+    """evaluate.py on a folder that train.py holds (lock taken, a step half-written):
+    the latest complete checkpoint is evaluated and nothing but eval_test/ is written."""
+    import shutil
+
+    from distinajax.evaluation.runner import evaluate_run
+    from distinajax.runs.run_folder import RunFolder
+
+    _, ref_dir, _ = reference_run
+    run = tmp_path / "run"
+    shutil.copytree(ref_dir, run)
+    shutil.rmtree(run / "eval_test", ignore_errors=True)
+    partial = run / "checkpoints" / "10.orbax-checkpoint-tmp-1700000000"
+    (partial / "variables").mkdir(parents=True)
+    (partial / "variables" / "half").write_bytes(b"\0" * 100)
+    before = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    trainer = RunFolder(run)
+    trainer.acquire(log=lambda s: None)
+    try:
+        results = evaluate_run(run, checkpoint="latest", split="test", log=lambda s: None)
+    finally:
+        trainer.release()
+    assert results["run"]["step"] == 8
+    after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    new = sorted(str(p) for p in set(after) - set(before))
+    assert new and all(p.startswith("eval_test/") for p in new), new
+    lock = Path("train.lock")
+    assert {k: v for k, v in after.items() if k in before and k != lock} == {
+        k: v for k, v in before.items() if k != lock}
+
+
+def test_a_new_run_that_fails_in_setup_leaves_no_split_for_a_rerun_to_obey(tiny_config,
+                                                                            tmp_path):
+    """A start that failed after the split was read (here: a missing weights file) used to
+    leave the split files in the run folder; a corrected rerun with another data.split_dir
+    then trained on the new split and evaluate.py tested on the old one."""
+    from distinajax.data.splits import read_split, write_split
+
+    run = tmp_path / "run"
+    bad = config_lib.replace(tiny_config, model={"backbone_weights": str(tmp_path / "no.npz")})
+    with pytest.raises(Exception, match="no.npz"):
+        train_and_evaluate(_cfg(bad, max_steps=2), run, log=lambda s: None)
+    assert not [p.name for p in run.iterdir() if p.suffix == ".txt"]
+    assert not (run / "config.json").exists()
+    # the corrected rerun with its own split: the run records that one
+    root = Path(tiny_config.data.root)
+    ids = sorted(p.stem for p in (root / "label_2").glob("*.txt"))
+    split = {"train": ids[:16], "val": ids[16:20], "test": ids[20:]}
+    write_split(tmp_path / "split", split)
+    good = config_lib.replace(tiny_config, data={"split_dir": str(tmp_path / "split")})
+    train_and_evaluate(_cfg(good, max_steps=2, eval_every_steps=0), run, log=lambda s: None)
+    assert read_split(run, "test") == split["test"]
+
+
 def test_resume_before_the_first_checkpoint_loads_the_pretrained_weights(reference_run,
                                                                           tmp_path):
     """A run killed before its first checkpoint has config.json and no checkpoint. --resume
@@ -150,7 +232,8 @@ def nan_distance_loss(pred, target):
 
 def test_nonfinite_loss_stops_and_names_the_term(tiny_config, tmp_path):
     cfg = _cfg(tiny_config, max_steps=4, log_every=1)
-    with pytest.raises(NonFiniteLossError, match=r"step 1: .*distance"):
+    with pytest.raises(NonFiniteLossError, match=r"step 1: .*distance.*no checkpoint was "
+                       "saved before it"):
         train_and_evaluate(cfg, tmp_path / "a", distance_loss=nan_distance_loss,
                            log=lambda s: None)
     cfg = _cfg(tiny_config, max_steps=2, log_every=1, skip_nonfinite=True,

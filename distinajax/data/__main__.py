@@ -16,8 +16,8 @@ box height and distance) and the anchors.size_factor that maximises it (data/cov
 from __future__ import annotations
 
 import argparse
+import math
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,6 +28,7 @@ from distinajax.data.kitti import list_frame_ids, read_kitti
 from distinajax.data.records import DataFormatError
 from distinajax.data.splits import make_split, write_split
 from distinajax.errors import cli_entry
+from distinajax.files import move_aside
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -137,7 +138,21 @@ def _split(args: argparse.Namespace) -> int:
         print(f"error: {args.root}/label_2 holds no label files (XXXXXX.txt): no split written",
               file=sys.stderr)
         return 1
-    split = make_split(ids, seed=args.seed, fractions=args.fractions)
+    given = f"--fractions {','.join(f'{f:g}' for f in args.fractions)}"
+    try:
+        split = make_split(ids, seed=args.seed, fractions=args.fractions)
+    except ValueError as e:
+        print(f"error: {given}: {e}; nothing was written", file=sys.stderr)
+        return 2
+    empty = [name for name, part in split.items() if not part]
+    if empty:  # training refuses an empty split file: refuse it here, before writing one
+        least = math.ceil(1000 / len(ids)) / 1000  # rounded up: floor(n x least) >= 1
+        fix = (f"give every split a fraction of at least {least:g} (one frame)"
+               if len(ids) >= 3 else "three splits need at least 3 frames: add frames")
+        print(f"error: {given} leaves {' and '.join(empty)} empty for the {len(ids)} frames of "
+              f"{args.root} (val and test get floor(frames x fraction) each, train the rest); "
+              f"{fix}; nothing was written", file=sys.stderr)
+        return 2
     out = Path(args.out or args.root)
     present = [out / f"{name}.txt" for name in split if (out / f"{name}.txt").exists()]
     if present and not args.overwrite:
@@ -147,11 +162,8 @@ def _split(args: argparse.Namespace) -> int:
               "to replace them (the old files are kept beside them), or --out DIR for new "
               "split files elsewhere; nothing was written", file=sys.stderr)
         return 1
-    stamp = time.strftime("%Y%m%d-%H%M%S")
     for p in present:
-        kept = p.with_name(f"{p.name}.replaced-{stamp}")
-        p.rename(kept)
-        print(f"kept the old {p.name} as {kept}")
+        print(f"kept the old {p.name} as {move_aside(p)}")
     for path in write_split(out, split):
         print(f"{path}: {len(split[path.stem])} frames")
     return 0

@@ -207,7 +207,8 @@ def read_csv_dataset(
     for frame in frames_by_path.values():
         path = Path(frame.img_path)
         paths[frame.img_path] = path if path.is_absolute() else base / path
-    present = [p for p in paths.values() if p.is_file()]
+    # a symlink that leads to no file is read too, so its error names the loop or target
+    present = [p for p in paths.values() if p.is_file() or p.is_symlink()]
     sizes = dict(zip(present, map_images(lambda p: checked_image_size(p, verify_images),
                                          present), strict=True))  # fmt: skip
     for frame in frames_by_path.values():

@@ -21,12 +21,19 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from distinajax import config as config_lib
-from distinajax.config import KITTI_CLASSES, Config, ConfigError, DataConfig
+from distinajax.config import KITTI_CLASSES, Config, ConfigError, DataConfig, ModelConfig
 from distinajax.data.records import DatasetError, FrameAnnotation
-from distinajax.data.splits import make_split, read_split, split_path, write_split
+from distinajax.data.splits import (
+    make_split,
+    read_split,
+    shared_with_train,
+    split_path,
+    write_split,
+)
 from distinajax.data.summary import ReadSummary
 
 SPLITS = ("train", "val", "test")
+_DEFAULT_NUM_CLASSES = ModelConfig().num_classes  # a config that leaves it unset has this
 _KITTI_LAYOUT = "KITTI's training layout (image_2/, label_2/, calib/)"
 
 
@@ -139,7 +146,8 @@ def _kitti_root(data_cfg: DataConfig) -> Path:
                            f"{_KITTI_LAYOUT} with --data or --set data.root=PATH")
     if not root.is_dir():
         raise DatasetError(f"data root {root} is a file, not a folder: give the folder that "
-                           f"holds {_KITTI_LAYOUT} (a CSV file needs data.dataset=csv)")
+                           f"holds {_KITTI_LAYOUT} (CSV annotations: give the .csv file "
+                           "with --data, or set data.dataset=csv)")
     missing = [d for d in ("label_2", "image_2") if not (root / d).is_dir()]
     if missing:
         raise DatasetError(f"data root {root} has no {' and no '.join(m + '/' for m in missing)}"
@@ -190,7 +198,9 @@ def load_splits(
     `split_out` (a run's folder), else a 70/10/20 split made with `seed` and written to
     `split_out`; the one used is recorded in `split_out`. run_split_first: `split_out`'s
     first (a resumed or evaluated run keeps its own split). write_split_files=False: nothing
-    is written (evaluating other data).
+    is written (evaluating other data), and a train split that shares frames with val or
+    test is no error (the run did not train on it); else it is one unless
+    data.allow_split_overlap (info: split_overlap, split_sizes, split_overlap_allowed).
 
     replace_generated=False: a synthetic config never regenerates over a complete set made
     with other settings (`ensure_synthetic(replace=False)`); evaluation passes it.
@@ -217,12 +227,13 @@ def load_splits(
         ids, used_dir = _split_ids(all_ids, split_dir, Path(split_out) if split_out else None,
                                    seed, log, str(root), run_split_first=run_split_first,
                                    write=write_split_files)
+        overlap = _check_overlap(data_cfg, names, ids, split_dir, used_dir, splits,
+                                 own=write_split_files)
         out: dict[str, list[FrameAnnotation]] = {}
         summaries = {}
         for s in splits:
             name = names.get(s, s)
-            wanted = ids[name] if name in ids else _read_named_split(
-                split_dir if split_path(split_dir, name).exists() else used_dir, name)
+            wanted, _ = _named_split(name, ids, split_dir, used_dir)
             frames, summary = read_kitti(
                 root, classes=data_cfg.classes, class_map=data_cfg.class_map,
                 distance_target=data_cfg.distance_target, frame_ids=wanted,
@@ -232,7 +243,8 @@ def load_splits(
                 raise DatasetError(_empty_split(name, str(root), len(wanted), summary))
             out[s] = frames
             summaries[s] = summary
-        return out, {"root": str(root), "split_dir": str(used_dir), "summaries": summaries}
+        return out, {"root": str(root), "split_dir": str(used_dir), "summaries": summaries,
+                     **overlap}
     if data_cfg.dataset == "csv":
         from distinajax.data.csv_format import read_class_list, read_csv_dataset
 
@@ -254,11 +266,12 @@ def load_splits(
                                    Path(split_out) if split_out else None, seed, log,
                                    str(data_cfg.root), run_split_first=run_split_first,
                                    write=write_split_files)
+        overlap = _check_overlap(data_cfg, names, ids, split_dir, used_dir, splits,
+                                 own=write_split_files)
         out = {}
         for s in splits:
             name = names.get(s, s)
-            wanted = ids[name] if name in ids else _read_named_split(
-                split_dir if split_path(split_dir, name).exists() else used_dir, name)
+            wanted, _ = _named_split(name, ids, split_dir, used_dir)
             chosen = [by_id[i] for i in wanted if i in by_id]
             if not chosen:
                 raise DatasetError(
@@ -267,8 +280,49 @@ def load_splits(
                     "path of the CSV; list img_path values as written in the CSV")
             out[s] = chosen
         return out, {"root": str(data_cfg.root), "split_dir": str(used_dir),
-                     "summaries": {"all": summary}}
+                     "summaries": {"all": summary}, **overlap}
     raise ConfigError(f"unknown dataset {data_cfg.dataset!r}")
+
+
+def _named_split(name: str, ids: dict[str, list[str]], split_dir: Path,
+                 used_dir: Path) -> tuple[list[str], Path]:
+    """The ids of split file `name` and its path: one of the set in use, else a file of
+    split_dir (or of the folder in use)."""
+    if name in ids:
+        return ids[name], split_path(used_dir, name)
+    folder = split_dir if split_path(split_dir, name).exists() else used_dir
+    return _read_named_split(folder, name), split_path(folder, name)
+
+
+def _check_overlap(data_cfg: DataConfig, names: dict[str, str], ids: dict[str, list[str]],
+                   split_dir: Path, used_dir: Path, wanted: Sequence[str], *,
+                   own: bool = True) -> dict:
+    """Refuses a train split that shares frames with val or test (a score on trained frames
+    would pass for one on new frames) unless data.allow_split_overlap; checked whichever
+    splits are read, so training and the test evaluation both stop. -> the info entries
+    split_overlap ({"train&val": n, ...}, shared only), split_sizes, split_overlap_allowed.
+    own=False (evaluating other data than the run's): that data's train split is not what
+    the run trained on, so it is neither checked nor reported."""
+    listed: dict[str, tuple[list[str], Path]] = {}
+    for role in SPLITS:
+        name = names[role]
+        present = name in ids or any(split_path(d, name).exists() for d in (split_dir, used_dir))
+        if present or role in wanted:  # a named split file that is absent and unused: skip
+            listed[role] = _named_split(name, ids, split_dir, used_dir)
+    shared = shared_with_train({r: v[0] for r, v in listed.items()}) \
+        if "train" in listed and own else {}
+    if shared and not data_cfg.allow_split_overlap:
+        parts = [f"{listed[r][1]}{'' if listed[r][1].stem == r else f' ({r})'} shares "
+                 f"{len(v)} frame{'s' if len(v) > 1 else ''} with it (first: "
+                 f"{', '.join(v[:3])})" for r, v in shared.items()]
+        raise DatasetError(
+            f"the train split {listed['train'][1]} lists frames of other splits: "
+            f"{'; '.join(parts)}. A score on trained frames says nothing about new ones: "
+            "remove them from one of the files, or pass --set data.allow_split_overlap=true to "
+            "train and evaluate on the same frames on purpose")
+    return {"split_overlap": {f"train&{r}": len(v) for r, v in shared.items()},
+            "split_sizes": {r: len(v[0]) for r, v in listed.items()},
+            "split_overlap_allowed": bool(data_cfg.allow_split_overlap)}
 
 
 def _read_named_split(directory: Path, name: str) -> list[str]:
@@ -294,7 +348,7 @@ def _check_csv_files(data_cfg: DataConfig) -> None:
             raise DatasetError(f"{field}={path} {state}: give the CSV dataset's {what} file")
 
 
-def classes_from_data(config: Config) -> Config:
+def classes_from_data(config: Config, *, num_classes_given: bool | None = None) -> Config:
     """`config` with `data.classes` and `model.num_classes` taken from the data.
 
     dataset=csv with data.csv_classes: the class list file decides, with the reference's
@@ -302,11 +356,15 @@ def classes_from_data(config: Config) -> Config:
     `class_<id>` (`csv_format.read_class_list`). data.classes must be the default (KITTI's,
     i.e. unset) or equal that list, else ConfigError. Other datasets (and csv without a
     class list): model.num_classes = len(data.classes).
+    num_classes_given: whether model.num_classes was set on purpose (train.py: a `--set
+    model.num_classes=...`); None: a value other than ModelConfig's default counts as set.
+    A count set on purpose must equal the number of classes, else ConfigError.
     Raises DataFormatError (file:line) for a malformed class list, DatasetError when the
     file is missing.
     """
     data = config.data
     classes = tuple(data.classes)
+    source = f"data.classes has {len(classes)} names {list(classes)}"
     if data.dataset == "csv" and data.csv_classes:
         from distinajax.data.csv_format import read_class_list
 
@@ -321,5 +379,14 @@ def classes_from_data(config: Config) -> Config:
                 f"of {path}: for a CSV dataset the class list file defines the classes; leave "
                 "data.classes unset (or fix the file)")
         classes = listed
+        source = f"the class list {path} has {len(classes)} classes {list(classes)}"
+    n = config.model.num_classes
+    if num_classes_given is None:
+        num_classes_given = n != _DEFAULT_NUM_CLASSES
+    if num_classes_given and n != len(classes):
+        # the model's class outputs and the labels would disagree; never a silent choice
+        raise ConfigError(
+            f"model.num_classes={n} but {source}: leave model.num_classes unset (it follows "
+            f"the classes) or set it to {len(classes)}")
     return config_lib.replace(config, data={"classes": classes},
                               model={"num_classes": len(classes)})

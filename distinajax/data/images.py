@@ -3,6 +3,7 @@ a thread pool that checks many at once. Shared by the KITTI and CSV readers."""
 
 from __future__ import annotations
 
+import errno
 import os
 import struct
 from collections.abc import Callable, Iterator, Sequence
@@ -27,12 +28,38 @@ def _png_header_size(path: Path, head: bytes) -> tuple[int, int]:
     return int(height), int(width)
 
 
+def link_problem(path: str | Path) -> str | None:
+    """Why the symlink `path` leads to no file (a loop, a missing target); None when `path`
+    is no symlink or its target exists."""
+    path = Path(path)
+    if not path.is_symlink():
+        return None
+    try:
+        path.stat()
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return ("is a symlink loop (its links lead back to themselves): replace it with "
+                    "the image file or a link to one")
+        try:
+            target = os.readlink(path)
+        except OSError:
+            target = "?"
+        return (f"is a broken symlink (to {target}, which does not exist): link it to the "
+                "image file, or leave its frame out")
+    return None
+
+
+def _unreadable(path: Path, e: OSError) -> DataFormatError:
+    problem = link_problem(path)
+    return DataFormatError(str(path), 0, "image", problem or f"cannot read image: {e}")
+
+
 def _read_head(path: Path) -> bytes:
     try:
         with path.open("rb") as f:
             return f.read(24)
     except OSError as e:
-        raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
+        raise _unreadable(path, e) from e
 
 
 def read_image_size(path: str | Path) -> tuple[int, int]:
@@ -57,7 +84,7 @@ def decode_image(path: str | Path) -> np.ndarray:
     try:
         raw = path.read_bytes()  # not cv2.imread: it mishandles non-ASCII paths
     except OSError as e:
-        raise DataFormatError(str(path), 0, "image", f"cannot read image: {e}") from e
+        raise _unreadable(path, e) from e
     if raw.startswith(_JPEG_SOI) and raw.rfind(_JPEG_EOI) < raw.rfind(_JPEG_SOS):
         # In entropy-coded data 0xFF is always followed by 0x00 or a restart marker, so no
         # end-of-image marker after the last start-of-scan means the file was cut.

@@ -405,11 +405,16 @@ def read_calib_p2(path: str | Path) -> np.ndarray:
 
 
 def find_image(image_dir: Path, frame_id: str) -> Path | None:
+    """The frame's image file; a symlink that leads to none (a loop, a missing target) is
+    returned too, so that reading it names the link's problem rather than "no image"."""
+    links = []
     for suffix in IMAGE_SUFFIXES:
         candidate = image_dir / f"{frame_id}{suffix}"
         if candidate.is_file():
             return candidate
-    return None
+        if candidate.is_symlink():
+            links.append(candidate)
+    return links[0] if links else None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,8 +25,9 @@ Element (numpy dict; a batch adds a leading B axis):
     labels         [max_boxes] int32  (-1 padding)
     distances      [max_boxes] float32  metres (0 padding)
     box_valid      [max_boxes] bool
-    ignore_boxes   [max_ignore, 4] float32  canvas px (0 padding)
-    ignore_valid   [max_ignore] bool
+    ignore_boxes   [I, 4] float32  canvas px (0 padding); I = max_ignore, or more for a
+                               dataset whose frames need more (`fit_ignore_slots`)
+    ignore_valid   [I] bool
     scale          [] float32  canvas px = original px * scale
     focal          [] float32  focal length in canvas px (data.focal_sources.frame_focal x
                                scale, so scale augmentation included); 0: none / padding
@@ -36,12 +37,15 @@ Element (numpy dict; a batch adds a leading B axis):
 
 Overflow: a frame with more than `max_boxes` objects keeps its `max_boxes` largest boxes
 (by area: the small ones are the far, least reliable ones) as targets; the rest become
-ignore regions, so their anchors are ignored, never trained as background. The ignore
-slots then hold the `max_ignore` largest of the frame's ignore regions and those overflow
-objects together (a larger region covers more anchors); what does not fit is left out.
-Nothing is dropped silently: `overflow_stats(frames, cfg)` counts both (objects beyond
-`max_boxes`, ignore regions beyond `max_ignore`) up front without decoding any image, the
-training loop logs its `message`, and `strict=True` raises instead.
+ignore regions, so their anchors are ignored, never trained as background. A dataset sizes
+its ignore slots from its frames (`fit_ignore_slots`): `max_ignore`, or the most ignore
+regions (DontCare regions plus objects beyond `max_boxes`) one of its frames has, if more.
+So every ignore region has a slot, and the shapes are fixed for the frame list (a run's
+training frames; an evaluation's frames). `load_example` alone fills the `max_ignore`
+slots it is given with the largest regions (a larger region covers more anchors).
+Nothing is hidden: `overflow_stats(frames, cfg)` counts the objects beyond `max_boxes` and
+the slots used up front without decoding any image, the training loop logs its `message`,
+and `strict=True` raises instead.
 Boxes that become degenerate after resizing or flipping are kept, clipped to the canvas.
 
 Determinism: all per-element randomness comes from grain's `random_map`, which hands the
@@ -225,6 +229,22 @@ def select_targets(frame: FrameAnnotation, params: PipelineParams) -> TargetSele
     )
 
 
+def ignore_slots_needed(frames: Sequence[FrameAnnotation], max_boxes: int) -> int:
+    """The most ignore regions one of `frames` has: its DontCare regions plus its objects
+    beyond `max_boxes` (0 for no frames)."""
+    return max((frame_ignore_count(f) + max(np.asarray(f.boxes).reshape(-1, 4).shape[0]
+                                            - max_boxes, 0) for f in frames), default=0)
+
+
+def fit_ignore_slots(frames: Sequence[FrameAnnotation], params: PipelineParams
+                     ) -> PipelineParams:
+    """`params` with max_ignore raised to what `frames` need, so that no ignore region (and
+    no object beyond max_boxes) is left without a slot and its anchors never train as
+    background; unchanged when they fit (the configured shapes, bit for bit)."""
+    need = ignore_slots_needed(frames, params.max_boxes)
+    return params if need <= params.max_ignore else dataclasses.replace(params, max_ignore=need)
+
+
 def _overflow_message(
     frame: FrameAnnotation, n_boxes: int, n_ignore: int, params: PipelineParams
 ) -> str:
@@ -319,9 +339,10 @@ class OverflowStats:
     frames_over: int  # frames with objects beyond max_boxes or regions beyond max_ignore
     boxes_dropped: int  # objects beyond max_boxes: not positives (ignored where a slot is)
     boxes_to_ignore: int  # of those, kept as ignore regions
-    ignore_dropped: int  # ignore regions (DontCare + overflow objects) beyond max_ignore
+    ignore_dropped: int  # ignore regions (DontCare + overflow objects) without a slot
     max_objects: int
     max_ignore_regions: int  # most DontCare regions in one frame
+    ignore_slots: int = 0  # the slots the counts are for (a dataset of these frames has them)
 
     def message(self, data_cfg: DataConfig | PipelineParams) -> str:
         """One line for the training log, '' when nothing overflows."""
@@ -329,9 +350,15 @@ class OverflowStats:
             return ""
         parts = []
         if self.boxes_dropped:
+            every = "all" if self.boxes_to_ignore == self.boxes_dropped else \
+                f"{self.boxes_to_ignore} of them"
             parts.append(f"{self.boxes_dropped} objects beyond data.max_boxes="
-                         f"{data_cfg.max_boxes} are not targets ({self.boxes_to_ignore} of "
-                         "them are ignore regions)")
+                         f"{data_cfg.max_boxes} are not targets; {every} are ignore regions"
+                         + (", never background" if every == "all" else ""))
+        if self.ignore_slots > data_cfg.max_ignore:
+            parts.append(f"the ignore slots are raised from data.max_ignore="
+                         f"{data_cfg.max_ignore} to {self.ignore_slots} (the most one frame "
+                         "needs), so every ignore region has one")
         if self.ignore_dropped:
             parts.append(f"{self.ignore_dropped} ignore regions do not fit data.max_ignore="
                          f"{data_cfg.max_ignore} and their anchors can train as background "
@@ -340,19 +367,25 @@ class OverflowStats:
 
 
 def overflow_stats(
-    frames: Sequence[FrameAnnotation], data_cfg: DataConfig | PipelineParams
+    frames: Sequence[FrameAnnotation], data_cfg: DataConfig | PipelineParams, *,
+    fit: bool = True,
 ) -> OverflowStats:
-    """Counts the objects / ignore regions beyond max_boxes / max_ignore over `frames`."""
-    params = PipelineParams.from_config(data_cfg)
+    """Counts the objects beyond max_boxes over `frames`, and the ignore regions without a
+    slot: with `fit`, in the slots a dataset of these frames has (`fit_ignore_slots`: none
+    left out), else in the given max_ignore. frames_over: frames beyond the given limits."""
+    given = PipelineParams.from_config(data_cfg)
+    params = fit_ignore_slots(frames, given) if fit else given
     sel = [select_targets(f, params) for f in frames]
+    over = sel if params == given else [select_targets(f, given) for f in frames]
     return OverflowStats(
         frames=len(frames),
-        frames_over=sum(1 for s in sel if s.boxes_dropped or s.ignore_dropped),
+        frames_over=sum(1 for s in over if s.boxes_dropped or s.ignore_dropped),
         boxes_dropped=sum(s.boxes_dropped for s in sel),
         boxes_to_ignore=sum(s.boxes_to_ignore for s in sel),
         ignore_dropped=sum(s.ignore_dropped for s in sel),
         max_objects=max((s.boxes.shape[0] for s in sel), default=0),
         max_ignore_regions=max((frame_ignore_count(f) for f in frames), default=0),
+        ignore_slots=params.max_ignore,
     )
 
 
@@ -433,6 +466,7 @@ def build_train_dataset(
         raise ValueError(f"need 0 <= shard_index < shard_count, got {shard_index}/{shard_count}")
     params = PipelineParams.from_config(data_cfg, strict=strict)
     _check_strict(frames, params)
+    params = fit_ignore_slots(frames, params)  # a slot for every ignore region
     ds = (
         grain.MapDataset.range(len(frames))
         .seed(seed)
@@ -471,6 +505,7 @@ def build_eval_dataset(
         raise ValueError(f"batch_size={batch_size} must be >= 1")
     params = PipelineParams.from_config(data_cfg, strict=strict)
     _check_strict(frames, params)
+    params = fit_ignore_slots(frames, params)  # as training does, from these frames
     padded = -(-len(frames) // batch_size) * batch_size
     ds = (
         grain.MapDataset.range(padded)

@@ -2,7 +2,10 @@
 
 A split file is one frame id a line (`train.txt`, `val.txt`, `test.txt`). Files written by
 hand are accepted too: blank lines, surrounding spaces, CRLF endings and `#` comments are
-fine; duplicates and ids with inner spaces are errors (file:line).
+fine; duplicates and ids with inner spaces are errors (file:line). Each file is written
+atomically: a kill or a full disk leaves the complete old file or the complete new one.
+The train split shares no frame with val or test unless data.allow_split_overlap says so
+(`shared_with_train`, `overlap_note`).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from distinajax.data.records import DataFormatError
+from distinajax.files import atomic_write_text
 
 SPLIT_NAMES = ("train", "val", "test")
 
@@ -35,8 +39,9 @@ def make_split(
         dupes = sorted(i for i, c in Counter(ids).items() if c > 1)[:5]
         raise ValueError(f"frame ids contain duplicates, e.g. {dupes}")
     fractions = tuple(float(f) for f in fractions)
-    if len(fractions) != 3 or any(f < 0 for f in fractions) or abs(sum(fractions) - 1) > 1e-6:
-        raise ValueError(f"fractions={fractions}: need 3 values >= 0 that sum to 1")
+    if len(fractions) != 3 or not all(math.isfinite(f) and f >= 0 for f in fractions) \
+            or abs(sum(fractions) - 1) > 1e-6:  # nan passes every comparison: test finite
+        raise ValueError(f"fractions={fractions}: need 3 finite values >= 0 that sum to 1")
     n = len(ids)
     # The epsilon keeps e.g. 100 * 0.29 = 28.999999999999996 from flooring to 28.
     n_val = math.floor(n * fractions[1] + 1e-9)
@@ -57,10 +62,34 @@ def write_split(directory: str | Path, split: Mapping[str, Sequence[str]]) -> li
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
     for name, ids in split.items():
-        path = directory / f"{name}.txt"
-        path.write_text("".join(f"{i}\n" for i in ids), encoding="utf-8")
-        paths.append(path)
+        paths.append(atomic_write_text(directory / f"{name}.txt", "".join(f"{i}\n" for i in ids)))
     return paths
+
+
+def shared_with_train(split: Mapping[str, Sequence[str]]) -> dict[str, list[str]]:
+    """{"val": ids, "test": ids}: the ids each other split shares with split["train"], in
+    that split's order; splits that share none are left out."""
+    train = set(split.get("train", ()))
+    shared = {name: [i for i in ids if i in train] for name, ids in split.items()
+              if name != "train"}
+    return {name: ids for name, ids in shared.items() if ids}
+
+
+def overlap_note(info: Mapping) -> str | None:
+    """The sentence that results state when the train split shares frames with val/test
+    (allowed by data.allow_split_overlap; `datasets.load_splits`' info), else None."""
+    overlap = info.get("split_overlap") or {}
+    if not overlap:
+        return None
+    sizes = info.get("split_sizes") or {}
+    parts = []
+    for key, n in overlap.items():
+        name = key.split("&", 1)[1]
+        total = f" of the {sizes[name]}" if name in sizes else ""
+        parts.append(f"{n}{total} {name} frames")
+    return (f"note: the train split also holds {' and '.join(parts)} "
+            "(data.allow_split_overlap=true): scores on those splits include frames the "
+            "model trained on and say nothing about new frames")
 
 
 def split_path(directory: str | Path, name: str) -> Path:

@@ -12,6 +12,8 @@ from typing import Any
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from distinajax.files import atomic_write
+
 _DPI = 120
 
 
@@ -21,7 +23,8 @@ def _save(fig: Figure, path: str | os.PathLike[str]) -> str:
     if parent:
         os.makedirs(parent, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=_DPI, format="png")
+    with atomic_write(path, "wb") as f:  # a kill or a full disk never leaves half a PNG
+        fig.savefig(f, dpi=_DPI, format="png")
     return path
 
 

@@ -19,6 +19,7 @@ from distinajax.config import Config
 from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
 from distinajax.data.focal_sources import reference_focal, require_focals
+from distinajax.data.splits import overlap_note
 from distinajax.decode import make_decode_fn
 from distinajax.evaluation import plots
 from distinajax.evaluation.detections import Detections, GroundTruth
@@ -27,6 +28,7 @@ from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_eval_step, make_predict_fn
 from distinajax.evaluation.table import format_distance_comparison, format_table
+from distinajax.files import atomic_write_text
 from distinajax.focal import make_to_metres
 from distinajax.losses import UNIMPORTABLE, make_detection_loss
 from distinajax.matching import Matcher
@@ -251,7 +253,7 @@ def evaluate_run(
     own = all(getattr(config.data, k) == getattr(trained.data, k) for k in where)
     # The run's own data: the split it trained with (its folder's copy first). Other data:
     # that data's split files, or a split made in memory; nothing written into the run.
-    splits, _ = load_splits(config.data, seed=config.train.seed, splits=(split,),
+    splits, info = load_splits(config.data, seed=config.train.seed, splits=(split,),
                             split_out=workdir if own else None, on_error="collect", log=log,
                             replace_generated=False, run_split_first=own,
                             write_split_files=own)
@@ -261,6 +263,10 @@ def evaluate_run(
             "config.json: the reported loss uses Huber's distance term (the metrics do not "
             "depend on it)")
     results = evaluate_frames(config, model, variables, frames, log=log)
+    note = overlap_note(info)
+    if note:  # the train split shares frames with this one, on purpose: every result says so
+        results["split_overlap"] = {"note": note, **info["split_overlap"]}
+        log(note)
     results["run"] = {"workdir": str(workdir), "checkpoint": str(checkpoint), "step": step,
                       "split": split, "frames": len(frames), "config": config.name,
                       "data": {"dataset": config.data.dataset,
@@ -270,7 +276,7 @@ def evaluate_run(
                           results["run"], log)
     out.mkdir(parents=True, exist_ok=True)
     curves = results.pop("pr_curves", None)
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
     results["pr_curves"] = curves
     plots.plot_pr_curves(results, out / "pr_curves.png")
     plots.plot_mae_by_distance(results, out / "mae_by_distance.png")

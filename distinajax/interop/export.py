@@ -36,6 +36,7 @@ from flax import traverse_util
 from distinajax import config as config_lib
 from distinajax import xla_options
 from distinajax.config import Config
+from distinajax.files import atomic_write
 
 # /2: the exported function includes the device NMS (outputs [b, D] with `valid`);
 # /1 stopped at the top-k decode ([b, T]) and is no longer read.
@@ -156,7 +157,7 @@ def export_inference(
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as f:  # np.savez on a path would append `.npz`
+    with atomic_write(path, "wb") as f:  # np.savez on a path would append `.npz`
         np.savez(f, **arrays)
     return path
 

@@ -26,6 +26,8 @@ restore, for inference and for resuming.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -50,6 +52,7 @@ log = logging.getLogger(__name__)
 DIGEST_KEYS = {"variables": "variables_sha256", "train": "train_sha256"}
 LEGACY_DIGEST_KEY = "state_sha256"
 ITEMS = ("variables", "train", "data", "meta")
+STEP_KEY = "_step"  # stored beside the metric: orbax's best-N policy breaks ties with it
 
 
 class CheckpointError(UserError, RuntimeError):
@@ -78,7 +81,9 @@ class Checkpointer:
         policy = pp.AnyPreservationPolicy([
             pp.LatestN(n=max(keep_latest, 1)),
             pp.BestN(
-                get_metric_fn=lambda m: sign * float(m[metric]),
+                # ties keep the earliest step (orbax keeps the last of its ascending sort),
+                # as best() and EarlyStopping name it: the best step named is one on disk
+                get_metric_fn=lambda m: (sign * float(m[metric]), -float(m.get(STEP_KEY, 0))),
                 n=1,
                 keep_checkpoints_without_metrics=False,
             ),
@@ -109,9 +114,29 @@ class Checkpointer:
             args["data"] = grain.checkpoint.CheckpointSave(iterator)
         clean = None
         if metrics is not None and metrics.get(self.metric) is not None:
-            clean = {self.metric: float(metrics[self.metric])}
-        self.manager.save(step, args=ocp.args.Composite(**args), metrics=clean, force=True)
-        self.manager.wait_until_finished()
+            clean = {self.metric: float(metrics[self.metric]), STEP_KEY: int(step)}
+        try:
+            self.manager.save(step, args=ocp.args.Composite(**args), metrics=clean, force=True)
+            self.manager.wait_until_finished()
+        except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many types
+            if not _is_disk_full(e):
+                raise
+            self._remove_partial(step)
+            kept = [s for s in self.steps() if s != step]
+            resume = (f"the run can go on from step {kept[-1]} with --resume" if kept
+                      else "no checkpoint was saved before it")
+            raise CheckpointError(
+                f"no space left on device while saving checkpoint step {step} to "
+                f"{self.directory}: free space or choose another --workdir; the partial "
+                f"step was removed, and {resume}") from None
+
+    def _remove_partial(self, step: int) -> None:
+        """Removes what a failed save of `step` left (orbax's temporary folder), so that
+        nothing half-written is where a resume looks."""
+        for p in self.directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(p, ignore_errors=True)
+        with contextlib.suppress(Exception):
+            self.manager.reload()
 
     def best(self) -> dict | None:
         """{'step', 'metric', 'value'} of the best validated checkpoint on disk, or None."""
@@ -258,6 +283,25 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+def _is_disk_full(exc: BaseException) -> bool:
+    """Whether a full disk (or quota) is behind `exc`, anywhere in its chain: orbax and
+    tensorstore wrap the OSError, or only keep its text (RESOURCE_EXHAUSTED ...)."""
+    seen: set[int] = set()
+    todo: list[BaseException] = [exc]
+    while todo:
+        e = todo.pop()
+        if id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if "No space left on device" in str(e) or "Disk quota exceeded" in str(e):
+            return True
+        todo += [c for c in (e.__cause__, e.__context__) if c is not None]
+        todo += list(getattr(e, "exceptions", ()))
+    return False
 
 
 def split_state(state: TrainState) -> dict[str, dict]:

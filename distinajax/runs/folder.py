@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from distinajax import config as config_lib
 from distinajax.config import Config
+from distinajax.files import atomic_write_text
 from distinajax.interop import weights as weights_lib
 from distinajax.interop.torch_import import (
     IMPORT_FILE,
@@ -106,7 +107,7 @@ def save_converted(directory: str | Path, variables: Mapping[str, Any], config: 
         ckpt.save(0, state, meta, metrics={tc.early_stop_metric: worst})
     finally:
         ckpt.close()
-    (directory / IMPORT_FILE).write_text(json.dumps(rep, indent=1) + "\n")
+    atomic_write_text(directory / IMPORT_FILE, json.dumps(rep, indent=1) + "\n")
     return directory
 
 

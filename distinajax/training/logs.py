@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from distinajax.files import atomic_write
+
 
 def _clean(v: Any) -> Any:
     try:
@@ -34,8 +36,11 @@ class MetricsLogger:
     def write(self, step: int, values: dict[str, Any], **extra: Any) -> None:
         rec = {"step": int(step), "time": time.time(), **extra}
         rec.update({k: _clean(v) for k, v in values.items()})
-        self._file.write(json.dumps(rec) + "\n")
-        self._file.flush()
+        try:
+            self._file.write(json.dumps(rec) + "\n")
+            self._file.flush()
+        except OSError as e:  # a full disk: say which file (write() names none)
+            raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
         if self._tb is not None:
             for k, v in values.items():
                 f = _clean(v)
@@ -100,5 +105,6 @@ def plot_training_curves(metrics_path: str | Path, out_path: str | Path) -> Path
             ax.legend(fontsize=8)
     fig.tight_layout()
     out = Path(out_path)
-    fig.savefig(out)
+    with atomic_write(out, "wb") as f:
+        fig.savefig(f, format=out.suffix.lstrip(".") or "png")
     return out

@@ -12,8 +12,8 @@ train, log, validate, checkpoint, stop), `write_summary`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import json
 import signal
 import threading
 import time
@@ -32,6 +32,7 @@ from distinajax.config import Config, ConfigError
 from distinajax.data import pipeline
 from distinajax.data.datasets import classes_from_data, load_splits
 from distinajax.data.focal_sources import require_focals
+from distinajax.data.splits import overlap_note
 from distinajax.errors import UserError
 from distinajax.losses import distance_loss_path, make_detection_loss
 from distinajax.matching import Matcher
@@ -50,6 +51,8 @@ from distinajax.parallel import (
     to_process_local,
 )
 from distinajax.runs.checkpoint import Checkpointer
+from distinajax.runs.run_folder import SPLIT_FILES, RunFolder
+from distinajax.runs.run_folder import SUMMARY as SUMMARY_NAME
 from distinajax.runs.state import TrainState, create_train_state
 from distinajax.training.logs import MetricsLogger, plot_training_curves
 from distinajax.training.step import LOSS_TERMS, make_train_step
@@ -127,12 +130,18 @@ def _fetch(metrics_list: list[dict]) -> list[dict[str, float]]:
     return [{k: float(v) for k, v in m.items()} for m in host]
 
 
-def _nonfinite_message(step: int, m: dict[str, float]) -> str:
+def _nonfinite_message(step: int, m: dict[str, float], saved: list[int] | None = None) -> str:
     bad = [k for k in ("loss", *LOSS_TERMS, "grad_norm") if not np.isfinite(m.get(k, 0.0))]
+    if saved is None:
+        kept = ""
+    elif saved:
+        kept = f" the last good checkpoint (step {saved[-1]}) is kept."
+    else:
+        kept = " no checkpoint was saved before it."
     return (f"non-finite values at step {step}: {', '.join(bad) or 'unknown'} "
-            f"({', '.join(f'{k}={m[k]}' for k in ('cls', 'box', 'distance', 'grad_norm'))}); "
-            "the last good checkpoint is kept. Lower the learning rate, or set "
-            "train.skip_nonfinite=true to skip such steps.")
+            f"({', '.join(f'{k}={m[k]}' for k in ('cls', 'box', 'distance', 'grad_norm'))});"
+            f"{kept} Lower the learning rate, or set train.skip_nonfinite=true to skip such "
+            "steps.")
 
 
 def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable,
@@ -177,17 +186,47 @@ def train_and_evaluate(
     stop_after_steps: end the process-local loop early (tests simulate an interruption).
     SIGINT stops after the current step with a checkpoint (TrainingInterrupted).
     """
-    run = setup_run(config, workdir, resume=resume, overwrite=overwrite,
-                    distance_loss=distance_loss, log=log)
-    try:
-        start_step = restore_run_state(run) if resume else 0
-        if run.main:
-            truncate_metrics(run.workdir / "metrics.jsonl", start_step)
-        run.log(run.describe())
-        result = run_steps(run, start_step, stop_after_steps=stop_after_steps)
-    finally:
-        run.close()
-    return write_summary(run, result)
+    maybe_initialize_distributed()  # before process_index() below touches a device
+    folder = RunFolder(workdir)
+    # One process trains a folder at a time: the second command ends here, naming the
+    # holder, before it reads or writes anything (several processes of one run: process 0
+    # holds it for all).
+    lock = folder.lock(log) if is_main_process() else contextlib.nullcontext()
+    with lock:
+        run = setup_run(config, workdir, resume=resume, overwrite=overwrite,
+                        distance_loss=distance_loss, log=log)
+        try:
+            start_step = restore_run_state(run) if resume else 0
+            finished = _finished_summary(run, start_step) if resume else None
+            if finished is not None:
+                return finished
+            if run.main:
+                truncate_metrics(folder.metrics, start_step)
+            run.log(run.describe())
+            result = run_steps(run, start_step, stop_after_steps=stop_after_steps)
+        finally:
+            run.close()
+        return write_summary(run, result)
+
+
+def _finished_summary(run: Run, start_step: int) -> dict[str, Any] | None:
+    """A resumed run with nothing left to train (all its steps done, or stopped early with
+    the same patience): its summary.json, unchanged, marked `already_finished`; None when
+    there is training to do."""
+    s = run.stopper
+    done = start_step >= run.total_steps
+    stopped = s.patience > 0 and s.bad >= s.patience
+    if not (done or stopped):
+        return None
+    why = (f"all {run.total_steps} steps done" if done else
+           f"stopped early at step {start_step} (patience {s.patience})")
+    run.log(f"--resume: {run.workdir} already finished ({why}); nothing to train and nothing "
+            "changed. To train on, raise train.max_steps / train.epochs (or train.patience) "
+            f"with --resume --set; to evaluate: python evaluate.py --workdir {run.workdir}")
+    summary = RunFolder(run.workdir).read_summary()
+    if summary is None:  # killed between the last checkpoint and the summary: write it now
+        summary = write_summary(run, LoopResult(start_step, stopped, {}, None))
+    return {**summary, "already_finished": True}
 
 
 @dataclasses.dataclass
@@ -215,6 +254,7 @@ class Run:
     tx: Any = None  # the optimiser: a resume that finds no checkpoint re-initialises with it
     run_seed: int = 16
     skipped: int = 0
+    split_note: str | None = None  # the train split shares frames with val (allowed)
 
     def describe(self) -> str:
         c, tc = self.config, self.config.train
@@ -245,7 +285,25 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
               distance_loss: str | Callable | None, log: Callable[[str], None]) -> Run:
     """Config, data, model, initial state, jitted steps, checkpointer and data iterator.
     Everything that can fail on the config alone fails first, before data or compile time;
-    config.json is written once data, model and loss have loaded."""
+    config.json is written once data, model and loss have loaded. A new run that fails
+    before that leaves nothing a rerun would obey: the split files it wrote into the
+    folder are removed (a corrected rerun with another data.split_dir uses that one)."""
+    folder = RunFolder(workdir)
+    fresh = not resume and not folder.config.exists()
+    before = {n for n in SPLIT_FILES if (folder.path / n).exists()}
+    try:
+        return _setup_run(config, workdir, resume=resume, overwrite=overwrite,
+                          distance_loss=distance_loss, log=log)
+    except BaseException:
+        if fresh and is_main_process() and not folder.config.exists():
+            for name in SPLIT_FILES:
+                if name not in before:
+                    (folder.path / name).unlink(missing_ok=True)
+        raise
+
+
+def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overwrite: bool,
+               distance_loss: str | Callable | None, log: Callable[[str], None]) -> Run:
     maybe_initialize_distributed()
     main = is_main_process()
     if not main:
@@ -275,6 +333,9 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
     for name, summary in info["summaries"].items():
         if not summary.ok:
             log(f"data problems in split {name}:\n{summary.format()}")
+    split_note = overlap_note(info)
+    if split_note:
+        log(split_note)
     # a camera-aware model needs a focal length per frame: refused here, before compiling
     train_frames = require_focals(splits["train"], config, log)
     val_frames = require_focals(splits["val"], config, log)
@@ -322,7 +383,7 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
         iterator=pipeline.make_iterator(dataset, workers=config.data.workers,
                                         buffer=config.data.worker_buffer),
         steps_per_epoch=steps_per_epoch, total_steps=total_steps, init_seconds=init_seconds,
-        tx=tx, run_seed=run_seed,
+        tx=tx, run_seed=run_seed, split_note=split_note,
     )  # fmt: skip
 
 
@@ -413,7 +474,8 @@ class _TrainLog:
         for i, m in enumerate(host):
             if m["finite"] < 1.0:
                 if not tc.skip_nonfinite:
-                    raise NonFiniteLossError(_nonfinite_message(first + i, m))
+                    raise NonFiniteLossError(
+                        _nonfinite_message(first + i, m, run.ckpt.steps()))
                 run.skipped += 1
                 run.log(f"skipped step {first + i}: {_nonfinite_message(first + i, m)}")
         ips = self.n_timed * tc.batch_size / max(time.time() - self.t_log, 1e-9)
@@ -530,12 +592,12 @@ def write_summary(run: Run, result: LoopResult) -> dict[str, Any]:
         "last_validation": result.last_validation,
         "devices": [str(d) for d in jax.devices()],
     }
+    if run.split_note:
+        summary["split_overlap"] = run.split_note
     if run.main:
-        plot_training_curves(run.workdir / "metrics.jsonl",
-                             run.workdir / "training_curves.png")
-        tmp = run.workdir / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
-        tmp.replace(run.workdir / "summary.json")
+        folder = RunFolder(run.workdir)
+        plot_training_curves(folder.metrics, run.workdir / "training_curves.png")
+        folder.write_json(SUMMARY_NAME, summary)
     return summary
 
 

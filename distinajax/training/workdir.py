@@ -4,14 +4,14 @@ holds with this config? And the metrics log trimmed to the resumed step."""
 from __future__ import annotations
 
 import json
-import shutil
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 from distinajax import config as config_lib
 from distinajax.config import Config, ConfigError
 from distinajax.errors import UsageError
+from distinajax.files import atomic_write_text
+from distinajax.runs.run_folder import RunFolder
 
 
 class RunExistsError(UsageError, RuntimeError):
@@ -28,6 +28,7 @@ class RunExistsError(UsageError, RuntimeError):
 SAFE_ON_RESUME = (
     "train.epochs", "train.max_steps", "train.patience", "train.progress", "train.log_every",
     "train.xla_scheduler", "train.xla_ynnpack", "data.worker_buffer", "eval.batch_size", "eval.nms",
+    "data.allow_split_overlap",  # a run of before trained on shared frames: say so, go on
 )
 
 
@@ -44,21 +45,7 @@ def config_differences(saved: Config, given: Config) -> list[str]:
 
 def run_exists(workdir: Path) -> bool:
     """A train.py run lives here: its config, its metrics or any checkpoint step."""
-    ckpt = workdir / "checkpoints"
-    return ((workdir / "config.json").exists() or (workdir / "metrics.jsonl").exists()
-            or (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())))
-
-
-def move_aside(folder: Path) -> Path:
-    """Renames `folder` to `<folder>.replaced-<time>` (never over an existing path) and
-    returns the new path: how every --overwrite keeps what it replaces."""
-    aside = folder.with_name(f"{folder.name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}")
-    n = 1
-    while aside.exists():
-        aside = aside.with_name(f"{aside.name}-{n}")
-        n += 1
-    shutil.move(str(folder), str(aside))
-    return aside
+    return RunFolder(workdir).holds_run()
 
 
 def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overwrite: bool,
@@ -66,11 +53,13 @@ def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overw
     """Guards a run folder and returns the config to train with.
 
     - a new run never writes into a folder holding another run (RunExistsError), unless
-      `overwrite`, which moves the old run aside to `<workdir>.replaced-<time>`;
+      `overwrite`, which moves the old run aside to `<workdir>.replaced-<time>` (the
+      folder's lock, held by this process when it trains, stays);
     - `resume` needs a run (ConfigError otherwise: a mistyped path must not start afresh)
       and trains the run's own config; a given config may differ only in SAFE_ON_RESUME.
     """
-    cfg_path = workdir / "config.json"
+    folder = RunFolder(workdir)
+    cfg_path = folder.config
     if resume:
         if not cfg_path.exists():
             raise ConfigError(f"--resume: {workdir} holds no run (no config.json); check the "
@@ -91,12 +80,12 @@ def prepare_workdir(workdir: Path, config: Config | None, *, resume: bool, overw
         return config
     if config is None:
         raise ConfigError("no config given for a new run")
-    if run_exists(workdir):
+    if folder.holds_run():
         if not overwrite:
             raise RunExistsError(
                 f"{workdir} already holds a run; continue it with --resume, train into another "
                 "--workdir, or pass --overwrite to move the old run aside (nothing is deleted)")
-        aside = move_aside(workdir)
+        aside = folder.move_run_aside()
         log(f"--overwrite: moved the previous run to {aside}")
     return config
 
@@ -114,6 +103,4 @@ def truncate_metrics(path: Path, last_step: int) -> None:
             continue
         if int(rec.get("step", 0)) <= last_step:
             keep.append(line)
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(k + "\n" for k in keep))
-    tmp.replace(path)
+    atomic_write_text(path, "".join(k + "\n" for k in keep))
