@@ -25,11 +25,23 @@ from distinajax.models import build_model, init_variables
 CANVAS = (32, 64)
 LEVELS = (3, 4)  # fewer levels and head convs: the compile is most of this test's time
 STEPS = 20
-# Bounds at the positive anchors after STEPS (measured on CPU: 0.92 m and 0.17); the best
-# constant output misses each by far (3.33 m, 0.84), asserted below so that they keep
-# telling a fitted head from a trivial one.
-MAX_DISTANCE_ERR = 2.0  # mean |d_hat - d| in metres
+SEED = 16  # the fixture's initialisation key and image noise
+# miswire name -> the target permuted across the positive anchors
+MISWIRES = {"shuffle_boxes": "box", "shuffle_distances": "distance", "shuffle_labels": "labels"}
+# Bounds on the fit after STEPS (measured spread: module docstring). The best constant
+# output misses the error bounds by far, asserted below so that they keep telling a fitted
+# head from a trivial one.
+MAX_LOSS_RATIO = 0.5  # last / first total loss
+MAX_TERM_RATIO = 0.8  # last / first box and classification terms
+MIN_FIRST_DISTANCE_LOSS = 1.0
+MAX_DISTANCE_RATIO = 0.5
+MAX_DISTANCE_ERR = 2.0  # mean |d_hat - d| in metres at the positive anchors
+MIN_ORDER_GAP = 0.0  # metres between the per-object mean distances, in true order
 MAX_BOX_ERR = 0.4  # mean |delta_hat - delta| of the encoded (std-divided) box deltas
+# Per class (then averaged): share of its positives scoring their own class above the other.
+MIN_CLASS_SHARE = 0.75
+MIN_CLASS_MARGIN = 0.1  # the worse class's mean (own - other) score at its positives
+MIN_OWN_VS_BACKGROUND = 5.0  # mean own score at positives / mean score at background
 CONFIG = ModelConfig(depth=18, fpn_channels=32, head_channels=32, head_convs=2, levels=LEVELS,
                      num_classes=2, norm="batch", distance_head="base")
 # (image, slot, box x1y1x2y2, class, distance in metres); slot 1 of image 1 stays padding.
@@ -40,13 +52,13 @@ OBJECTS = [
 ]
 
 
-def make_batch() -> tuple[np.ndarray, dict[str, jnp.ndarray]]:
+def make_batch(image_seed: int = SEED) -> tuple[np.ndarray, dict[str, jnp.ndarray]]:
     """Noise images with a bright (class 0) or dark (class 1) rectangle on every box."""
     boxes = np.zeros((2, 2, 4), np.float32)
     labels = np.zeros((2, 2), np.int32)
     distances = np.zeros((2, 2), np.float32)
     valid = np.zeros((2, 2), bool)
-    images = np.random.default_rng(16).normal(0, 0.3, (2, *CANVAS, 3)).astype(np.float32)
+    images = np.random.default_rng(image_seed).normal(0, 0.3, (2, *CANVAS, 3)).astype(np.float32)
     for i, j, box, label, dist in OBJECTS:
         boxes[i, j], labels[i, j], distances[i, j], valid[i, j] = box, label, dist, True
         x1, y1, x2, y2 = box
@@ -55,20 +67,41 @@ def make_batch() -> tuple[np.ndarray, dict[str, jnp.ndarray]]:
     return images, jax.tree.map(jnp.asarray, batch)
 
 
-@pytest.fixture(scope="module")
-def history():
+def miswire_permutation(matches: np.ndarray, seed: int) -> np.ndarray:
+    """A permutation of the flattened [B * A] anchors that shuffles the positives among
+    themselves and keeps every other anchor in place."""
+    flat = matches.reshape(-1)
+    perm = np.arange(flat.size)
+    pos = np.flatnonzero(flat >= 0)
+    perm[pos] = np.random.default_rng(seed).permutation(pos)
+    return perm
+
+
+def fit(seed: int = SEED, image_seed: int = SEED, miswire: str | None = None) -> dict:
+    """STEPS Adam steps on the batch of `make_batch(image_seed)` from the initialisation
+    `jax.random.key(seed)`; one compile. `miswire` (a MISWIRES key) trains on targets
+    permuted across the positive anchors (the returned targets stay the true ones), the
+    pipeline the checks below must fail on."""
     model = build_model(CONFIG)
     anchors = jnp.asarray(AnchorGenerator(LEVELS)(CANVAS).boxes)
     matcher = Matcher()
     loss_fn = make_detection_loss(LossConfig())
-    images, batch = make_batch()
-    variables = init_variables(model, jax.random.key(16), CANVAS)
+    images, batch = make_batch(image_seed)
+    variables = init_variables(model, jax.random.key(seed), CANVAS)
     params, stats = variables["params"], variables["batch_stats"]
     tx = optax.adam(1e-3)
     opt_state = tx.init(params)
+    if miswire is not None:
+        shuffled = MISWIRES[miswire]
+        perm = jnp.asarray(miswire_permutation(
+            np.asarray(assign_targets(anchors, batch, matcher)["matches"]), seed))
 
     def loss(params, stats):
         targets = assign_targets(anchors, batch, matcher)
+        if miswire is not None:
+            t = targets[shuffled]
+            flat = t.reshape(-1, *t.shape[2:])
+            targets = dict(targets, **{shuffled: flat[perm].reshape(t.shape)})
         out, upd = model.apply({"params": params, "batch_stats": stats}, images, train=True,
                                mutable=["batch_stats"])
         total, terms = loss_fn(out, targets)
@@ -102,11 +135,88 @@ def history():
             "targets": jax.device_get(targets)}
 
 
+@pytest.fixture(scope="module")
+def history():
+    return fit()
+
+
 def at_positives(history, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(fitted output, target) of output `name` at the positive anchors: [P, ...] each."""
     pos = history["targets"]["matches"] >= 0
     target = {"box_deltas": "box", "distance": "distance"}[name]
     return np.asarray(history["outputs"][name])[pos], np.asarray(history["targets"][target])[pos]
+
+
+def measure(history) -> dict[str, float]:
+    """Every learnt quantity the tests below compare with a bound (see BOUNDS), and the
+    trivial predictors' values that must miss the same bounds."""
+    terms = history["terms"]
+    q = {f"{k}_ratio": terms[-1][k] / terms[0][k] for k in ("loss", "box", "cls", "distance")}
+    q["distance_first"] = terms[0]["distance"]
+    pred, target = at_positives(history, "distance")
+    q["distance_err"] = float(np.mean(np.abs(pred - target)))
+    # The median is the constant of least mean absolute error: no constant does better.
+    q["distance_constant_err"] = float(np.mean(np.abs(np.median(target) - target)))
+    # Per object (10, 18 and 25 m), the mean prediction of its anchors: the smallest step
+    # between objects in order of their true distance (negative: out of order).
+    matches, dist = history["targets"]["matches"], np.asarray(history["outputs"]["distance"])
+    by_object = sorted((d, float(dist[i][matches[i] == j].mean())) for i, j, _, _, d in OBJECTS)
+    q["distance_order_gap"] = float(np.min(np.diff([m for _, m in by_object])))
+    pred, target = at_positives(history, "box_deltas")  # [P, 4] encoded deltas
+    q["box_err"] = float(np.mean(np.abs(pred - target)))
+    # The per-coordinate median is the best constant (under this error), better than the
+    # head's own mean deltas (what a head that learnt nothing per anchor gives).
+    q["box_constant_err"] = min(float(np.mean(np.abs(np.median(target, axis=0) - target))),
+                                float(np.mean(np.abs(pred.mean(axis=0) - target))))
+    labels = history["targets"]["labels"]  # [B, A]: class id, -1 background, -2 ignore
+    scores = 1.0 / (1.0 + np.exp(-np.asarray(history["outputs"]["cls_logits"], np.float64)))
+    pos, cls = labels >= 0, np.maximum(labels, 0)[..., None]
+    own = np.take_along_axis(scores, cls, -1)[..., 0][pos]
+    other = np.take_along_axis(scores, 1 - cls, -1)[..., 0][pos]
+    # Per class, then the mean of the two: with 4 positives of class 0 and 14 of class 1, a
+    # constant favouring class 1 reaches a share of 14/18 over all positives (and a mean
+    # margin up to 10/18), but a class share of 1/2 and a class margin of 0.
+    share, margin = [], []
+    for c in (0, 1):
+        at = labels[pos] == c
+        share.append(float(np.mean(own[at] > other[at])))
+        margin.append(float(np.mean(own[at] - other[at])))
+    q["cls_class_share"] = float(np.mean(share))
+    q["cls_class_margin"] = float(np.mean(margin))
+    q["cls_worse_class_margin"] = min(margin)
+    q["cls_own_vs_background"] = float(own.mean() / scores[labels == -1].mean())
+    # A constant output's background mean is that of its two class scores (s0 + s1) / 2;
+    # its positives' mean own score at most the larger class share times s0 + s1.
+    q["cls_constant_vs_background"] = 2 * max(np.mean(labels[pos] == c) for c in (0, 1))
+    # Not asserted: the worse class alone, and over all positives (see above).
+    q["cls_share_all"] = float(np.mean(own > other))
+    q["cls_margin_all"] = float(np.mean(own - other))
+    return q
+
+
+# measure() name -> (comparison, bound) that test asserts; the *_constant_* values must miss
+# the bound of the quantity they stand in for.
+BOUNDS = {
+    "loss_ratio": ("<", MAX_LOSS_RATIO),
+    "box_ratio": ("<", MAX_TERM_RATIO),
+    "cls_ratio": ("<", MAX_TERM_RATIO),
+    "distance_first": (">", MIN_FIRST_DISTANCE_LOSS),
+    "distance_ratio": ("<", MAX_DISTANCE_RATIO),
+    "distance_err": ("<", MAX_DISTANCE_ERR),
+    "distance_constant_err": (">", MAX_DISTANCE_ERR),
+    "distance_order_gap": (">", MIN_ORDER_GAP),
+    "box_err": ("<", MAX_BOX_ERR),
+    "box_constant_err": (">", MAX_BOX_ERR),
+    "cls_class_share": (">=", MIN_CLASS_SHARE),
+    "cls_class_margin": (">", MIN_CLASS_MARGIN),
+    "cls_own_vs_background": (">", MIN_OWN_VS_BACKGROUND),
+    "cls_constant_vs_background": ("<", MIN_OWN_VS_BACKGROUND),
+}
+
+
+@pytest.fixture(scope="module")
+def measured(history) -> dict[str, float]:
+    return measure(history)
 
 
 def test_every_object_has_positive_anchors(history) -> None:
@@ -117,61 +227,51 @@ def test_every_object_has_positive_anchors(history) -> None:
     assert history["terms"][0]["num_pos"] > 0
 
 
-def test_total_loss_falls(history) -> None:
+def test_total_loss_falls(history, measured) -> None:
     terms = history["terms"]
-    first, last = terms[0]["loss"], terms[-1]["loss"]
     assert all(np.isfinite(t["loss"]) for t in terms) and all(history["finite"])
-    assert last < 0.5 * first, [round(t["loss"], 3) for t in terms]
+    assert measured["loss_ratio"] < MAX_LOSS_RATIO, [round(t["loss"], 3) for t in terms]
     # The box and classification terms fall too (more slowly and less smoothly).
-    assert terms[-1]["box"] < 0.8 * terms[0]["box"]
-    assert terms[-1]["cls"] < 0.8 * terms[0]["cls"]
+    assert measured["box_ratio"] < MAX_TERM_RATIO, [round(t["box"], 3) for t in terms]
+    assert measured["cls_ratio"] < MAX_TERM_RATIO, [round(t["cls"], 3) for t in terms]
 
 
-def test_distance_loss_falls(history) -> None:
+def test_distance_loss_falls(history, measured) -> None:
     terms = history["terms"]
-    assert terms[0]["distance"] > 1.0  # distances of 10-25 m against an output of ~0
-    assert terms[-1]["distance"] < 0.5 * terms[0]["distance"], [
+    # Distances of 10-25 m against an output of ~0.
+    assert measured["distance_first"] > MIN_FIRST_DISTANCE_LOSS
+    assert measured["distance_ratio"] < MAX_DISTANCE_RATIO, [
         round(t["distance"], 3) for t in terms
     ]
 
 
-def test_distance_head_fits_each_object_not_one_constant(history) -> None:
+def test_distance_head_fits_each_object_not_one_constant(history, measured) -> None:
+    # The bound tells a fitted head from the best constant.
+    assert measured["distance_constant_err"] > MAX_DISTANCE_ERR
     pred, target = at_positives(history, "distance")
-    err = float(np.mean(np.abs(pred - target)))
-    # The median is the constant of least mean absolute error: no constant does better.
-    best_constant = float(np.mean(np.abs(np.median(target) - target)))
-    assert best_constant > MAX_DISTANCE_ERR  # so the bound tells a fitted head from a constant
-    assert err < MAX_DISTANCE_ERR, (np.round(pred, 1), target)
-    # Per object (10, 18 and 25 m), the mean prediction of its anchors keeps that order.
-    matches, dist = history["targets"]["matches"], np.asarray(history["outputs"]["distance"])
-    by_object = sorted((d, float(dist[i][matches[i] == j].mean())) for i, j, _, _, d in OBJECTS)
-    means = [m for _, m in by_object]
-    assert means == sorted(means) and len(set(means)) == len(means), by_object
+    assert measured["distance_err"] < MAX_DISTANCE_ERR, (np.round(pred, 1), target)
+    # Each object's anchors predict, on average, its distance's rank among the objects.
+    assert measured["distance_order_gap"] > MIN_ORDER_GAP, measured["distance_order_gap"]
 
 
-def test_box_head_regresses_each_anchor_not_mean_deltas(history) -> None:
-    pred, target = at_positives(history, "box_deltas")  # [P, 4] encoded deltas
-    err = float(np.mean(np.abs(pred - target)))
-    # The per-coordinate median is the best constant (under this error), better than the
-    # head's own mean deltas (what a head that learnt nothing per anchor gives).
-    best_constant = float(np.mean(np.abs(np.median(target, axis=0) - target)))
-    own_mean = float(np.mean(np.abs(pred.mean(axis=0) - target)))
-    assert min(best_constant, own_mean) > MAX_BOX_ERR
-    assert err < MAX_BOX_ERR, (err, best_constant)
+def test_box_head_regresses_each_anchor_not_mean_deltas(measured) -> None:
+    assert measured["box_constant_err"] > MAX_BOX_ERR
+    assert measured["box_err"] < MAX_BOX_ERR, (measured["box_err"], measured["box_constant_err"])
 
 
-def test_classifier_tells_objects_and_classes_apart(history) -> None:
-    """Every positive anchor scores its object's class above the other class (a constant
-    output favours one class everywhere, so fails at the other class's anchors), and far
-    above what background anchors score."""
-    labels = history["targets"]["labels"]  # [B, A]: class id, -1 background, -2 ignore
-    scores = 1.0 / (1.0 + np.exp(-np.asarray(history["outputs"]["cls_logits"], np.float64)))
-    pos = labels >= 0
-    own = np.take_along_axis(scores, np.maximum(labels, 0)[..., None], -1)[..., 0][pos]
-    other = np.take_along_axis(scores, (1 - np.maximum(labels, 0))[..., None], -1)[..., 0][pos]
-    assert {int(c) for c in labels[pos]} == {0, 1}
-    assert np.all(own > other), np.round(np.stack([own, other]), 3)
-    assert own.mean() > 5 * scores[labels == -1].mean()
+def test_classifier_tells_objects_and_classes_apart(history, measured) -> None:
+    """Most positive anchors score their object's class above the other class (a constant
+    output favours one class everywhere, so fails at the other class's anchors), by a
+    clear mean margin, and far above what background anchors score."""
+    labels = history["targets"]["labels"]
+    assert {int(c) for c in labels[labels >= 0]} == {0, 1}
+    # A constant output reaches a class share of 1/2, a class margin <= 0 and the ratio below.
+    assert MIN_CLASS_SHARE > 0.5 and MIN_CLASS_MARGIN >= 0.0
+    assert measured["cls_constant_vs_background"] < MIN_OWN_VS_BACKGROUND
+    q = {k: round(v, 3) for k, v in measured.items() if k.startswith("cls_")}
+    assert measured["cls_class_share"] >= MIN_CLASS_SHARE, q
+    assert measured["cls_class_margin"] > MIN_CLASS_MARGIN, q
+    assert measured["cls_own_vs_background"] > MIN_OWN_VS_BACKGROUND, q
 
 
 def test_batch_norm_running_averages_move_in_training(history) -> None:

@@ -46,7 +46,7 @@ from distinajax.evaluation.metrics import TP, DetectionEvaluator, GroundTruth, b
 from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_predict_fn
 from distinajax.losses import make_detection_loss
-from distinajax.matching import Matcher
+from distinajax.matching import Matcher, assign_targets
 from distinajax.optim import make_optimizer
 from distinajax.runs.state import create_train_state
 from distinajax.training.step import make_train_step
@@ -56,6 +56,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.real_data]
 FRAME_IDS = ("000021", "000002")
 CANVAS = (128, 416)
 STEPS = 70
+SEED = 16  # the fixture's initialisation key (and the data pipeline's seed)
+# miswire name -> the target permuted across the positive anchors
+MISWIRES = {"shuffle_boxes": "box", "shuffle_distances": "distance", "shuffle_labels": "labels"}
+MAX_LOSS_RATIO = 0.2  # last / first total loss
 MIN_RECALL = 0.8  # share of labelled objects with a true-positive detection (IoU >= 0.5)
 MIN_MEDIAN_IOU = 0.75  # of those detections with their objects
 MAX_MEDIAN_REL_ERR = 0.15  # |d_hat - d| / d over the true positives
@@ -76,26 +80,49 @@ def fit_config() -> config_lib.Config:
             dataset="kitti", canvas=CANVAS, min_side=CANVAS[0], max_side=CANVAS[1],
             max_boxes=16, max_ignore=8, hflip_prob=0.0),
         optim=config_lib.OptimConfig(learning_rate=2e-3, clip_norm=1.0),
-        train=config_lib.TrainConfig(seed=16, batch_size=len(FRAME_IDS)),
+        train=config_lib.TrainConfig(seed=SEED, batch_size=len(FRAME_IDS)),
     )  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def fitted():
+def miswire_permutation(matches: np.ndarray, seed: int) -> np.ndarray:
+    """A permutation of the flattened [B * A] anchors that shuffles the positives among
+    themselves and keeps every other anchor in place."""
+    flat = matches.reshape(-1)
+    perm = np.arange(flat.size)
+    pos = np.flatnonzero(flat >= 0)
+    perm[pos] = np.random.default_rng(seed).permutation(pos)
+    return perm
+
+
+def fit(seed: int = SEED, miswire: str | None = None) -> dict:
+    """STEPS steps from the initialisation `jax.random.key(seed)` (the data pipeline keeps
+    its seed), then the inference path; one compile. `miswire` (a MISWIRES key) trains on
+    targets permuted across the positive anchors, the pipeline the checks must fail on."""
     root = shared_data_path("kitti_sample")
     cfg = fit_config()
     frames, summary = read_kitti(root, cfg.data.classes, frame_ids=FRAME_IDS)
     assert summary.ok and [f.frame_id for f in frames] == list(FRAME_IDS)
     tx, schedule = make_optimizer(cfg.optim, STEPS)
-    model, state = create_train_state(cfg, tx, jax.random.key(cfg.train.seed))
+    model, state = create_train_state(cfg, tx, jax.random.key(seed))
     ag = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(CANVAS)
-    step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss), ag.boxes,
-                           Matcher.from_config(cfg.anchors))
+    matcher = Matcher.from_config(cfg.anchors)
+    loss_fn = make_detection_loss(cfg.loss)
     # One batch of the training pipeline holds both frames; without augmentation every
     # later batch has the same content, so it is reused (no image decoding per step).
     batches = pipeline.make_iterator(pipeline.build_train_dataset(
         frames, cfg.data, seed=cfg.train.seed, batch_size=cfg.train.batch_size))
     batch = {k: jnp.asarray(v) for k, v in next(batches).items() if k in DEVICE_KEYS}
+    if miswire is not None:
+        shuffled, true_loss = MISWIRES[miswire], loss_fn
+        perm = jnp.asarray(miswire_permutation(
+            np.asarray(assign_targets(jnp.asarray(ag.boxes), batch, matcher)["matches"]), seed))
+
+        def loss_fn(outputs, targets):
+            t = targets[shuffled]
+            flat = t.reshape(-1, *t.shape[2:])
+            return true_loss(outputs, dict(targets, **{shuffled: flat[perm].reshape(t.shape)}))
+
+    step = make_train_step(model, tx, schedule, loss_fn, ag.boxes, matcher)
     # conftest.py compiles the suite without backend optimisations; this loop runs 70
     # steps, where they still pay for themselves (0.5 s instead of 1.3 s a step).
     step = step.lower(state, batch).compile(
@@ -126,6 +153,11 @@ def fitted():
     }  # fmt: skip
 
 
+@pytest.fixture(scope="module")
+def fitted():
+    return fit()
+
+
 def per_object(detections: list, frames: list) -> dict[str, np.ndarray]:
     """The VOC-rule true positive of each labelled object (if any): IoU and distances."""
     found, ious, pred, gt = [], [], [], []
@@ -148,38 +180,70 @@ def median_rel_err(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.median(np.abs(pred - gt) / gt))
 
 
-def test_training_fits_the_frames(fitted):
-    h = fitted["history"]
-    assert all(m["finite"] == 1.0 for m in h)
-    assert h[0]["num_pos"] > 0
-    assert h[-1]["loss"] < 0.2 * h[0]["loss"], [round(m["loss"], 3) for m in h[::10]]
-
-
-def test_detections_land_on_the_labelled_boxes(fitted):
-    frames = fitted["frames"]
+def measure(fitted) -> dict[str, float]:
+    """Every learnt quantity the tests below compare with a bound (see BOUNDS), and the
+    ablations' values that must miss the same bounds."""
+    h, frames = fitted["history"], fitted["frames"]
     obj = per_object(fitted["detections"], frames)
-    assert obj["found"].size == 10
-    assert obj["found"].mean() >= MIN_RECALL, obj["found"]
-    assert np.median(obj["iou"]) >= MIN_MEDIAN_IOU, np.round(obj["iou"], 2)
     names = list(fitted["cfg"].data.classes)
     ev = DetectionEvaluator(len(names), names)
     for det, frame in zip(fitted["detections"], frames, strict=True):
         ev.add(det, GroundTruth.from_annotation(frame))
-    result = ev.compute(include_curves=False)
-    assert result["mAP"] >= MIN_MAP, result["AP"]
     # Without learnt per-anchor regression the boxes are the anchors': still IoU >= 0.5
-    # (the matcher's positives), but far from the fitted boxes.
+    # (the matcher's positives), but far from the fitted boxes. No match: IoU 0.
     ablation = per_object(fitted["mean_delta_detections"], frames)
-    assert ablation["iou"].size == 0 or np.median(ablation["iou"]) < MIN_MEDIAN_IOU
+    # No constant output reaches the distance bound on these labels.
+    labels = np.concatenate([f.distances for f in frames])
+    grid = np.linspace(labels.min(), labels.max(), 1000)
+    return {
+        "loss_ratio": h[-1]["loss"] / h[0]["loss"],
+        "recall": float(obj["found"].mean()),
+        "median_iou": float(np.median(obj["iou"])) if obj["iou"].size else 0.0,
+        "mAP": float(ev.compute(include_curves=False)["mAP"]),
+        "mean_delta_median_iou": float(np.median(ablation["iou"])) if ablation["iou"].size
+        else 0.0,
+        "median_rel_err": median_rel_err(obj["pred"], obj["gt"]) if obj["pred"].size
+        else float("inf"),
+        "constant_rel_err": min(median_rel_err(np.full_like(labels, c), labels) for c in grid),
+    }  # fmt: skip
 
 
-def test_distances_are_near_the_labels(fitted):
+# measure() name -> (comparison, bound) that a test asserts; the ablations must miss the
+# bound of the quantity they stand in for.
+BOUNDS = {
+    "loss_ratio": ("<", MAX_LOSS_RATIO),
+    "recall": (">=", MIN_RECALL),
+    "median_iou": (">=", MIN_MEDIAN_IOU),
+    "mAP": (">=", MIN_MAP),
+    "mean_delta_median_iou": ("<", MIN_MEDIAN_IOU),
+    "median_rel_err": ("<", MAX_MEDIAN_REL_ERR),
+    "constant_rel_err": (">", MAX_MEDIAN_REL_ERR),
+}
+
+
+@pytest.fixture(scope="module")
+def measured(fitted) -> dict[str, float]:
+    return measure(fitted)
+
+
+def test_training_fits_the_frames(fitted, measured):
+    h = fitted["history"]
+    assert all(m["finite"] == 1.0 for m in h)
+    assert h[0]["num_pos"] > 0
+    assert measured["loss_ratio"] < MAX_LOSS_RATIO, [round(m["loss"], 3) for m in h[::10]]
+
+
+def test_detections_land_on_the_labelled_boxes(fitted, measured):
+    obj = per_object(fitted["detections"], fitted["frames"])
+    assert obj["found"].size == 10
+    assert measured["recall"] >= MIN_RECALL, obj["found"]
+    assert measured["median_iou"] >= MIN_MEDIAN_IOU, np.round(obj["iou"], 2)
+    assert measured["mAP"] >= MIN_MAP, measured
+    assert measured["mean_delta_median_iou"] < MIN_MEDIAN_IOU, measured
+
+
+def test_distances_are_near_the_labels(fitted, measured):
     obj = per_object(fitted["detections"], fitted["frames"])
     assert obj["pred"].size >= MIN_RECALL * obj["found"].size
-    err = median_rel_err(obj["pred"], obj["gt"])
-    assert err < MAX_MEDIAN_REL_ERR, (np.round(obj["pred"], 1), obj["gt"])
-    # No constant output passes on these labels (so the check tests the distance head).
-    labels = np.concatenate([f.distances for f in fitted["frames"]])
-    grid = np.linspace(labels.min(), labels.max(), 1000)
-    best_constant = min(median_rel_err(np.full_like(labels, c), labels) for c in grid)
-    assert best_constant > MAX_MEDIAN_REL_ERR
+    assert measured["median_rel_err"] < MAX_MEDIAN_REL_ERR, (np.round(obj["pred"], 1), obj["gt"])
+    assert measured["constant_rel_err"] > MAX_MEDIAN_REL_ERR
