@@ -625,9 +625,10 @@ def load(path: str | Path) -> Config:
 
 
 def load_preset(name_or_path: str) -> Config:
-    """Calls `get_config()` of the preset `configs.<name>` (installed with the package, so
-    any install has them) or of a `.py` file given by path (`distinajax.presets`). A file
-    that does not compile, raises, or returns no Config is a ConfigError naming it."""
+    """Calls `get_config()` of the preset `distinajax.configs.<name>` (installed with the
+    package, so any install has them) or of a `.py` file given by path
+    (`distinajax.presets`). A file that does not compile, raises, or returns no Config is a
+    ConfigError naming it."""
     try:
         config, where = get_config_value(name_or_path)
     except PresetError as e:

@@ -15,6 +15,7 @@ import functools
 import importlib
 import math
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -102,6 +103,18 @@ DISTANCE_LOSSES: dict[str, DistanceLoss] = {
 UNIMPORTABLE = "unimportable:"
 
 
+def _import_loss_module(name: str) -> Any:
+    """The module of a "module:function" loss. The presets' experiments were importable as
+    `configs.experiments...` from a checkout before they moved into the package as
+    `distinajax.configs...`: a run folder that names the old path still loads."""
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        if not name.startswith("configs."):
+            raise
+        return importlib.import_module(f"distinajax.{name}")
+
+
 def distance_loss_path(fn: str | DistanceLoss) -> str:
     """What config.json records for `train_and_evaluate(distance_loss=fn)`: a name as it is,
     a function as "module:qualname" when that import path gives the same function back
@@ -140,7 +153,7 @@ def resolve_distance_loss(
     if ":" in loss:
         module_name, attr = loss.split(":", 1)
         try:
-            fn = getattr(importlib.import_module(module_name), attr)
+            fn = getattr(_import_loss_module(module_name), attr)
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"loss.distance_loss={loss!r} cannot be imported ({e}); check "
                               "the module is on PYTHONPATH and defines the function") from e

@@ -1,5 +1,6 @@
-"""Where a config comes from: a preset `configs.<name>` of the installed package, or a `.py`
-file given by path, each with a `get_config()` (`config.load_preset` checks what it returns).
+"""Where a config comes from: a preset `distinajax.configs.<name>` (the checkout's top-level
+`configs/` folder, installed as that subpackage), or a `.py` file given by path, each with a
+`get_config()` (`config.load_preset` checks what it returns).
 
 A config file is the user's code, not this project's: one that does not compile, raises,
 or has no `get_config()` ends in one line naming the file and line (`PresetError`, raised
@@ -18,14 +19,16 @@ from typing import Any
 
 from distinajax.errors import UsageError, UserError
 
+PRESET_PACKAGE = "distinajax.configs"
+
 
 class PresetError(UsageError):
     """A preset or config file that gives no config; the message names it."""
 
 
 def known_presets() -> list[str]:
-    """Names of the presets shipped in the `configs` package."""
-    root = importlib.resources.files("configs")
+    """Names of the presets shipped in the `distinajax.configs` package."""
+    root = importlib.resources.files(PRESET_PACKAGE)
     return sorted(p.name[:-3] for p in root.iterdir()
                   if p.name.endswith(".py") and not p.name.startswith("_"))
 
@@ -37,11 +40,12 @@ def get_config_value(name_or_path: str) -> tuple[Any, str]:
         if not path.exists():
             raise PresetError(f"config file {path} not found")
         return _run_config_file(path), str(path)
+    full = f"{PRESET_PACKAGE}.{name_or_path}"
     try:
-        module = importlib.import_module(f"configs.{name_or_path}")
+        module = importlib.import_module(full)
     except ModuleNotFoundError as e:
-        if e.name not in (f"configs.{name_or_path}", "configs") and not (
-                e.name and f"configs.{name_or_path}".startswith(e.name + ".")):
+        if e.name not in (full, PRESET_PACKAGE) and not (
+                e.name and full.startswith(e.name + ".")):
             raise  # the preset exists but imports something missing: a real error
         raise PresetError(f"config preset {name_or_path!r} not found; known presets: "
                           f"{known_presets()} (or give a path to a .py file)") from None

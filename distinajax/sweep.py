@@ -53,7 +53,7 @@ QUICK_SHRINK: dict[str, dict[str, Any]] = {
 
 @functools.cache
 def _tables_module() -> ModuleType:
-    return importlib.import_module("configs.experiments.tables")
+    return importlib.import_module("distinajax.configs.experiments.tables")
 
 
 def load_tables() -> dict[str, dict]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+from pathlib import Path
 
 import pytest
 
@@ -89,18 +90,36 @@ def test_replace_stores_ints_given_for_floats_as_floats():
 
 
 def test_presets_load_from_the_installed_package_not_the_checkout_layout(tmp_path):
-    """From another working directory, presets come through importlib (`configs` is a
-    package of the distribution), so a non-editable `pip install .` has them too."""
+    """From another working directory, presets come through importlib (the checkout's
+    configs/ is the distribution's subpackage distinajax.configs), so a non-editable
+    `pip install .` has them too, and no top-level `configs` package is installed."""
     import subprocess
     import sys
 
     code = ("from distinajax.config import load_preset, known_presets\n"
-            "import configs\n"
-            "print(sorted(known_presets())[:2], load_preset('tiny').name, configs.__name__)")
+            "import distinajax.configs as presets\n"
+            "import importlib.util\n"
+            "print(sorted(known_presets())[:2], load_preset('tiny').name, presets.__name__,\n"
+            "      importlib.util.find_spec('configs'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "tiny configs" in out.stdout and "distinanet" in out.stdout
+    assert "tiny distinajax.configs None" in out.stdout and "distinanet" in out.stdout
+
+
+def test_the_package_list_names_every_package_folder():
+    """pyproject.toml lists the packages by hand (configs/ maps to distinajax.configs):
+    a new subpackage missing there would be missing from a plain install."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    found = {".".join(p.parent.relative_to(root).parts)
+             for p in (root / "distinajax").rglob("__init__.py")}
+    found |= {"distinajax." + ".".join(p.parent.relative_to(root).parts)
+              for p in (root / "configs").rglob("__init__.py")}
+    assert listed == found
     with pytest.raises(config_lib.ConfigError, match="known presets"):
         config_lib.load_preset("no_such_preset")
 

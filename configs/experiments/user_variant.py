@@ -16,5 +16,5 @@ def silog_loss(pred: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
 
 def get_rows() -> list[tuple[str, dict, None]]:
     """(name, overrides, paper=None): the row `--extra` adds to the table."""
-    return [("SILog", {"loss": {"distance_loss": "configs.experiments.user_variant:silog_loss"}},
-             None)]
+    loss = "distinajax.configs.experiments.user_variant:silog_loss"
+    return [("SILog", {"loss": {"distance_loss": loss}}, None)]
