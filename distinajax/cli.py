@@ -12,7 +12,7 @@ from distinajax.runs.run_folder import RunFolder
 
 
 def _resolve_config(args: argparse.Namespace) -> config_lib.Config:
-    run_cfg = Path(args.workdir or "") / "config.json"
+    run_cfg = RunFolder(args.workdir or "").config
     if args.config:
         cfg = config_lib.load_preset(args.config)
     elif getattr(args, "resume", False) and args.workdir and run_cfg.exists():
@@ -58,7 +58,7 @@ def train_main(argv: list[str] | None = None) -> int:
     given = not args.resume or args.config or args.set or args.data
     cfg = _resolve_config(args) if given else None
     if args.print_config:
-        shown = cfg or config_lib.load(Path(args.workdir or "runs/quickstart") / "config.json")
+        shown = cfg or config_lib.load(RunFolder(args.workdir or "runs/quickstart").config)
         print(json.dumps(config_lib.to_dict(shown), indent=2))
         return 0
     if args.resume and not args.workdir and cfg is None:
@@ -73,7 +73,7 @@ def train_main(argv: list[str] | None = None) -> int:
     if jax.process_index() > 0:  # several processes: process 0 reports
         return 0
     if summary.get("already_finished"):
-        results = RunFolder(workdir).eval_dir("test") / "results.json"
+        results = RunFolder(workdir).eval_results("test")
         if args.no_eval or results.exists():  # nothing trained: nothing to evaluate anew
             return 0
     v = summary.get("last_validation", {})

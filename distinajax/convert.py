@@ -32,6 +32,7 @@ from pathlib import Path
 from distinajax import config as config_lib
 from distinajax.config import ConfigError
 from distinajax.errors import UserError, cli_entry
+from distinajax.runs.run_folder import RunFolder
 
 PROG = "python -m distinajax.convert"
 
@@ -212,7 +213,7 @@ def export_main(argv: Sequence[str], log=print) -> int:
               file=sys.stderr)
         return 2
     try:
-        config = config_lib.load(Path(args.workdir) / "config.json")
+        config = config_lib.load(RunFolder(args.workdir).config)
         config_lib.check_eval_overrides(args.set, "convert export")
         config = config_lib.apply_overrides(config, args.set)
         config, model, variables, step = restore_run(args.workdir, args.checkpoint, config)

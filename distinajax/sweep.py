@@ -31,6 +31,7 @@ from distinajax import config as config_lib
 from distinajax.config import Config
 from distinajax.errors import cli_entry
 from distinajax.files import atomic_write, atomic_write_text
+from distinajax.runs.run_folder import RunFolder
 
 COLUMNS = ("mAP", "MAE", "MRE", "RMSE", "RMSLE")
 
@@ -109,7 +110,7 @@ def config_key(cfg: Config) -> str:
 def find_same_config(out: Path, key: str) -> Path | None:
     """A finished row anywhere under `out` with this config key."""
     for f in sorted(out.glob("*/*/row_key.txt")):
-        if f.read_text().strip() == key and (f.parent / "eval_test" / "results.json").exists():
+        if f.read_text().strip() == key and RunFolder(f.parent).eval_results("test").exists():
             return f.parent
     return None
 
@@ -118,7 +119,7 @@ def run_row(cfg: Config, workdir: Path, log: Callable[[str], None]) -> dict:
     from distinajax.evaluation.runner import evaluate_run
     from distinajax.training.loop import train_and_evaluate
 
-    results_file = workdir / "eval_test" / "results.json"
+    results_file = RunFolder(workdir).eval_results("test")
     key, key_file = config_key(cfg), workdir / "row_key.txt"
     old = key_file.read_text().strip() if key_file.exists() else key
     if old != key:
@@ -138,11 +139,11 @@ def run_row(cfg: Config, workdir: Path, log: Callable[[str], None]) -> dict:
         log(f"  {workdir.name}: done before, reusing {results_file}")
         return json.loads(results_file.read_text())
     t0 = time.time()
-    resume = (workdir / "checkpoints").exists()
+    resume = RunFolder(workdir).checkpoints.exists()
     train_and_evaluate(cfg, workdir, resume=resume, log=log)
     results = evaluate_run(workdir, checkpoint="best", split="test", log=log)
     results["wall_seconds"] = time.time() - t0
-    atomic_write_text(workdir / "eval_test" / "results.json", json.dumps(
+    atomic_write_text(results_file, json.dumps(
         {k: v for k, v in results.items() if k != "pr_curves"}, indent=2) + "\n")
     return results
 
@@ -353,7 +354,7 @@ def run_sweep(table: str, *, scale: str = "quick", data_root: str | None = None,
         same = find_same_config(out, config_key(cfg))
         if same is not None and same != workdir:  # trained already under another table
             log(f"  same config as {same.parent.name}/{same.name}: reusing its results")
-            results = json.loads((same / "eval_test" / "results.json").read_text())
+            results = json.loads(RunFolder(same).eval_results("test").read_text())
             vals = dict(_row_values(results), same_as=f"{same.parent.name}/{same.name}")
         else:
             vals = _row_values(run_row(cfg, workdir, log))

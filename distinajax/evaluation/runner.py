@@ -36,6 +36,7 @@ from distinajax.memory import release_freed_memory
 from distinajax.models.distinanet import has_distance, has_uncertainty
 from distinajax.nms import resolve_nms, with_device_nms
 from distinajax.runs.folder import restore_run
+from distinajax.runs.run_folder import RunFolder
 
 # Mean 3D height per KITTI class (metres), measured on all 40,570 KITTI training objects:
 # the pinhole baseline's prior, d = f * H_class / h_box.
@@ -241,7 +242,7 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluates a run on a split; writes results.json and plots into out_dir."""
     workdir = Path(workdir)
-    config = trained = config_lib.load(workdir / "config.json")
+    config = trained = config_lib.load(RunFolder(workdir).config)
     config_lib.check_eval_overrides(overrides)
     if data_root:  # as train.py's --data: read that folder (a generated set as KITTI)
         config = config_lib.with_data_root(config, data_root)
@@ -272,7 +273,7 @@ def evaluate_run(
                       "data": {"dataset": config.data.dataset,
                                "root": config.data.root or config.data.cache_dir,
                                "split_dir": config.data.split_dir}}
-    out = _results_folder(Path(out_dir) if out_dir else workdir / f"eval_{split}",
+    out = _results_folder(Path(out_dir) if out_dir else RunFolder(workdir).eval_dir(split),
                           results["run"], log)
     out.mkdir(parents=True, exist_ok=True)
     curves = results.pop("pr_curves", None)

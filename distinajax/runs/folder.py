@@ -34,6 +34,7 @@ from distinajax.interop.torch_import import (
 from distinajax.models import build_model
 from distinajax.optim import make_optimizer
 from distinajax.runs.checkpoint import Checkpointer
+from distinajax.runs.run_folder import RunFolder
 from distinajax.runs.state import TrainState, create_train_state
 
 
@@ -42,7 +43,7 @@ def restore_run(workdir: str | Path, checkpoint: str | int = "best",
     """-> (config, model, variables {'params', 'batch_stats'}, step) of a train.py run (or
     converted) folder, for inference: the optimiser state is never read."""
     workdir = Path(workdir)
-    cfg_path = workdir / "config.json"
+    cfg_path = RunFolder(workdir).config
     if not cfg_path.exists():
         raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
     config = config or config_lib.load(cfg_path)
@@ -51,7 +52,7 @@ def restore_run(workdir: str | Path, checkpoint: str | int = "best",
     # shapes only: no init compute
     abstract = jax.eval_shape(lambda k, x: model.init(k, x, train=False), jax.random.key(0),
                               dummy)
-    ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
+    ckpt = Checkpointer(RunFolder(workdir).checkpoints, metric=config.train.early_stop_metric,
                         mode=config.train.early_stop_mode)
     try:
         step = ckpt.resolve(checkpoint)
@@ -67,10 +68,10 @@ def restore_train_state(workdir: str | Path, checkpoint: str | int = "latest",
                         config: Config | None = None) -> tuple[Config, TrainState, int]:
     """-> (config, full train state incl. optimiser state, step) of a train.py run."""
     workdir = Path(workdir)
-    config = config or config_lib.load(workdir / "config.json")
+    config = config or config_lib.load(RunFolder(workdir).config)
     tx, _ = make_optimizer(config.optim, 1)
     abstract = jax.eval_shape(lambda k: create_train_state(config, tx, k)[1], jax.random.key(0))
-    ckpt = Checkpointer(workdir / "checkpoints", metric=config.train.early_stop_metric,
+    ckpt = Checkpointer(RunFolder(workdir).checkpoints, metric=config.train.early_stop_metric,
                         mode=config.train.early_stop_mode)
     try:
         step = ckpt.resolve(checkpoint)
@@ -85,12 +86,12 @@ def save_converted(directory: str | Path, variables: Mapping[str, Any], config: 
     """Writes a run-directory-like folder: config.json, an orbax TrainState at step 0
     (marked best, so `evaluate.py --workdir DIR` works) and import.json (the report)."""
     directory = Path(directory)
-    ckpt_dir = directory / "checkpoints"
+    ckpt_dir = RunFolder(directory).checkpoints
     if ckpt_dir.exists() and any(ckpt_dir.iterdir()):
         raise FileExistsError(f"{ckpt_dir} already holds checkpoints; choose another --out "
                               "(or pass --overwrite to the CLI)")
     directory.mkdir(parents=True, exist_ok=True)
-    config_lib.save(config, directory / "config.json")
+    config_lib.save(config, RunFolder(directory).config)
     # The optimizer shapes opt_state; it must be the one a resumed fine-tune rebuilds.
     tx, _ = make_optimizer(config.optim, 1)
     params = variables["params"]
@@ -112,7 +113,8 @@ def save_converted(directory: str | Path, variables: Mapping[str, Any], config: 
 
 
 def _is_run_dir(path: Path) -> bool:
-    return path.is_dir() and (path / "config.json").exists() and (path / "checkpoints").is_dir()
+    folder = RunFolder(path)
+    return path.is_dir() and folder.config.exists() and folder.checkpoints.is_dir()
 
 
 def load_converted(directory: str | Path, checkpoint: str | int = "best") -> dict:

@@ -41,6 +41,7 @@ METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
 LOCK = "train.lock"
 SPLIT_FILES = ("train.txt", "val.txt", "test.txt")
+RESULTS = "results.json"  # in eval_<split>/
 
 
 class RunLockedError(UsageError, RuntimeError):
@@ -81,6 +82,10 @@ class RunFolder:
 
     def eval_dir(self, split: str) -> Path:
         return self.path / f"eval_{split}"
+
+    def eval_results(self, split: str = "test") -> Path:
+        """RUN/eval_<split>/results.json: what evaluate.py wrote (train.py: the test split)."""
+        return self.eval_dir(split) / RESULTS
 
     def holds_run(self) -> bool:
         """A train.py run lives here: its config, its metrics or any checkpoint step."""

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from distinajax.files import atomic_write
+from distinajax.runs.run_folder import RunFolder
 
 
 def _clean(v: Any) -> Any:
@@ -24,7 +25,7 @@ class MetricsLogger:
     TensorBoard (tensorboardX: no TensorFlow needed)."""
 
     def __init__(self, workdir: str | Path, tensorboard: bool = True):
-        self.path = Path(workdir) / "metrics.jsonl"
+        self.path = RunFolder(workdir).metrics
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("a")
         self._tb = None

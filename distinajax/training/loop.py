@@ -355,7 +355,7 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
     # config.json marks the folder as a run (prepare_workdir): written once data, model and
     # loss are known to work, so a start that failed on any of them can simply be rerun.
     if main:
-        config_lib.save(config, workdir / "config.json")
+        config_lib.save(config, RunFolder(workdir).config)
 
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
         config.data.canvas)
@@ -377,7 +377,7 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
         mesh=mesh, loss_fn=loss_fn, train_step=train_step,
         eval_steps=make_evaluation_steps(config, model, loss_fn),
         train_frames=train_frames, val_frames=val_frames,
-        ckpt=Checkpointer(workdir / "checkpoints", metric=tc.early_stop_metric, mode=mode,
+        ckpt=Checkpointer(RunFolder(workdir).checkpoints, metric=tc.early_stop_metric, mode=mode,
                           keep_latest=max(tc.max_to_keep, 1) + 1),
         stopper=EarlyStopping(tc.patience, mode),
         iterator=pipeline.make_iterator(dataset, workers=config.data.workers,
