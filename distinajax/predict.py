@@ -49,20 +49,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from distinajax.anchors import AnchorGenerator
 from distinajax.config import NMS_SETTINGS
 from distinajax.data.focal_sources import check_focal, read_sidecar_focal
 from distinajax.data.images import link_problem
 from distinajax.data.pipeline import preprocess_image
 from distinajax.data.records import DataFormatError
-from distinajax.decode import make_decode_fn
 from distinajax.errors import cli_entry
 from distinajax.evaluation.draw import draw_detections
 from distinajax.evaluation.metrics import Detections, GroundTruth
 from distinajax.evaluation.postprocess import to_detections
-from distinajax.evaluation.runner import camera_to_metres
 from distinajax.evaluation.steps import make_predict_fn
-from distinajax.nms import resolve_nms, with_device_nms
+from distinajax.inference.program import camera_to_metres, make_decode
+from distinajax.nms import resolve_nms
 from distinajax.runs.folder import restore_run
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -197,21 +195,17 @@ class Predictor:
         self.score_threshold = float(score_threshold)
         self.nms_iou = float(nms_iou)
         self.max_detections = int(max_detections)
-        anchors = AnchorGenerator.from_config(self.config.anchors, self.config.model.levels)(
-            self.canvas)
         self._variables = variables
         self.camera_aware = bool(self.config.model.camera_aware)
         self._to_metres = camera_to_metres(self.config)  # None for a plain run
         self._forward = make_predict_fn(model, self.config.train.xla_scheduler,
                                         self.config.train.xla_ynnpack)
-        self._decode = make_decode_fn(anchors.boxes, anchors.levels, self.canvas,
-                                      pre_nms_topk=self.config.eval.pre_nms_topk)
         # nms: 'auto' | 'device' | 'host', default the run's eval.nms (distinajax.nms).
         self.nms = resolve_nms(nms or self.config.eval.nms)
-        if self.nms == "device":
-            self._decode = with_device_nms(
-                self._decode, score_threshold=self.score_threshold,
-                iou_threshold=self.nms_iou, max_detections=self.max_detections)
+        self._decode = make_decode(self.config, nms=self.nms,
+                                   score_threshold=self.score_threshold,
+                                   iou_threshold=self.nms_iou,
+                                   max_detections=self.max_detections)
 
     def preprocess(self, image_rgb: np.ndarray) -> tuple[np.ndarray, float]:
         """[h, w, 3] uint8 RGB -> ([H, W, 3] float32 canvas, scale): the eval transform."""

@@ -28,8 +28,8 @@ from distinajax.data.focal_sources import (
 )
 from distinajax.data.records import DataFormatError, DatasetError
 from distinajax.decode import make_decode_fn
-from distinajax.evaluation.runner import camera_to_metres
 from distinajax.focal import make_to_metres, to_metres
+from distinajax.inference.program import camera_to_metres
 from distinajax.losses import make_detection_loss
 
 

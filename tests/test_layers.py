@@ -15,7 +15,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("distinajax.boxes", "distinajax.anchors", "distinajax.matching",       # core math
      "distinajax.losses", "distinajax.decode", "distinajax.nms", "distinajax.optim",
      "distinajax.focal"),
-    ("distinajax.models", "distinajax.data"),                               # model, data
+    ("distinajax.models", "distinajax.data",                                # model, data,
+     "distinajax.inference"),                       # outputs -> detections (no run folders)
     ("distinajax.interop",),                  # weight files, name maps, export of a model
     ("distinajax.runs", "distinajax.parallel"),      # run folders, checkpoints, devices
     ("distinajax.evaluation",),                          # never imports training

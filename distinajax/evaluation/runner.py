@@ -18,9 +18,8 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config
 from distinajax.data import pipeline
 from distinajax.data.datasets import load_splits
-from distinajax.data.focal_sources import reference_focal, require_focals
+from distinajax.data.focal_sources import require_focals
 from distinajax.data.splits import overlap_note
-from distinajax.decode import make_decode_fn
 from distinajax.evaluation import plots
 from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.evaluator import DetectionEvaluator
@@ -29,12 +28,11 @@ from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.steps import make_eval_step, make_predict_fn
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.files import atomic_write_text
-from distinajax.focal import make_to_metres
+from distinajax.inference.program import camera_to_metres, make_decode
 from distinajax.losses import UNIMPORTABLE, make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.memory import release_freed_memory
 from distinajax.models.distinanet import has_distance, has_uncertainty
-from distinajax.nms import resolve_nms, with_device_nms
 from distinajax.runs.folder import restore_run
 from distinajax.runs.run_folder import RunFolder
 
@@ -60,13 +58,9 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
     With eval.nms resolving to 'device' the decode includes the device NMS (padded, with
     `valid`), else it is the top-k that `to_detections` runs the host NMS on.
     Build once per run and pass to `evaluate_frames(steps=...)` to compile once."""
-    dc, ec = config.data, config.eval
-    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(dc.canvas)
-    decode = make_decode_fn(anchors.boxes, anchors.levels, dc.canvas,
-                            pre_nms_topk=ec.pre_nms_topk)
-    if resolve_nms(ec.nms) == "device":
-        decode = with_device_nms(decode, score_threshold=ec.score_threshold,
-                                 iou_threshold=ec.nms_iou, max_detections=ec.max_detections)
+    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
+        config.data.canvas)
+    decode = make_decode(config)
     loss_cfg = config.loss
     if loss_cfg.distance_loss.startswith(UNIMPORTABLE):
         # a function passed in code that config.json cannot name: the reported loss's
@@ -80,14 +74,6 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
                           xla_scheduler=config.train.xla_scheduler,
                           xla_ynnpack=config.train.xla_ynnpack)
     return step, decode
-
-
-def camera_to_metres(config: Config) -> Callable | None:
-    """(outputs, focal [B] network px) -> outputs in metres for a camera-aware model
-    (distinajax.focal); None for a plain one."""
-    if not config.model.camera_aware:
-        return None
-    return make_to_metres(True, reference_focal(config.model, config.data))
 
 
 def evaluate_frames(

@@ -37,6 +37,7 @@ from distinajax import config as config_lib
 from distinajax import xla_options
 from distinajax.config import Config
 from distinajax.files import atomic_write
+from distinajax.inference.program import make_inference_fn
 
 # /2: the exported function includes the device NMS (outputs [b, D] with `valid`);
 # /1 stopped at the top-k decode ([b, T]) and is no longer read.
@@ -57,41 +58,6 @@ def output_names(config: Config) -> tuple[str, ...]:
     from distinajax.models.distinanet import has_uncertainty
 
     return OUTPUTS + (UNCERTAINTY_OUTPUTS if has_uncertainty(config.model) else ())
-
-
-def make_inference_fn(config: Config, model: Any = None):
-    """-> fn(variables, images [B, H, W, 3]) -> detections after the device NMS (see the
-    module docstring); camera-aware: fn(variables, images, focal [B] network px)."""
-    from distinajax.anchors import AnchorGenerator
-    from distinajax.decode import make_decode_fn
-    from distinajax.models import build_model
-    from distinajax.nms import apply_nms
-
-    model = model or build_model(config.model, config.anchors.num_anchors)
-    canvas = tuple(config.data.canvas)
-    ec = config.eval
-    anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(canvas)
-    decode = make_decode_fn(anchors.boxes, anchors.levels, canvas,
-                            pre_nms_topk=ec.pre_nms_topk)
-
-    def infer(variables, images):
-        return apply_nms(decode(model.apply(variables, images, train=False)),
-                         score_threshold=ec.score_threshold, iou_threshold=ec.nms_iou,
-                         max_detections=ec.max_detections)
-
-    if not config.model.camera_aware:
-        return infer
-    from distinajax.data.focal_sources import reference_focal
-    from distinajax.focal import make_to_metres
-
-    to_metres = make_to_metres(True, reference_focal(config.model, config.data))
-
-    def infer_camera(variables, images, focal):
-        outputs = to_metres(model.apply(variables, images, train=False), focal)
-        return apply_nms(decode(outputs), score_threshold=ec.score_threshold,
-                         iou_threshold=ec.nms_iou, max_detections=ec.max_detections)
-
-    return infer_camera
 
 
 def export_inference(

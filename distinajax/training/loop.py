@@ -359,7 +359,8 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
 
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
         config.data.canvas)
-    from distinajax.evaluation.runner import camera_to_metres, make_evaluation_steps
+    from distinajax.evaluation.runner import make_evaluation_steps
+    from distinajax.inference.program import camera_to_metres
 
     train_step = make_train_step(model, tx, schedule, loss_fn, anchors.boxes,
                                  Matcher.from_config(config.anchors),
