@@ -48,3 +48,14 @@ def describe_cpu(identity: dict | None = None) -> str:
     c = identity or cpu_identity()
     fam = f"family {c['family']} model {c['model_id']}; " if c["family"] else ""
     return f"{c['model']} ({fam}{' '.join(c['flags']) or 'no AVX2'})"
+
+
+def bfloat16_note(dtype: str, backend: str) -> str | None:
+    """The one line a bfloat16 run on a CPU without bfloat16 dot products logs (XLA then
+    converts every product to float32 and back, so it runs slower than float32); None
+    where bfloat16 can pay (or is not asked for)."""
+    if dtype != "bfloat16" or backend != "cpu" or cpu_identity()["bf16_dot"]:
+        return None
+    return (f"note: model.dtype=bfloat16 on {describe_cpu()}, which has no bfloat16 dot "
+            "products (avx512_bf16 / amx_bf16): the products are computed in float32 with "
+            "conversions around them, slower than model.dtype=float32 on this CPU")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from distinajax import hardware
 from distinajax.hardware import cpu_identity, describe_cpu
 
 ZEN4 = """processor	: 0
@@ -33,3 +34,17 @@ def test_reads_the_first_cpu_and_its_bfloat16_units(tmp_path):
 def test_a_machine_without_cpuinfo_still_has_an_identity(tmp_path):
     c = cpu_identity.__wrapped__(str(tmp_path / "absent"))
     assert c["model"] and c["flags"] == [] and c["bf16_dot"] is False
+
+
+def test_bfloat16_is_said_to_be_slower_only_where_the_cpu_lacks_its_dot_products(monkeypatch):
+    def cpu(bf16: bool):
+        return lambda: {"model": "X", "vendor": "", "family": "", "model_id": "",
+                        "flags": ["avx2"], "bf16_dot": bf16}
+
+    monkeypatch.setattr(hardware, "cpu_identity", cpu(False))
+    note = hardware.bfloat16_note("bfloat16", "cpu")
+    assert note and "no bfloat16 dot products" in note and "slower" in note
+    assert hardware.bfloat16_note("float32", "cpu") is None
+    assert hardware.bfloat16_note("bfloat16", "gpu") is None
+    monkeypatch.setattr(hardware, "cpu_identity", cpu(True))
+    assert hardware.bfloat16_note("bfloat16", "cpu") is None

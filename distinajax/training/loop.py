@@ -34,6 +34,7 @@ from distinajax.data.datasets import classes_from_data, load_splits
 from distinajax.data.focal_sources import require_focals
 from distinajax.data.splits import overlap_note
 from distinajax.errors import UserError
+from distinajax.hardware import bfloat16_note
 from distinajax.losses import distance_loss_path, make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.memory import release_freed_memory
@@ -342,6 +343,9 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
     note = pipeline.overflow_stats(train_frames, config.data).message(config.data)
     if note:
         log(note)
+    bf16 = bfloat16_note(config.model.dtype, jax.default_backend())
+    if bf16:
+        log(bf16)
     steps_per_epoch = tc.steps_per_epoch or max(len(train_frames) // tc.batch_size, 1)
     total_steps = tc.max_steps or tc.epochs * steps_per_epoch
 
