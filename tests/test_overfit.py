@@ -6,6 +6,35 @@ signs, a stopped gradient) would most likely keep the loss from falling this fas
 loss alone is not enough: a distance head that learnt one constant, or a box head that
 learnt the mean offset, lowers it too. So the fitted outputs at the positive anchors are
 compared with the best such trivial predictor, which must fail the same bound.
+
+After 20 steps the fit still differs from one initialisation (or one CPU's round-off) to
+the next, so each bound sits well outside the spread measured with
+`benchmarks/learned_spread.py --test overfit` (`fit(seed)` varies the initialisation key,
+`fit(image_seed=...)` the images' noise), and the classifier is judged by per-class
+statistics rather than at every anchor. Measured on an AMD EPYC (lscpu: family 23 model 49,
+Zen 2, AVX2, no AVX-512), jax 0.10.2, 2026-12-21, over 16 keys (16, 1-15) and 15 more
+image-noise seeds (1-15, key 16), min-max of the 31 fits:
+
+    quantity (measure())        measured       bound    best constant
+    loss last/first             0.033-0.138    < 0.5
+    box, cls term last/first    0.046-0.418    < 0.8
+    distance term first         8.71-8.82      > 1.0
+    distance term last/first    0.014-0.135    < 0.5
+    distance error (m)          0.30-2.14      < 2.7    3.33
+    per-object order gap (m)    2.26-8.40      > 1.0    0
+    box delta error             0.110-0.240    < 0.4    0.84
+    class share own > other     0.75-1.00      >= 0.6   0.5
+    class margin own - other    0.18-0.82      > 0.05   0
+    own / background score      35-59          > 5      <= 1.56
+
+The former bound of 2.0 m on the distance error failed 3 of these fits (2.09, 2.14,
+2.02 m); the former check of own > other at every positive anchor failed 3 too (keys 1 and
+2: 2 of the 4 class-0 anchors, that class's margin 0.04 and -0.02; image seed 4: 1 anchor).
+Miswired (`fit(miswire=...)`, keys 16, 1, 2): "shuffle_boxes" gives a box error of
+1.05-1.09, "shuffle_distances" a distance error of 5.6-6.3 m and order gaps of -7.5 to
+-2.9 m, "shuffle_labels" class shares of 0.36-0.50 (class margin -0.18 to 0.10): each fails
+its check. The loss ratios pass under every miswire (the loss falls on permuted targets
+too): they test the optimisation, not the wiring.
 """
 
 from __future__ import annotations
@@ -28,20 +57,21 @@ STEPS = 20
 SEED = 16  # the fixture's initialisation key and image noise
 # miswire name -> the target permuted across the positive anchors
 MISWIRES = {"shuffle_boxes": "box", "shuffle_distances": "distance", "shuffle_labels": "labels"}
-# Bounds on the fit after STEPS (measured spread: module docstring). The best constant
-# output misses the error bounds by far, asserted below so that they keep telling a fitted
-# head from a trivial one.
+# Bounds on the fit after STEPS, each well outside the measured spread (module docstring).
+# The best constant output misses each error bound by far, asserted below so that they
+# keep telling a fitted head from a trivial one.
 MAX_LOSS_RATIO = 0.5  # last / first total loss
 MAX_TERM_RATIO = 0.8  # last / first box and classification terms
-MIN_FIRST_DISTANCE_LOSS = 1.0
+MIN_FIRST_DISTANCE_LOSS = 1.0  # distances of 10-25 m against an output of ~0
 MAX_DISTANCE_RATIO = 0.5
-MAX_DISTANCE_ERR = 2.0  # mean |d_hat - d| in metres at the positive anchors
-MIN_ORDER_GAP = 0.0  # metres between the per-object mean distances, in true order
+MAX_DISTANCE_ERR = 2.7  # mean |d_hat - d| in metres at the positive anchors
+MIN_ORDER_GAP = 1.0  # metres between the per-object mean distances, in true order
 MAX_BOX_ERR = 0.4  # mean |delta_hat - delta| of the encoded (std-divided) box deltas
-# Per class (then averaged): share of its positives scoring their own class above the other.
-MIN_CLASS_SHARE = 0.75
-MIN_CLASS_MARGIN = 0.1  # the worse class's mean (own - other) score at its positives
-MIN_OWN_VS_BACKGROUND = 5.0  # mean own score at positives / mean score at background
+# Per class, then the mean of the two classes: the share of the class's positives that
+# score their own class above the other, and their mean (own - other) score.
+MIN_CLASS_SHARE = 0.6
+MIN_CLASS_MARGIN = 0.05
+MIN_OWN_VS_BACKGROUND = 5.0  # mean own score at the positives / mean score at background
 CONFIG = ModelConfig(depth=18, fpn_channels=32, head_channels=32, head_convs=2, levels=LEVELS,
                      num_classes=2, norm="batch", distance_head="base")
 # (image, slot, box x1y1x2y2, class, distance in metres); slot 1 of image 1 stays padding.
@@ -187,14 +217,14 @@ def measure(history) -> dict[str, float]:
     q["cls_own_vs_background"] = float(own.mean() / scores[labels == -1].mean())
     # A constant output's background mean is that of its two class scores (s0 + s1) / 2;
     # its positives' mean own score at most the larger class share times s0 + s1.
-    q["cls_constant_vs_background"] = 2 * max(np.mean(labels[pos] == c) for c in (0, 1))
+    q["cls_constant_vs_background"] = 2 * max(float(np.mean(labels[pos] == c)) for c in (0, 1))
     # Not asserted: the worse class alone, and over all positives (see above).
     q["cls_share_all"] = float(np.mean(own > other))
     q["cls_margin_all"] = float(np.mean(own - other))
     return q
 
 
-# measure() name -> (comparison, bound) that test asserts; the *_constant_* values must miss
+# measure() name -> (comparison, bound) that a test asserts; the *_constant_* values must miss
 # the bound of the quantity they stand in for.
 BOUNDS = {
     "loss_ratio": ("<", MAX_LOSS_RATIO),
@@ -238,7 +268,6 @@ def test_total_loss_falls(history, measured) -> None:
 
 def test_distance_loss_falls(history, measured) -> None:
     terms = history["terms"]
-    # Distances of 10-25 m against an output of ~0.
     assert measured["distance_first"] > MIN_FIRST_DISTANCE_LOSS
     assert measured["distance_ratio"] < MAX_DISTANCE_RATIO, [
         round(t["distance"], 3) for t in terms

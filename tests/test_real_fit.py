@@ -8,9 +8,9 @@ forward, device decode, host NMS at the eval config's thresholds, mapped back to
 pixels, matched by the paper protocol's VOC rule and scored by its evaluator.
 
 The checks are ones a broken chain fails: each is also run on an ablation that must fail
-it. Box regression: the median IoU of the matched detections must reach 0.75, while the
+it. Box regression: the median IoU of the matched detections must reach 0.72, while the
 same network with its box deltas replaced by their mean (what a head that learnt nothing
-per anchor gives) stays near 0.6 (an anchor alone reaches IoU 0.5 by construction, so
+per anchor gives) stays near 0.57 (an anchor alone reaches IoU 0.5 by construction, so
 "IoU >= 0.5" alone would not test the regression). Distance: the median relative error
 must be below 15 %, which no constant distance reaches on these labels (the best one has
 23 %).
@@ -22,11 +22,26 @@ objects; with 16 px, all 10 objects of these two frames have an anchor.
 The train step is compiled with XLA's backend optimisations (tests/conftest.py turns them
 off for the suite): 0.5 s instead of 1.3 s a step on the 2-core development machine.
 Measured there (CPU, 2026-12-15, other jobs running): 67-80 s of pytest wall time for
-this module. Over initialisation seeds 1, 2 and 16 at 70 steps: recall 1.0, median IoU
-0.79-0.89, median relative distance error 4.5-6.1 %, mAP 0.94-0.96, final loss 0.13x the
-first. At 50 steps the same checks fail (mAP 0.72 at seed 16, loss 0.23x): 70 is the
-shortest run measured to pass with a margin; at 100 steps (the earlier setting) median IoU
-was 0.91-0.96.
+this module; at 50 steps mAP was 0.72 at seed 16 (loss 0.23x), so 70 is the shortest run
+measured to pass with a margin.
+
+The bounds sit well outside the spread over initialisations (standing in for another CPU,
+whose round-off sends the fit down another path), measured with
+`benchmarks/learned_spread.py --test real_fit` (`fit(seed)` varies the initialisation key;
+the data pipeline keeps seed 16) on an AMD EPYC (lscpu: family 23 model 49, Zen 2, AVX2,
+no AVX-512), jax 0.10.2, 2026-12-21, over keys 16 and 1-9, min-max of the 10 fits:
+
+    quantity (measure())         measured       bound     ablation
+    loss last/first              0.071-0.190    < 0.3
+    recall (IoU >= 0.5)          1.0            >= 0.8
+    median IoU                   0.811-0.930    >= 0.72   mean deltas 0.545-0.615
+    mAP                          0.932-0.996    >= 0.8
+    median relative dist. error  0.024-0.073    < 0.15    best constant 0.229
+
+The former loss bound of 0.2 passed key 1 by 0.01 (0.190). Miswired (`fit(16, miswire=...)`,
+targets permuted across the positive anchors): "shuffle_boxes" gives median IoU 0.53 and
+mAP 0.52, "shuffle_distances" a median relative error of 0.32, "shuffle_labels" mAP 0.18
+(median IoU 0.717): each fails its check. The loss ratio passes under each (0.13-0.18).
 """
 
 from __future__ import annotations
@@ -59,9 +74,9 @@ STEPS = 70
 SEED = 16  # the fixture's initialisation key (and the data pipeline's seed)
 # miswire name -> the target permuted across the positive anchors
 MISWIRES = {"shuffle_boxes": "box", "shuffle_distances": "distance", "shuffle_labels": "labels"}
-MAX_LOSS_RATIO = 0.2  # last / first total loss
+MAX_LOSS_RATIO = 0.3  # last / first total loss
 MIN_RECALL = 0.8  # share of labelled objects with a true-positive detection (IoU >= 0.5)
-MIN_MEDIAN_IOU = 0.75  # of those detections with their objects
+MIN_MEDIAN_IOU = 0.72  # of those detections with their objects
 MAX_MEDIAN_REL_ERR = 0.15  # |d_hat - d| / d over the true positives
 MIN_MAP = 0.8
 DEVICE_KEYS = ("image", "boxes", "labels", "distances", "box_valid", "ignore_boxes",
