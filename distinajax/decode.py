@@ -1,7 +1,7 @@
 """Decoding on the device: sigmoid, top-k over (anchor, class) and box decode.
 
 Jitted and batched with fixed sizes, so it runs inside an exported function too. What it
-keeps goes to NMS (`distinajax.nms` on the device, or `evaluation/postprocess.py` on the
+keeps goes to NMS (`distinajax.nms` on the device, or `inference/postprocess.py` on the
 host).
 """
 

@@ -6,7 +6,7 @@ holds the same keys with D = `max_detections` entries per image, highest score f
 `valid` [B, D]. It runs inside the exported function (`interop.export`) and, where it
 measured at least as fast as the host NMS, in evaluation and predict (`resolve_nms`).
 
-Greedy NMS as OpenCV's `cv2.dnn.NMSBoxesBatched` does it (`evaluation/postprocess.py`, the
+Greedy NMS as OpenCV's `cv2.dnn.NMSBoxesBatched` does it (`inference/postprocess.py`, the
 reference it is tested against), one kept box per loop step instead of one candidate:
 
 - candidates: score > `score_threshold` (strict) and area > 0 (see DEGENERATE_AREA);

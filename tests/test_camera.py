@@ -170,7 +170,8 @@ def test_json_sidecar(tmp_path):
 
 
 def test_predict_focal_sources_and_refusal(tmp_path, scenes):
-    from distinajax.predict import Predictor, resolve_focals
+    from distinajax.inference.predictor import Predictor
+    from distinajax.predict import resolve_focals
 
     pred = Predictor.__new__(Predictor)  # the focal logic only: no run restored
     pred.camera_aware = True

@@ -13,7 +13,6 @@ import pytest
 from distinajax.config import KITTI_CLASSES
 from distinajax.data import read_kitti
 from distinajax.data.csv_format import read_csv_dataset
-from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.evaluator import DetectionEvaluator
 from distinajax.evaluation.matching import (
     FP,
@@ -23,8 +22,9 @@ from distinajax.evaluation.matching import (
     gt_in_level,
     level_status,
 )
-from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.table import format_table
+from distinajax.inference.detections import Detections, GroundTruth
+from distinajax.inference.postprocess import to_detections
 
 EASY, MODERATE, HARD = KITTI_LEVELS
 

@@ -101,7 +101,7 @@ def test_exported_detections_equal_the_host_nms_path(exported):
     with the OpenCV host NMS: forward, decode, `to_detections` at the same thresholds."""
     from distinajax.anchors import AnchorGenerator
     from distinajax.decode import make_decode_fn
-    from distinajax.evaluation.postprocess import to_detections
+    from distinajax.inference.postprocess import to_detections
     from distinajax.models import build_model
 
     cfg, variables, _, model, images = exported

@@ -18,7 +18,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("distinajax.models", "distinajax.data",                                # model, data,
      "distinajax.inference"),                       # outputs -> detections (no run folders)
     ("distinajax.interop",),                  # weight files, name maps, export of a model
-    ("distinajax.runs", "distinajax.parallel"),      # run folders, checkpoints, devices
+    ("distinajax.runs", "distinajax.parallel",       # run folders, checkpoints, devices,
+     "distinajax.inference.predictor"),              # a restored run for inference
     ("distinajax.evaluation",),                          # never imports training
     ("distinajax.training",),                            # may call evaluation
     ("distinajax.predict", "distinajax.sweep", "distinajax.convert",        # front ends

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.evaluation.postprocess import nms_image, to_detections
+from distinajax.inference.postprocess import nms_image, to_detections
 from distinajax.nms import make_nms_fn, nms_indices, resolve_nms
 
 B, T = 4, 200
@@ -268,7 +268,7 @@ def test_evaluation_results_match_for_device_and_host_nms(tiny_run, tiny_synthet
 
 
 def test_predict_detections_match_for_device_and_host_nms(tiny_run):
-    from distinajax.predict import Predictor
+    from distinajax.inference.predictor import Predictor
 
     run, _ = tiny_run
     rng = np.random.default_rng(3)

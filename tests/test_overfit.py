@@ -320,9 +320,9 @@ def test_retinanet_trains_and_evaluates_without_distance(tiny_config) -> None:
     from distinajax.data.datasets import load_splits
     from distinajax.evaluation.metrics import format_table
     from distinajax.evaluation.runner import evaluate_frames
-    from distinajax.evaluation.steps import make_predict_fn
+    from distinajax.inference.predictor import detection_records
+    from distinajax.inference.program import make_predict_fn
     from distinajax.optim import make_optimizer
-    from distinajax.predict import detection_records
     from distinajax.runs.state import create_train_state
     from distinajax.training.step import make_train_step
 
@@ -360,7 +360,7 @@ def test_retinanet_trains_and_evaluates_without_distance(tiny_config) -> None:
     assert results["pinhole_baseline"]["distance"]["pooled"]["count"] == results["num_tp"]
     # Decoding and NMS (what predict.py runs) give finite boxes and null distances.
     from distinajax.decode import make_decode_fn
-    from distinajax.evaluation.postprocess import to_detections
+    from distinajax.inference.postprocess import to_detections
 
     ag = AnchorGenerator.from_config(cfg.anchors, cfg.model.levels)(cfg.data.canvas)
     decode = make_decode_fn(ag.boxes, ag.levels, cfg.data.canvas)

@@ -9,7 +9,7 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.boxes import BOX_STDS, DWH_CLAMP
 from distinajax.decode import make_decode_fn
 from distinajax.evaluation.metrics import box_iou
-from distinajax.evaluation.postprocess import nms_image, to_detections
+from distinajax.inference.postprocess import nms_image, to_detections
 
 CANVAS = (64, 128)
 K = 8  # classes

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.evaluation.draw import (
+from distinajax.evaluation.metrics import Detections, GroundTruth
+from distinajax.inference.draw import (
     GT_COLOR,
     class_color,
     detection_text,
     draw_detections,
     format_distance,
 )
-from distinajax.evaluation.metrics import Detections, GroundTruth
 from distinajax.predict import collect_inputs, kitti_label_path, main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -58,8 +58,8 @@ from distinajax.data import pipeline
 from distinajax.data.kitti import read_kitti
 from distinajax.decode import make_decode_fn
 from distinajax.evaluation.metrics import TP, DetectionEvaluator, GroundTruth, box_iou, match_image
-from distinajax.evaluation.postprocess import to_detections
-from distinajax.evaluation.steps import make_predict_fn
+from distinajax.inference.postprocess import to_detections
+from distinajax.inference.program import make_predict_fn
 from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher, assign_targets
 from distinajax.optim import make_optimizer

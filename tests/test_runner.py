@@ -126,7 +126,7 @@ def predicted(trained_run):
     them through predict.py's Predictor: its own preprocessing (`preprocess_image` of the
     decoded image, not the grain pipeline), forward pass and decode, at the eval thresholds."""
     from distinajax.data.kitti import read_kitti
-    from distinajax.predict import Predictor
+    from distinajax.inference.predictor import Predictor
 
     workdir, root = trained_run
     config = config_lib.load(workdir / "config.json")

@@ -17,12 +17,12 @@ from flax.traverse_util import flatten_dict
 from distinajax import config as config_lib
 from distinajax.config import ConfigError, ModelConfig
 from distinajax.decode import make_decode_fn
-from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.distance_metrics import calibration_metrics, interval_half_width
-from distinajax.evaluation.draw import detection_text, draw_detections, format_distance
 from distinajax.evaluation.evaluator import DetectionEvaluator
-from distinajax.evaluation.postprocess import to_detections
 from distinajax.evaluation.table import format_calibration
+from distinajax.inference.detections import Detections, GroundTruth
+from distinajax.inference.draw import detection_text, draw_detections, format_distance
+from distinajax.inference.postprocess import to_detections
 from distinajax.losses import (
     LOG_SCALE_MAX,
     LOG_SCALE_MIN,
@@ -269,7 +269,7 @@ def test_painted_and_written_sigma():
                               ["Car"])
     assert with_sigma.shape == image.shape and not np.array_equal(with_sigma, without)
 
-    from distinajax.predict import detection_records
+    from distinajax.inference.predictor import detection_records
 
     (rec,) = detection_records(det, ["Car"])
     assert rec["sigma"] == pytest.approx(1.1, abs=1e-3)

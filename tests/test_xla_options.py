@@ -87,7 +87,7 @@ def test_the_choice_reaches_every_compiled_program(tiny_config):
     from distinajax import config as config_lib
     from distinajax.anchors import AnchorGenerator
     from distinajax.evaluation.runner import make_evaluation_steps
-    from distinajax.evaluation.steps import make_predict_fn
+    from distinajax.inference.program import make_predict_fn
     from distinajax.losses import make_detection_loss
     from distinajax.matching import Matcher
     from distinajax.optim import make_optimizer

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 
 from distinajax.evaluation.ap import average_precision, precision_recall
-from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.distance_metrics import (
     UNCERTAINTY_KINDS,
     calibration_metrics,
@@ -31,6 +30,7 @@ from distinajax.evaluation.matching import (
     level_status,
     match_image,
 )
+from distinajax.inference.detections import Detections, GroundTruth
 from distinajax.matching import DONTCARE_IOF_THRESHOLD
 
 UNKNOWN_LEVEL = "unknown"

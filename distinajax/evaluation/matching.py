@@ -62,7 +62,7 @@ import dataclasses
 import numpy as np
 
 from distinajax.boxes import pairwise_ioa_np, pairwise_iou_np
-from distinajax.evaluation.detections import as_boxes
+from distinajax.inference.detections import as_boxes
 from distinajax.matching import DONTCARE_IOF_THRESHOLD
 
 

@@ -41,11 +41,11 @@ class has GT) are ``None`` everywhere in the result dict, never NaN, so the dict
 from __future__ import annotations
 
 from distinajax.evaluation.ap import average_precision, precision_recall, voc_ap
-from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.distance_metrics import DISTANCE_METRICS, distance_metrics
 from distinajax.evaluation.evaluator import UNKNOWN_LEVEL, DetectionEvaluator, evaluate
 from distinajax.evaluation.matching import FP, IGNORED, TP, box_ioa, box_iou, match_image
 from distinajax.evaluation.table import format_table
+from distinajax.inference.detections import Detections, GroundTruth
 from distinajax.matching import DONTCARE_IOF_THRESHOLD
 
 __all__ = [

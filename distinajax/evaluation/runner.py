@@ -21,14 +21,14 @@ from distinajax.data.datasets import load_splits
 from distinajax.data.focal_sources import require_focals
 from distinajax.data.splits import overlap_note
 from distinajax.evaluation import plots
-from distinajax.evaluation.detections import Detections, GroundTruth
 from distinajax.evaluation.evaluator import DetectionEvaluator
 from distinajax.evaluation.nms_free import add_stats, reduce_stats
-from distinajax.evaluation.postprocess import to_detections
-from distinajax.evaluation.steps import make_eval_step, make_predict_fn
+from distinajax.evaluation.steps import make_eval_step
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.files import atomic_write_text
-from distinajax.inference.program import camera_to_metres, make_decode
+from distinajax.inference.detections import Detections, GroundTruth
+from distinajax.inference.postprocess import to_detections
+from distinajax.inference.program import camera_to_metres, make_decode, make_predict_fn
 from distinajax.losses import UNIMPORTABLE, make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.memory import release_freed_memory

@@ -57,11 +57,3 @@ def make_eval_step(
 
     return jax.jit(step, compiler_options=compiler_options(xla_scheduler, xla_ynnpack,
                                                            "inference"))
-
-
-def make_predict_fn(model, xla_scheduler: str = "auto", xla_ynnpack: str = "auto"
-                    ) -> Callable:
-    """Jitted forward pass in inference mode: (variables, images) -> outputs (compiled with
-    the CPU scheduler and kernel library these name: `xla_options.compiler_options`)."""
-    return jax.jit(lambda variables, images: model.apply(variables, images, train=False),
-                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "inference"))

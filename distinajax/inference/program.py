@@ -6,8 +6,9 @@
         -> the class-wise device NMS, padded with `valid`     (distinajax.nms), or the
            top-k alone, for the host NMS of `postprocess.to_detections`
 
-`make_decode(config)` is that chain from the network's outputs; `make_inference_fn(config)`
-puts the forward pass in front of it (what `jax.export` serialises).
+`make_predict_fn(model)` is the jitted forward pass alone, `make_decode(config)` the chain
+from the network's outputs; `make_inference_fn(config)` puts the forward pass in front of
+the decode and the NMS in one program (what `jax.export` serialises).
 """
 
 from __future__ import annotations
@@ -15,14 +16,25 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import jax
+
 from distinajax.anchors import AnchorGenerator
 from distinajax.config import Config
 from distinajax.data.focal_sources import reference_focal
 from distinajax.decode import make_decode_fn
 from distinajax.focal import make_to_metres
 from distinajax.nms import apply_nms, resolve_nms, with_device_nms
+from distinajax.xla_options import compiler_options
 
 Decode = Callable[[dict], dict]
+
+
+def make_predict_fn(model, xla_scheduler: str = "auto", xla_ynnpack: str = "auto"
+                    ) -> Callable:
+    """Jitted forward pass in inference mode: (variables, images) -> outputs (compiled with
+    the CPU scheduler and kernel library these name: `xla_options.compiler_options`)."""
+    return jax.jit(lambda variables, images: model.apply(variables, images, train=False),
+                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "inference"))
 
 
 def camera_to_metres(config: Config) -> Callable | None:

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from distinajax.evaluation.detections import Detections, GroundTruth
+from distinajax.inference.detections import Detections, GroundTruth
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 GT_COLOR = (255, 255, 255)  # BGR white: ground truth, thin, label under the box

@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from distinajax.evaluation.detections import Detections
+from distinajax.inference.detections import Detections
 from distinajax.nms import DEGENERATE_AREA
 
 
