@@ -35,7 +35,7 @@ from distinajax.anchors import AnchorGenerator
 from distinajax.boxes import BOX_STDS, DWH_CLAMP
 from distinajax.config import AnchorConfig, ModelConfig
 from distinajax.decode import make_decode_fn
-from distinajax.evaluation.postprocess import to_detections
+from distinajax.inference.postprocess import to_detections
 from distinajax.models import build_model
 
 

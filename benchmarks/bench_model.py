@@ -63,8 +63,8 @@ from distinajax import config as config_lib  # noqa: E402
 from distinajax import xla_options  # noqa: E402
 from distinajax.anchors import AnchorGenerator  # noqa: E402
 from distinajax.decode import make_decode_fn  # noqa: E402
-from distinajax.evaluation.postprocess import to_detections  # noqa: E402
 from distinajax.hardware import cpu_identity  # noqa: E402
+from distinajax.inference.postprocess import to_detections  # noqa: E402
 from distinajax.losses import make_detection_loss  # noqa: E402
 from distinajax.matching import Matcher  # noqa: E402
 from distinajax.models import conv_impl  # noqa: E402

@@ -46,7 +46,7 @@ import numpy as np
 from distinajax.anchors import AnchorGenerator
 from distinajax.boxes import BoxCoder, pairwise_iou_np
 from distinajax.decode import make_decode_fn
-from distinajax.evaluation.postprocess import to_detections
+from distinajax.inference.postprocess import to_detections
 from distinajax.nms import apply_nms, nms_indices, with_device_nms
 
 

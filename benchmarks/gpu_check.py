@@ -443,7 +443,7 @@ def _time_inference(fwd_c: Callable, nms: Callable, variables: Any, images: Any,
     import jax
     import numpy as np
 
-    from distinajax.evaluation.postprocess import to_detections
+    from distinajax.inference.postprocess import to_detections
 
     bsz = images.shape[0]
     scales = np.full(bsz, scale)  # originals of KITTI size

@@ -23,7 +23,7 @@ import numpy as np
 from distinajax import config as config_lib
 from distinajax.anchors import AnchorGenerator
 from distinajax.decode import make_decode_fn
-from distinajax.evaluation.postprocess import to_detections
+from distinajax.inference.postprocess import to_detections
 from distinajax.models import build_model
 from distinajax.models.distinanet import COMPUTE_DTYPES
 from distinajax.models.fpn import FPN
