@@ -70,7 +70,7 @@ from distinajax.matching import Matcher  # noqa: E402
 from distinajax.models import conv_impl  # noqa: E402
 from distinajax.optim import make_optimizer  # noqa: E402
 from distinajax.runs.state import create_train_state  # noqa: E402
-from distinajax.training.step import make_train_step  # noqa: E402
+from distinajax.training.train_step import make_train_step  # noqa: E402
 
 IMPLS = tuple(conv_impl.CONV_GENERAL_DILATED)  # ("xla", "matmul_wgrad", "matmul", "measured")
 

@@ -363,7 +363,7 @@ def cmd_jax_case(args: argparse.Namespace) -> int:
     from distinajax.nms import make_nms_fn
     from distinajax.optim import make_optimizer
     from distinajax.runs.state import create_train_state
-    from distinajax.training.step import make_train_step
+    from distinajax.training.train_step import make_train_step
 
     h, w = (int(v) for v in plan["canvas"].lower().split("x"))
     model_over: dict[str, Any] = {"depth": args.depth}

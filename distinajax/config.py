@@ -156,7 +156,7 @@ class ModelConfig:
     distance_sigma_init: float = 3.0
     # The distance head predicts metres of a reference camera (focal `reference_focal` px
     # of the network input); loss, decode and export turn it into metres with each image's
-    # own focal length: d = raw * focal_px / reference_focal (distinajax/focal.py). Off:
+    # own focal length: d = raw * focal_px / reference_focal (distinajax/camera.py). Off:
     # the paper's model. Needs a focal per image: KITTI calib P2[0, 0], a CSV `focal`
     # column, predict's --focal or an image's JSON sidecar (or data.default_focal).
     camera_aware: bool = False

@@ -24,7 +24,7 @@ class Matcher:
     DontCare (and every other ignore region, e.g. objects beyond `data.max_boxes`): an
     anchor that is not positive and whose intersection with some ignore region covers at
     least `ignore_iof` of the *anchor's own area* is ignored, never a negative. That is the
-    evaluator's rule for detections (`evaluation.matching`, criterion "iof", threshold
+    evaluator's rule for detections (`evaluation.voc_matching`, criterion "iof", threshold
     `DONTCARE_IOF_THRESHOLD`), so what evaluation would not count as a false positive is
     not trained as background either: a small anchor inside a large DontCare region has a
     tiny IoU with it but an intersection-over-own-area of 1.

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from distinajax import config as config_lib
+from distinajax.camera import make_to_metres, to_metres
 from distinajax.config import ConfigError
 from distinajax.data import pipeline as P
 from distinajax.data import read_csv_dataset, read_kitti
@@ -28,7 +29,6 @@ from distinajax.data.focal_sources import (
 )
 from distinajax.data.records import DataFormatError, DatasetError
 from distinajax.decode import make_decode_fn
-from distinajax.focal import make_to_metres, to_metres
 from distinajax.inference.program import camera_to_metres
 from distinajax.losses import make_detection_loss
 

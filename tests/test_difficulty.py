@@ -14,7 +14,8 @@ from distinajax.config import KITTI_CLASSES
 from distinajax.data import read_kitti
 from distinajax.data.csv_format import read_csv_dataset
 from distinajax.evaluation.evaluator import DetectionEvaluator
-from distinajax.evaluation.matching import (
+from distinajax.evaluation.table import format_table
+from distinajax.evaluation.voc_matching import (
     FP,
     IGNORED,
     KITTI_LEVELS,
@@ -22,7 +23,6 @@ from distinajax.evaluation.matching import (
     gt_in_level,
     level_status,
 )
-from distinajax.evaluation.table import format_table
 from distinajax.inference.detections import Detections, GroundTruth
 from distinajax.inference.postprocess import to_detections
 

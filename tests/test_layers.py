@@ -14,7 +14,7 @@ LAYERS: list[tuple[str, ...]] = [
      "distinajax.xla_options", "distinajax.files", "distinajax.hardware"),
     ("distinajax.boxes", "distinajax.anchors", "distinajax.matching",       # core math
      "distinajax.losses", "distinajax.decode", "distinajax.nms", "distinajax.optim",
-     "distinajax.focal"),
+     "distinajax.camera"),
     ("distinajax.models", "distinajax.data",                                # model, data,
      "distinajax.inference"),                       # outputs -> detections (no run folders)
     ("distinajax.interop",),                  # weight files, name maps, export of a model

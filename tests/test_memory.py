@@ -102,7 +102,7 @@ def test_memory_scheduler_same_step_fewer_temporaries(tiny_config):
     from distinajax.matching import Matcher
     from distinajax.optim import make_optimizer
     from distinajax.runs.state import create_train_state
-    from distinajax.training.step import make_train_step
+    from distinajax.training.train_step import make_train_step
 
     if jax.default_backend() != "cpu":
         pytest.skip("the scheduler option is the CPU compiler's")

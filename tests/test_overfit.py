@@ -324,7 +324,7 @@ def test_retinanet_trains_and_evaluates_without_distance(tiny_config) -> None:
     from distinajax.inference.program import make_predict_fn
     from distinajax.optim import make_optimizer
     from distinajax.runs.state import create_train_state
-    from distinajax.training.step import make_train_step
+    from distinajax.training.train_step import make_train_step
 
     cfg = config_lib.replace(tiny_config, model={"variant": "retinanet"})
     splits, _ = load_splits(cfg.data, seed=cfg.train.seed, splits=("train",), log=lambda _: None)

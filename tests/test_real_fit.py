@@ -64,7 +64,7 @@ from distinajax.losses import make_detection_loss
 from distinajax.matching import Matcher, assign_targets
 from distinajax.optim import make_optimizer
 from distinajax.runs.state import create_train_state
-from distinajax.training.step import make_train_step
+from distinajax.training.train_step import make_train_step
 
 pytestmark = [pytest.mark.slow, pytest.mark.real_data]
 

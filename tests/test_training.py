@@ -278,7 +278,7 @@ SHARDED = textwrap.dedent("""
     from distinajax.parallel import make_mesh, shard_batch
     from distinajax.optim import make_optimizer
     from distinajax.runs.state import create_train_state
-    from distinajax.training.step import make_train_step
+    from distinajax.training.train_step import make_train_step
     assert jax.device_count() == 2
     cfg = config_lib.replace(config_lib.load_preset("tiny"), model={"norm": "batch"})
     tx, sched = make_optimizer(cfg.optim, 10)

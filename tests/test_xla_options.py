@@ -92,7 +92,7 @@ def test_the_choice_reaches_every_compiled_program(tiny_config):
     from distinajax.matching import Matcher
     from distinajax.optim import make_optimizer
     from distinajax.runs.state import create_train_state
-    from distinajax.training.step import make_train_step
+    from distinajax.training.train_step import make_train_step
 
     if jax.default_backend() != "cpu" or not xla_options.ynn_option_supported():
         pytest.skip("a CPU compiler option this jaxlib lacks")

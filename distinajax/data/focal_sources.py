@@ -1,5 +1,5 @@
 """Where each image's focal length comes from, for a camera-aware model (`model.camera_aware`,
-the math is in `distinajax.focal`).
+the math is in `distinajax.camera`).
 
 Sources, first found wins (pixels of the original image; horizontal focal, KITTI P2[0, 0]):
 - `FrameAnnotation.focal`: the CSV format's optional 8th column `focal`;

@@ -8,7 +8,7 @@
 
 Each kept object also keeps `truncated` and `occluded` (`FrameAnnotation.truncation` and
 `.occlusion`), which with the box height place it in KITTI's difficulty levels
-(`distinajax.evaluation.matching.KITTI_LEVELS`). They are read as written, as the devkit
+(`distinajax.evaluation.voc_matching.KITTI_LEVELS`). They are read as written, as the devkit
 reads them; a truncation that is not finite becomes NaN and an occlusion that is not a whole
 number KITTI's 3 ("unknown"), so such an object belongs to no level. Neither is an error:
 the paper protocol and training do not use them.

@@ -4,7 +4,7 @@ Per image `match_image` (the VOC rule), per class `average_precision`, on the TP
 `distance_metrics` (pooled, per class, by GT-distance bin and by FPN level). mAP is the mean
 AP over the classes that have at least one GT. Beside it, the same for each of KITTI's
 difficulty levels (`matching.KITTI_LEVELS`, rules and differences from the devkit in
-`matching`'s docstring), from the same per-image match.
+`voc_matching`'s docstring), from the same per-image match.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from distinajax.evaluation.distance_metrics import (
     calibration_metrics,
     distance_metrics,
 )
-from distinajax.evaluation.matching import (
+from distinajax.evaluation.voc_matching import (
     IGNORED,
     KITTI_LEVELS,
     TP,

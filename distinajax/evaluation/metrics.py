@@ -1,9 +1,9 @@
 """The DistinaNet evaluation protocol (VOC-style AP plus distance errors), in plain numpy.
 
 This module states the protocol and gathers its names; each step lives in a module of its own:
-`detections` (the per-image inputs), `matching` (one image, the VOC rule and DontCare), `ap`
-(precision-recall and AP), `distance_metrics` (errors of matched pairs), `evaluator` (the
-streaming dataset-level result) and `table` (the text report).
+`inference.detections` (the per-image inputs), `voc_matching` (one image, the VOC rule and
+DontCare), `ap` (precision-recall and AP), `distance_metrics` (errors of matched pairs),
+`evaluator` (the streaming dataset-level result) and `table` (the text report).
 
 Protocol, per class:
 
@@ -43,8 +43,8 @@ from __future__ import annotations
 from distinajax.evaluation.ap import average_precision, precision_recall, voc_ap
 from distinajax.evaluation.distance_metrics import DISTANCE_METRICS, distance_metrics
 from distinajax.evaluation.evaluator import UNKNOWN_LEVEL, DetectionEvaluator, evaluate
-from distinajax.evaluation.matching import FP, IGNORED, TP, box_ioa, box_iou, match_image
 from distinajax.evaluation.table import format_table
+from distinajax.evaluation.voc_matching import FP, IGNORED, TP, box_ioa, box_iou, match_image
 from distinajax.inference.detections import Detections, GroundTruth
 from distinajax.matching import DONTCARE_IOF_THRESHOLD
 

@@ -21,9 +21,9 @@ from distinajax.data.datasets import load_splits
 from distinajax.data.focal_sources import require_focals
 from distinajax.data.splits import overlap_note
 from distinajax.evaluation import plots
+from distinajax.evaluation.eval_step import make_eval_step
 from distinajax.evaluation.evaluator import DetectionEvaluator
 from distinajax.evaluation.nms_free import add_stats, reduce_stats
-from distinajax.evaluation.steps import make_eval_step
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.files import atomic_write_text
 from distinajax.inference.detections import Detections, GroundTruth

@@ -19,10 +19,10 @@ from typing import Any
 import jax
 
 from distinajax.anchors import AnchorGenerator
+from distinajax.camera import make_to_metres
 from distinajax.config import Config
 from distinajax.data.focal_sources import reference_focal
 from distinajax.decode import make_decode_fn
-from distinajax.focal import make_to_metres
 from distinajax.nms import apply_nms, resolve_nms, with_device_nms
 from distinajax.xla_options import compiler_options
 
@@ -39,7 +39,7 @@ def make_predict_fn(model, xla_scheduler: str = "auto", xla_ynnpack: str = "auto
 
 def camera_to_metres(config: Config) -> Callable | None:
     """(outputs, focal [B] network px) -> outputs in metres for a camera-aware model
-    (distinajax.focal); None for a plain one."""
+    (distinajax.camera); None for a plain one."""
     if not config.model.camera_aware:
         return None
     return make_to_metres(True, reference_focal(config.model, config.data))

@@ -12,7 +12,7 @@ symbolic; the canvas (H, W) is fixed, because the anchors are computed for it.
 A camera-aware model (`model.camera_aware`) exports `(variables, images, focal [b] float32)`:
 focal is each image's focal length in pixels of the network input (its calib focal times
 the resize factor to the canvas), and the distances and sigmas come out in metres of that
-image (`distinajax.focal`); its meta has "camera_aware": true, the "reference_focal" and the
+image (`distinajax.camera`); its meta has "camera_aware": true, the "reference_focal" and the
 "focal_input" description. A plain model's export is what it was: no focal input, no keys.
 
 File format (one `.npz` zip, read with `allow_pickle=False`): `__exported__` the

@@ -56,7 +56,7 @@ from distinajax.runs.run_folder import SPLIT_FILES, RunFolder
 from distinajax.runs.run_folder import SUMMARY as SUMMARY_NAME
 from distinajax.runs.state import TrainState, create_train_state
 from distinajax.training.logs import MetricsLogger, plot_training_curves
-from distinajax.training.step import LOSS_TERMS, make_train_step
+from distinajax.training.train_step import LOSS_TERMS, make_train_step
 from distinajax.training.workdir import prepare_workdir, truncate_metrics
 
 

@@ -1,4 +1,4 @@
-"""The jitted train step over fixed shapes (evaluation steps: `evaluation/steps.py`).
+"""The jitted train step over fixed shapes (evaluation steps: `evaluation/eval_step.py`).
 
 The model, loss and matcher are closed over, so a step is `(state, batch) -> (state, metrics)`:
 compiled once per run, with the state donated.
@@ -46,7 +46,7 @@ def make_train_step(
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """Builds the jitted step: value_and_grad of the total loss, clip + Adam update.
 
-    to_metres: `distinajax.focal.make_to_metres` of a camera-aware model, applied to the
+    to_metres: `distinajax.camera.make_to_metres` of a camera-aware model, applied to the
     outputs with the batch's `focal` [B] before the loss (so the loss is in metres); None
     for a plain model (the outputs go to the loss untouched).
 

@@ -23,7 +23,7 @@ def make_eval_step(
     the NMS-free distance metrics -> (loss sums, distance sums[, decoded]). Divide loss sums
     by `images`, reduce distance sums with `nms_free.reduce_stats`. With `decode_fn`
     (decode.make_decode_fn) the same forward pass also returns the top-k detections.
-    to_metres: a camera-aware model's `distinajax.focal.make_to_metres`, applied with the
+    to_metres: a camera-aware model's `distinajax.camera.make_to_metres`, applied with the
     batch's `focal` [B] before everything else: losses, distances and sigmas in metres.
     xla_scheduler, xla_ynnpack: the CPU compiler's operation order and kernel library
     (`xla_options.compiler_options`, as a program without gradients)."""
