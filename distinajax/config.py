@@ -34,7 +34,8 @@ KITTI_CLASSES = (
 
 DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
-CONV_IMPLS = ("xla", "matmul_wgrad", "matmul", "auto")  # models/conv_impl.conv_general_dilated_for
+# models/conv_tuner.conv_general_dilated_for
+CONV_IMPLS = ("xla", "matmul_wgrad", "matmul", "auto", "rule")
 DISTANCE_HEADS = ("base", "deep", "bottleneck", "cbam", "dynamicbranching")
 VARIANTS = ("distinanet", "bboxext", "retinanet")
 # model.distance_uncertainty: the distribution whose log-scale the distance head also predicts
@@ -142,8 +143,9 @@ class ModelConfig:
     # Which convolution every layer runs (models/conv_impl.py; the same parameters, and the
     # same numerics to float32 round-off): xla | matmul_wgrad (weight gradients as matrix
     # products) | matmul (forward and both gradients as products) | auto (per convolution
-    # shape, each pass in the form measured fastest on CPU; xla elsewhere). Speeds in
-    # docs/performance.md.
+    # shape, each pass in the form timed fastest on this CPU, cached per machine and
+    # recorded in the run folder: models/conv_tuner.py; xla elsewhere) | rule (auto's
+    # fitted rule, no timing). Speeds in docs/performance.md.
     conv_impl: str = "xla"
     # Rematerialisation (REMATS): none | backbone (each ResNet block) | heads (each head, per
     # level) | all. The same parameters and gradients, less peak memory, more compute

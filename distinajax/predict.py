@@ -52,7 +52,8 @@ from distinajax.data.focal_sources import check_focal
 from distinajax.data.images import link_problem
 from distinajax.data.records import DataFormatError
 from distinajax.errors import cli_entry
-from distinajax.evaluation.metrics import Detections, GroundTruth
+from distinajax.files import atomic_write, atomic_write_bytes
+from distinajax.inference.detections import Detections, GroundTruth
 from distinajax.inference.draw import draw_detections
 from distinajax.inference.predictor import (
     Predictor,
@@ -139,7 +140,7 @@ def write_image(path: Path, image_bgr: np.ndarray) -> None:
     ok, buf = cv2.imencode(path.suffix or ".png", image_bgr)
     if not ok:
         raise OSError(f"cannot encode {path}")
-    buf.tofile(path)
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def kitti_label_path(image_path: Path) -> Path:
@@ -390,20 +391,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     n_frames = n_det = 0
     errors: list[str] = []
     warn = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
-    with jsonl_path.open("x", encoding="utf-8") as jsonl:
-        if images:
-            done, det, errs = predict_images(predictor, images, jsonl, names,
-                                             show_gt=args.show_gt, log=warn, focals=focals)
-            n_frames, n_det, errors = n_frames + done, n_det + det, errors + errs
-        for v in videos:
-            try:
-                done, det = predict_video(predictor, v, names(v, ".mp4"), jsonl,
-                                          max_frames=args.max_frames, focal=focals.get(v))
-            except OSError as e:
-                errors.append(str(e))
-                warn(f"warning: {e}; skipped")
-                continue
-            n_frames, n_det = n_frames + done, n_det + det
+    interrupted = False
+    # Written to a temporary file and renamed when done: a kill never leaves a cut line.
+    # Ctrl-C keeps the complete records written so far (then exits 130).
+    with atomic_write(jsonl_path) as jsonl:
+        try:
+            if images:
+                done, det, errs = predict_images(predictor, images, jsonl, names,
+                                                 show_gt=args.show_gt, log=warn, focals=focals)
+                n_frames, n_det, errors = n_frames + done, n_det + det, errors + errs
+            for v in videos:
+                try:
+                    done, det = predict_video(predictor, v, names(v, ".mp4"), jsonl,
+                                              max_frames=args.max_frames,
+                                              focal=focals.get(v))
+                except OSError as e:
+                    errors.append(str(e))
+                    warn(f"warning: {e}; skipped")
+                    continue
+                n_frames, n_det = n_frames + done, n_det + det
+        except KeyboardInterrupt:
+            interrupted = True
+    if interrupted:
+        raise KeyboardInterrupt(f"interrupted: the predictions made so far are in {jsonl_path}")
     dt = time.perf_counter() - t0
     print(f"{predictor.config.name} @ step {predictor.step}: {n_frames} frames "
           f"({len(images)} images, {len(videos)} videos), {n_det} detections with score > "

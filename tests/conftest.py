@@ -23,6 +23,10 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
     ).strip()
 
+# conv_impl=auto times the convolution forms of every new shape on this CPU (a cache per
+# machine): the suite keeps the fitted rule, and tests/test_conv_tuner.py tests the tuner.
+os.environ.setdefault("DISTINAJAX_CONV_TUNING", "off")
+
 # Real KITTI files live beside the project, never inside it: ../shared/data.
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

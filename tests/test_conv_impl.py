@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from distinajax.models import conv_impl
+from distinajax.models import conv_impl, conv_tuner
 from distinajax.models.conv_impl import conv_general_dilated_matmul_wgrad
 
 DIMS = ("NHWC", "HWIO", "NHWC")
@@ -413,7 +413,9 @@ def test_conv_builds_nn_conv_with_the_named_callable():
         assert type(mod) is nn.Conv and mod.conv_general_dilated is fn
     assert conv(4, 3).conv_general_dilated is lax.conv_general_dilated  # default: xla
     auto = conv(4, 3, conv_impl="auto").conv_general_dilated  # the suite runs on CPU
-    assert auto is conv_impl.conv_general_dilated_measured
+    assert auto is conv_tuner.conv_general_dilated_tuned
+    assert conv(4, 3, conv_impl="rule").conv_general_dilated \
+        is conv_impl.conv_general_dilated_measured
     with pytest.raises(ValueError, match="conv_impl='cudnn'; valid"):
         conv(4, 3, conv_impl="cudnn")
 
@@ -449,7 +451,7 @@ def test_model_conv_impl_reaches_every_conv(head):
     for impl, want in [("xla", lax.conv_general_dilated),
                        ("matmul_wgrad", conv_general_dilated_matmul_wgrad),
                        ("matmul", conv_impl.conv_general_dilated_matmul),
-                       ("auto", conv_impl.conv_general_dilated_measured)]:
+                       ("auto", conv_tuner.conv_general_dilated_tuned)]:
         seen = _conv_callables(build_model(dataclasses.replace(cfg, conv_impl=impl)), x)
         assert len(seen) > 25 and all(fn is want for fn in seen.values()), (impl, seen)
     assert "backbone/layer2_0/downsample_0" in seen and "distance/head/output" in seen
@@ -532,10 +534,11 @@ def test_config_conv_impls_match():
     JSON round trip."""
     from distinajax import config
 
-    # "measured" is auto's CPU rule, not a config value of its own
+    # "measured" is the fitted rule's callable, named "rule" in configs; "auto" tunes
     assert set(config.CONV_IMPLS) == set(conv_impl.CONV_GENERAL_DILATED) - {"measured"} | {
-        "auto"}
-    assert conv_impl.resolve_conv_impl("auto") == "measured"  # the suite runs on CPU
+        "auto", "rule"}
+    assert conv_impl.resolve_conv_impl("auto") == "tuned"  # the suite runs on CPU
+    assert conv_impl.resolve_conv_impl("rule") == "measured"
     assert conv_impl.resolve_conv_impl("xla") == "xla"
     cfg = config.apply_overrides(config.Config(), ["model.conv_impl=matmul_wgrad"])
     assert cfg.model.conv_impl == "matmul_wgrad"

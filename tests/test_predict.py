@@ -157,6 +157,37 @@ def test_predict_again_into_the_same_folder_overwrites_nothing(predicted, capsys
     assert new["output"] not in before and Path(new["output"]).exists()
 
 
+def test_predictions_file_is_whole_after_a_failure_or_ctrl_c(predicted, monkeypatch, capsys):
+    """predictions.jsonl is written to a temporary file and renamed: a failure mid-run
+    leaves no cut file (and no temporary one); Ctrl-C keeps the complete records so far."""
+    import distinajax.predict as predict_mod
+
+    images, _, out, _, records = predicted
+    run = Path(records[0]["output"]).parents[1] / "run"
+    target = out.parent / "out_fail"
+
+    def one_then(exc, cut: bool):
+        def fake(predictor, paths, jsonl, names, **kw):
+            jsonl.write(json.dumps({"source": str(paths[0])}) + "\n")
+            if cut:  # a crash inside a record (a record is one write: Ctrl-C never cuts it)
+                jsonl.write('{"source": "cut mid-')
+            raise exc
+        return fake
+
+    argv = ["--workdir", str(run), str(images[0]), "--out", str(target), "--score", "0"]
+    monkeypatch.setattr(predict_mod, "predict_images", one_then(RuntimeError("a bug"), True))
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(argv)
+    assert not [p for p in target.iterdir() if "jsonl" in p.name]  # nothing cut, no tmp
+    monkeypatch.setattr(predict_mod, "predict_images", one_then(KeyboardInterrupt(), False))
+    assert main(argv) == 130
+    assert "predictions made so far" in capsys.readouterr().err
+    files = [p for p in target.iterdir() if "jsonl" in p.name]
+    assert [p.name for p in files] == ["predictions.jsonl"]
+    assert [json.loads(x) for x in files[0].read_text().splitlines()] == [
+        {"source": str(images[0])}]
+
+
 def test_predict_with_a_damaged_or_missing_run_is_one_line(tmp_path, capsys):
     img = make_images(tmp_path / "data")[0]
     assert main(["--workdir", str(tmp_path / "norun"), str(img), "--out",

@@ -168,8 +168,8 @@ def test_a_new_run_that_fails_in_setup_leaves_no_split_for_a_rerun_to_obey(tiny_
     bad = config_lib.replace(tiny_config, model={"backbone_weights": str(tmp_path / "no.npz")})
     with pytest.raises(Exception, match="no.npz"):
         train_and_evaluate(_cfg(bad, max_steps=2), run, log=lambda s: None)
-    assert not [p.name for p in run.iterdir() if p.suffix == ".txt"]
-    assert not (run / "config.json").exists()
+    # nothing left: the folder it created is gone with the split files (and no config.json)
+    assert not run.exists()
     # the corrected rerun with its own split: the run records that one
     root = Path(tiny_config.data.root)
     ids = sorted(p.stem for p in (root / "label_2").glob("*.txt"))

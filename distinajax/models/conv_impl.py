@@ -253,27 +253,46 @@ def _core_fwd(x, w, strides, pads, dilation, precision, preferred_element_type, 
     return y, (x, w)
 
 
-def _core_bwd(strides, pads, dilation, precision, preferred_element_type, plan, res, g):
-    x, w = res
-    if plan.dx == "xla":  # XLA's own transpose of the forward
+def input_grad_form(form, x, w, g, strides, pads, dilation, precision=None,
+                    preferred_element_type=None) -> jax.Array:
+    """dL/dx of one convolution in `form` (a PASS_FORMS name), x's dtype."""
+    if form == "xla":  # XLA's own transpose of the forward
         _, vjp_x = jax.vjp(lambda a: _plain_conv(
             a, w, strides, pads, dilation, precision, preferred_element_type), x)
         (dx,) = vjp_x(g)
     else:
-        dx = conv_matmul.input_grad(g, w, x.shape, strides, pads, dilation, precision, plan.dx)
-    if plan.dw == "xla":  # XLA's weight-gradient convolution
+        dx = conv_matmul.input_grad(g, w, x.shape, strides, pads, dilation, precision, form)
+    return dx.astype(x.dtype)
+
+
+def weight_grad_form(form, x, w, g, strides, pads, dilation, precision=None,
+                     preferred_element_type=None) -> jax.Array:
+    """dL/dW of one convolution in `form` (a DW_FORMS name), w's dtype."""
+    if form == "xla":  # XLA's weight-gradient convolution
         _, vjp_w = jax.vjp(lambda b: _plain_conv(
             x, b, strides, pads, dilation, precision, preferred_element_type), w)
         (dw,) = vjp_w(g)
-    elif plan.dw == "gcol":
+    elif form == "gcol":
         dw = weight_grad_gcol(x, g, w.shape[:2], pads, dilation, precision)
-    elif plan.dw == "s2d":
+    elif form == "s2d":
         dw = weight_grad_s2d(x, g, w.shape[:2], strides, pads, precision,
                              preferred_element_type)
     else:
         dw = conv_matmul.weight_grad(x, g, w.shape[:2], strides, pads, dilation, precision,
-                                     plan.dw)
-    return dx.astype(x.dtype), dw.astype(w.dtype)
+                                     form)
+    return dw.astype(w.dtype)
+
+
+def forward_form(form, x, w, strides, pads, dilation, precision=None,
+                 preferred_element_type=None) -> jax.Array:
+    """The forward convolution in `form` (a PASS_FORMS name)."""
+    return _forward(x, w, strides, pads, dilation, precision, preferred_element_type, form)
+
+
+def _core_bwd(strides, pads, dilation, precision, preferred_element_type, plan, res, g):
+    x, w = res
+    args = (strides, pads, dilation, precision, preferred_element_type)
+    return (input_grad_form(plan.dx, x, w, g, *args), weight_grad_form(plan.dw, x, w, g, *args))
 
 
 _conv_core.defvjp(_core_fwd, _core_bwd)
@@ -429,17 +448,23 @@ CONV_GENERAL_DILATED: dict[str, ConvGeneralDilated] = {
 
 
 def resolve_conv_impl(impl: str) -> str:
-    """"auto" -> the measured-faster implementation for the default backend."""
-    if impl == "auto":
-        return "measured" if jax.default_backend() == "cpu" else "xla"
+    """For the default backend: "auto" -> "tuned" on CPU (the forms measured fastest on this
+    machine, models/conv_tuner.py), "rule" -> "measured" on CPU (the fitted rule alone);
+    both "xla" elsewhere."""
+    if impl in ("auto", "rule"):
+        if jax.default_backend() != "cpu":
+            return "xla"
+        return "tuned" if impl == "auto" else "measured"
     return impl
 
 
 def conv_general_dilated_for(impl: str) -> ConvGeneralDilated:
-    """The callable `model.conv_impl` names ("xla", "matmul_wgrad" or "auto")."""
+    """The callable `model.conv_impl` names ("xla", "matmul_wgrad", "matmul", "rule"); the
+    tuned forms of "auto" are conv_tuner.conv_general_dilated_for's."""
     name = resolve_conv_impl(impl)
     if name not in CONV_GENERAL_DILATED:
-        raise ValueError(f"conv_impl={impl!r}; valid: {[*CONV_GENERAL_DILATED, 'auto']}")
+        raise ValueError(f"conv_impl={impl!r}; valid: {[*CONV_GENERAL_DILATED, 'auto', 'rule']}"
+                         " (auto: models/conv_tuner.conv_general_dilated_for)")
     return CONV_GENERAL_DILATED[name]
 
 

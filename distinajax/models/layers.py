@@ -13,7 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from distinajax.models.conv_impl import conv_general_dilated_for
+from distinajax.models.conv_tuner import conv_general_dilated_for
 
 Dtype = Any
 

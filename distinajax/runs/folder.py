@@ -31,7 +31,7 @@ from distinajax.interop.torch_import import (
     load_state_dict,
     variables_to_state_dict,
 )
-from distinajax.models import build_model
+from distinajax.models import build_model, conv_tuner
 from distinajax.optim import make_optimizer
 from distinajax.runs.checkpoint import Checkpointer
 from distinajax.runs.run_folder import RunFolder
@@ -47,6 +47,8 @@ def restore_run(workdir: str | Path, checkpoint: str | int = "best",
     if not cfg_path.exists():
         raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
     config = config or config_lib.load(cfg_path)
+    if config.model.conv_impl == "auto":  # compile the forms the run trained with
+        conv_tuner.TUNER.load_recorded(workdir)
     model = build_model(config.model, config.anchors.num_anchors)
     dummy = jax.ShapeDtypeStruct((1, *config.data.canvas, 3), jnp.float32)
     # shapes only: no init compute

@@ -6,6 +6,8 @@
     RUN/summary.json         the end of training (steps, best step, last validation)
     RUN/train.txt, val.txt, test.txt   the split the run read (kept for evaluate.py)
     RUN/eval_<split>/        evaluate.py's results
+    RUN/conv_plans.json      model.conv_impl=auto: the convolution forms the run compiled
+                             (models/conv_tuner.py), reused by resume, evaluate and export
     RUN/train.lock           held by the one process that trains the run
 
 One process trains a folder at a time: `RunFolder.lock()` takes an advisory lock on

@@ -38,6 +38,7 @@ from distinajax.hardware import bfloat16_note
 from distinajax.losses import distance_loss_path, make_detection_loss
 from distinajax.matching import Matcher
 from distinajax.memory import release_freed_memory
+from distinajax.models import conv_tuner
 from distinajax.optim import make_optimizer
 from distinajax.parallel import (
     any_process,
@@ -319,6 +320,8 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
             config = config_lib.replace(
                 config, loss={"distance_loss": distance_loss_path(distance_loss)})
     tc = config.train
+    if resume and config.model.conv_impl == "auto":  # the forms the run trained with
+        conv_tuner.TUNER.load_recorded(workdir)
     loss_fn = make_detection_loss(config.loss, distance_loss,
                                   uncertainty=config.model.distance_uncertainty)
     mesh = make_mesh()
@@ -533,6 +536,7 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
                 compile_seconds = time.time() - tb
                 release_freed_memory()  # the compile's heap, held for the run otherwise
                 tlog.restart_clock()
+                _record_conv_plans(run, announce=True)
             tlog.add(metrics, timed=step > start_step)
             step += 1
             if step % max(tc.log_every, 1) == 0:
@@ -541,6 +545,7 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
                 tlog.flush(step)
                 last_val = _validate_and_save(run, step, tlog)
                 release_freed_memory()  # the first validation compiles its step
+                _record_conv_plans(run)  # validation's shapes too
                 should_stop = main_process_value(
                     run.stopper.update(last_val.get(tc.early_stop_metric), step))
                 run.log(_val_line(step, step / run.steps_per_epoch, last_val, run.stopper))
@@ -567,6 +572,13 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
         sigint.__exit__()
         tlog.close()
     return LoopResult(step, stopped_early, last_val, compile_seconds)
+
+
+def _record_conv_plans(run: Run, announce: bool = False) -> None:
+    """conv_impl=auto: RUN/conv_plans.json, the forms resume/evaluate/export compile."""
+    if run.config.model.conv_impl == "auto" and run.main and \
+            conv_tuner.TUNER.record(run.workdir) is not None and announce:
+        run.log(conv_tuner.TUNER.summary())
 
 
 def _validate_and_save(run: Run, step: int, tlog: _TrainLog) -> dict[str, Any]:

@@ -1,0 +1,266 @@
+"""`model.conv_impl=auto`: each convolution pass in the form measured fastest on this CPU.
+
+The fitted rule (`conv_impl.measured_plan`) was measured on one CPU; the fastest forms move
+with the vector units (AVX2, AVX-512, AMX) and the jax version. So on CPU, `auto` asks a
+`Tuner` for each convolution geometry it compiles (batch, input size, kernel, channels,
+strides, dtype): the plan recorded in the run folder if there is one, else the on-disk
+cache of this machine, else a short timing of every candidate form of each pass (forward,
+input gradient, weight gradient: `PASS_FORMS` / `DW_FORMS`, each compiled on its own with
+the train step's compiler options, best of `REPS` runs), within a time budget per process;
+a geometry beyond the budget gets the rule (and is timed by a later run). All forms give the
+same numbers to float32 round-off (tests/test_conv_impl.py).
+
+    cache    ~/.cache/distinajax/conv_plans/<key>.json ($DISTINAJAX_CONV_CACHE), key: the
+             CPU (model, family, vector flags) and the jax version: a changed CPU tunes again
+    record   RUN/conv_plans.json (`record` / `load_recorded`): resume, evaluate, predict and
+             export compile the forms the run trained with
+    switches model.conv_impl=rule (or $DISTINAJAX_CONV_TUNING=off): the fitted rule, no
+             timing; $DISTINAJAX_CONV_TUNING_SECONDS: the budget (default 120 s)
+
+The tuner runs while a program is traced (the planner is called with static shapes), so its
+timings are separate small programs run before the model's own compile.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distinajax.files import atomic_write_text
+from distinajax.hardware import cpu_identity
+from distinajax.models import conv_impl
+from distinajax.models.conv_impl import DW_FORMS, PASS_FORMS, Geometry, Plan
+from distinajax.xla_options import compiler_options
+
+TUNING_ENV = "DISTINAJAX_CONV_TUNING"
+BUDGET_ENV = "DISTINAJAX_CONV_TUNING_SECONDS"
+CACHE_ENV = "DISTINAJAX_CONV_CACHE"
+DEFAULT_BUDGET_S = 120.0
+REPS = 3  # timed runs per candidate after one warm-up; the best counts
+# A candidate whose patch matrix would exceed this many elements is not timed (memory).
+MAX_PATCH_ELEMENTS = 1 << 26
+RECORD_FILE = "conv_plans.json"
+
+
+def geometry_key(g: Geometry) -> str:
+    """'b1_80x256_k3x3_256-256_s1x1_float32': one geometry, as cache and record name it."""
+    return (f"b{g.batch}_{g.in_hw[0]}x{g.in_hw[1]}_k{g.kernel_hw[0]}x{g.kernel_hw[1]}_"
+            f"{g.cin}-{g.cout}_s{g.strides[0]}x{g.strides[1]}_{g.dtype}")
+
+
+def machine_key() -> str:
+    """What a cached timing depends on: the CPU and the jax version (16 hex digits)."""
+    c = cpu_identity()
+    text = json.dumps([c["model"], c["vendor"], c["family"], c["model_id"], c["flags"],
+                       jax.__version__], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def default_cache_dir() -> Path:
+    home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return Path(os.environ.get(CACHE_ENV) or home / "distinajax" / "conv_plans")
+
+
+def tuning_enabled() -> bool:
+    return os.environ.get(TUNING_ENV, "on").strip().lower() not in ("off", "0", "false", "no")
+
+
+def candidates(g: Geometry) -> dict[str, tuple[str, ...]]:
+    """The forms worth timing per pass: all that apply to this geometry, less the im2col
+    forms whose patch matrix would not fit in memory."""
+    k2 = g.kernel_hw[0] * g.kernel_hw[1]
+    big = g.rows * k2 * max(g.cin, g.cout) > MAX_PATCH_ELEMENTS
+    fx = tuple(f for f in PASS_FORMS if not (big and f == "im2col"))
+    dw = [f for f in DW_FORMS if not (big and f == "im2col")]
+    if g.strides == (1, 1):
+        dw.remove("s2d")
+    else:
+        dw.remove("gcol")
+    return {"fwd": fx, "dx": fx, "dw": tuple(dw)}
+
+
+def _pass_fn(pass_: str, form: str, g: Geometry, pads) -> Callable:
+    args = (g.strides, pads, (1, 1))
+    if pass_ == "fwd":
+        return lambda x, w, gy: conv_impl.forward_form(form, x, w, *args)
+    if pass_ == "dx":
+        return lambda x, w, gy: conv_impl.input_grad_form(form, x, w, gy, *args)
+    return lambda x, w, gy: conv_impl.weight_grad_form(form, x, w, gy, *args)
+
+
+def time_pass(pass_: str, form: str, g: Geometry, reps: int = REPS) -> float:
+    """Seconds of one pass of geometry `g` in `form`: best of `reps` runs after a warm-up,
+    compiled alone with the train step's compiler options."""
+    dtype = jnp.dtype(g.dtype)
+    pads = conv_impl.normalize_padding("SAME", g.in_hw, g.kernel_hw, g.strides, (1, 1))
+    rng = np.random.default_rng(16)
+    # The planner is called while the model's program is traced: run this program eagerly,
+    # outside that trace.
+    with jax.ensure_compile_time_eval():
+        x = jnp.asarray(rng.standard_normal((g.batch, *g.in_hw, g.cin), np.float32), dtype)
+        w = jnp.asarray(rng.standard_normal((*g.kernel_hw, g.cin, g.cout), np.float32), dtype)
+        gy = jnp.asarray(rng.standard_normal((g.batch, *g.out_hw, g.cout), np.float32), dtype)
+        fn = jax.jit(_pass_fn(pass_, form, g, pads), compiler_options=compiler_options())
+        compiled = fn.lower(x, w, gy).compile()
+        jax.block_until_ready(compiled(x, w, gy))
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(x, w, gy))
+            best = min(best, time.perf_counter() - t0)
+    return best
+
+
+class Tuner:
+    """Chooses `auto`'s plan per geometry: recorded, cached, timed, or the rule."""
+
+    def __init__(self, cache_dir: Path | None = None, budget_s: float | None = None,
+                 rule: Callable[[Geometry], Plan] = conv_impl.measured_plan,
+                 timer: Callable[[str, str, Geometry], float] = time_pass):
+        self.cache_dir = cache_dir
+        self.budget_s = budget_s
+        self.rule, self.timer = rule, timer
+        self.recorded: dict[str, Plan] = {}
+        self.chosen: dict[str, dict[str, Any]] = {}  # key -> {"plan", "source", ("ms")}
+        self.spent_s = 0.0
+        self._cache: dict[str, dict] | None = None
+
+    # where the settings come from when not given (the environment, read when first used)
+    @property
+    def cache_path(self) -> Path:
+        return (self.cache_dir or default_cache_dir()) / f"{machine_key()}.json"
+
+    @property
+    def budget(self) -> float:
+        if self.budget_s is not None:
+            return self.budget_s
+        try:
+            return float(os.environ.get(BUDGET_ENV, DEFAULT_BUDGET_S))
+        except ValueError:
+            return DEFAULT_BUDGET_S
+
+    def plan(self, g: Geometry) -> Plan:
+        key = geometry_key(g)
+        if key in self.chosen:
+            return Plan(*self.chosen[key]["plan"])
+        if key in self.recorded:
+            return self._choose(key, self.recorded[key], "recorded")
+        if not tuning_enabled():
+            return self._choose(key, self.rule(g), "rule")
+        cached = self._read_cache().get(key)
+        if cached is not None:
+            return self._choose(key, Plan(*cached["plan"]), "cache", cached.get("ms"))
+        if self.spent_s >= self.budget:
+            return self._choose(key, self.rule(g), "rule (tuning budget spent)")
+        t0 = time.perf_counter()
+        ms: dict[str, dict[str, float]] = {}
+        best: dict[str, str] = {}
+        for pass_, forms in candidates(g).items():
+            ms[pass_] = {f: round(1e3 * self.timer(pass_, f, g), 4) for f in forms}
+            best[pass_] = min(ms[pass_], key=ms[pass_].get)
+        self.spent_s += time.perf_counter() - t0
+        plan = Plan(best["fwd"], best["dx"], best["dw"])
+        self._write_cache(key, {"plan": list(plan), "ms": ms})
+        return self._choose(key, plan, "tuned", ms)
+
+    def _choose(self, key: str, plan: Plan, source: str, ms: dict | None = None) -> Plan:
+        self.chosen[key] = {"plan": list(plan), "source": source,
+                            **({"ms": ms} if ms else {})}
+        return plan
+
+    # ------------------------------------------------------------------ cache and record
+    def _read_cache(self) -> dict[str, dict]:
+        if self._cache is None:
+            self._cache = _read_plans(self.cache_path)
+        return self._cache
+
+    def _write_cache(self, key: str, entry: dict) -> None:
+        path = self.cache_path
+        merged = {**_read_plans(path), **self._read_cache(), key: entry}  # others' too
+        self._cache = merged
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, json.dumps(
+                {"cpu": cpu_identity(), "jax": jax.__version__, "plans": merged},
+                indent=1, sort_keys=True) + "\n")
+        except OSError:
+            pass  # a read-only home: the timing holds for this process only
+
+    def load_recorded(self, path: str | Path) -> int:
+        """Plans of a run folder's record (RUN/conv_plans.json, or the folder): they take
+        precedence over cache and timing. -> how many were read (0: no record)."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / RECORD_FILE
+        plans = _read_plans(path)
+        self.recorded.update({k: Plan(*v["plan"]) for k, v in plans.items()})
+        return len(plans)
+
+    def record(self, path: str | Path) -> Path | None:
+        """Writes the plans chosen so far (with the recorded ones) into RUN/conv_plans.json;
+        None when `auto` chose none (the model runs another conv_impl)."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / RECORD_FILE
+        plans = {**{k: {"plan": list(v), "source": "recorded"} for k, v in
+                    self.recorded.items()}, **self.chosen}
+        if not plans:
+            return None
+        return atomic_write_text(path, json.dumps(
+            {"cpu": cpu_identity(), "jax": jax.__version__, "plans": plans},
+            indent=1, sort_keys=True) + "\n")
+
+    def summary(self) -> str:
+        """One line: how the plans of this process were chosen, and the tuning time."""
+        counts: dict[str, int] = {}
+        for v in self.chosen.values():
+            counts[v["source"]] = counts.get(v["source"], 0) + 1
+        parts = ", ".join(f"{n} {src}" for src, n in sorted(counts.items()))
+        return (f"conv_impl=auto: {len(self.chosen)} convolution shapes ({parts}); "
+                f"{self.spent_s:.1f} s of tuning (cache {self.cache_path})")
+
+
+def _read_plans(path: Path) -> dict[str, dict]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    plans = data.get("plans") if isinstance(data, dict) else None
+    if not isinstance(plans, dict):
+        return {}
+    ok = {}
+    for key, v in plans.items():
+        plan = v.get("plan") if isinstance(v, dict) else None
+        if (isinstance(plan, list) and len(plan) in (3, 4) and plan[0] in PASS_FORMS
+                and plan[1] in PASS_FORMS and plan[2] in DW_FORMS):
+            ok[key] = {**v, "plan": plan[:3]}
+    return ok
+
+
+TUNER = Tuner()  # the process's: every `auto` model on CPU asks it
+
+
+def tuned_plan(g: Geometry) -> Plan:
+    return TUNER.plan(g)
+
+
+conv_general_dilated_tuned = functools.partial(conv_impl.conv_general_dilated_planned,
+                                               planner=tuned_plan, name="auto")
+
+
+def conv_general_dilated_for(impl: str) -> conv_impl.ConvGeneralDilated:
+    """The callable `model.conv_impl` names: "auto" on CPU the tuned forms (above), "rule"
+    the fitted rule without timing, the others as conv_impl.CONV_GENERAL_DILATED."""
+    if conv_impl.resolve_conv_impl(impl) == "tuned":
+        return conv_general_dilated_tuned
+    return conv_impl.conv_general_dilated_for(impl)
