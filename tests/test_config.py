@@ -99,12 +99,16 @@ def test_presets_load_from_the_installed_package_not_the_checkout_layout(tmp_pat
     code = ("from distinajax.config import load_preset, known_presets\n"
             "import distinajax.configs as presets\n"
             "import importlib.util\n"
-            "print(sorted(known_presets())[:2], load_preset('tiny').name, presets.__name__,\n"
-            "      importlib.util.find_spec('configs'))")
+            "spec = importlib.util.find_spec('configs')\n"
+            "print(sorted(known_presets())[:2], load_preset('tiny').name, presets.__name__)\n"
+            "print(spec.origin if spec else None)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "tiny distinajax.configs None" in out.stdout and "distinanet" in out.stdout
+    first, origin = out.stdout.strip().splitlines()
+    assert "tiny distinajax.configs" in first and "distinanet" in first
+    # a checkout on PYTHONPATH (benchmarks/gpu_check.sh) may show its folder; an install never
+    assert origin == "None" or not {"site-packages", "dist-packages"} & set(Path(origin).parts)
 
 
 def test_the_package_list_names_every_package_folder():

@@ -139,9 +139,11 @@ def test_a_run_records_its_forms_and_resume_and_evaluate_reuse_them(tiny_config,
     monkeypatch.setenv(conv_tuner.TUNING_ENV, "off")  # the rule's forms, recorded all the same
     monkeypatch.setattr(conv_tuner, "TUNER", conv_tuner.Tuner(cache_dir=tmp_path / "c"))
     cfg = config_lib.replace(tiny_config, model={"conv_impl": "auto"},
-                             train={"max_steps": 2, "eval_every_steps": 0, "progress": False})
+                             train={"max_steps": 2, "checkpoint_every_steps": 1,
+                                    "progress": False})
     lines: list[str] = []
-    train_and_evaluate(cfg, tmp_path / "run", log=lines.append)
+    # one step and its checkpoint (no validation to compile): enough for a record
+    train_and_evaluate(cfg, tmp_path / "run", log=lines.append, stop_after_steps=1)
     record = json.loads((tmp_path / "run" / conv_tuner.RECORD_FILE).read_text())
     assert record["plans"] and any("conv_impl=auto:" in line for line in lines)
     recorded = {k: v["plan"] for k, v in record["plans"].items()}

@@ -117,12 +117,7 @@ def test_resume_of_a_finished_run_says_so_and_changes_nothing(reference_run, tmp
     assert any("already finished" in line and "nothing changed" in line for line in lines)
     after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*")
              if p.is_file() and p.name != "train.lock"}
-    assert after == before
-    # a longer run goes on from there
-    longer = train_and_evaluate(_cfg(cfg, max_steps=10, eval_every_steps=4,
-                                     checkpoint_every_steps=2), run, resume=True,
-                                log=lambda s: None)
-    assert longer["steps"] == 10 and "already_finished" not in longer
+    assert after == before  # (a longer run going on from there: test_sigint_then_...)
 
 
 def test_evaluate_during_training_reads_the_latest_complete_step_and_writes_only_its_own(
@@ -175,8 +170,11 @@ def test_a_new_run_that_fails_in_setup_leaves_no_split_for_a_rerun_to_obey(tiny_
     ids = sorted(p.stem for p in (root / "label_2").glob("*.txt"))
     split = {"train": ids[:16], "val": ids[16:20], "test": ids[20:]}
     write_split(tmp_path / "split", split)
+    from distinajax.training.loop import setup_run
+
     good = config_lib.replace(tiny_config, data={"split_dir": str(tmp_path / "split")})
-    train_and_evaluate(_cfg(good, max_steps=2, eval_every_steps=0), run, log=lambda s: None)
+    setup_run(_cfg(good, max_steps=2), run, resume=False, overwrite=False, distance_loss=None,
+              log=lambda s: None).close()  # what the run records is decided in setup
     assert read_split(run, "test") == split["test"]
 
 
