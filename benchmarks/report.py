@@ -265,7 +265,12 @@ def render(out: Path) -> str:
     if model:
         m = model["meta"]
         peak = m.get("peak_gflop_s", {})
-        lines += [f"- machine: {m['cpu']}, {m['cpus']} CPUs ({m['device']}); jax {m['jax']}",
+        ident = m.get("cpu_identity") or {}
+        flags = " ".join(ident.get("flags", [])) or "flags not recorded"
+        fam = f"family {ident['family']} model {ident['model_id']}, " if ident.get("family") \
+            else ""
+        lines += [f"- machine: {m['cpu']} ({fam}{flags}), {m['cpus']} CPUs ({m['device']}); "
+                  f"jax {m['jax']}",
                   f"- date: {m['date']}; load (1/5/15 min) {m['load_start']} -> "
                   f"{m.get('load_end')}",
                   f"- float32 peak (4096^3 matmul, best of 5): "

@@ -322,6 +322,7 @@ def main_layers(args, torch, threads: int) -> None:
     out = {"meta": {"date": dt.datetime.now().isoformat(timespec="seconds"),
                     "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
                     "torch": torch.__version__, "threads": threads,
+                    "cpu_identity": _cpu_identity(),
                     "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
                     "channels_last": args.channels_last,
                     "load_start": [round(x, 2) for x in os.getloadavg()]},
@@ -394,7 +395,7 @@ def main() -> None:
     rows = []
     meta = {"date": dt.datetime.now().isoformat(timespec="seconds"),
             "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
-            "host": platform.node(), "torch": torch.__version__,
+            "host": platform.node(), "cpu_identity": _cpu_identity(), "torch": torch.__version__,
             "torchvision": torchvision.__version__, "threads": threads,
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
             "device": args.device, "dtype": args.dtype, "channels_last": args.channels_last,
@@ -501,6 +502,30 @@ def main() -> None:
         with open(args.out, "w") as f:
             json.dump({"meta": meta, "rows": rows}, f, indent=1)
 
+
+
+def _cpu_identity() -> dict:
+    """distinajax.hardware.cpu_identity where distinajax imports (it is stdlib only), else
+    the model name and flags read here: the PyTorch environment may lack the project."""
+    try:
+        from distinajax.hardware import cpu_identity
+
+        return cpu_identity()
+    except ImportError:
+        fields: dict[str, str] = {}
+        try:
+            with open("/proc/cpuinfo") as f:
+                for line in f:
+                    if not line.strip():
+                        break
+                    key, _, value = line.partition(":")
+                    fields[key.strip()] = value.strip()
+        except OSError:
+            pass
+        flags = set(fields.get("flags", "").split())
+        wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16")
+        return {"model": fields.get("model name", platform.processor()),
+                "flags": [f for f in wanted if f in flags]}
 
 if __name__ == "__main__":
     main()
