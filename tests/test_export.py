@@ -68,6 +68,20 @@ def test_exported_matches_model_path(exported):
     assert set(np.unique(out2["levels"])) <= {3, 4}
 
 
+def test_a_model_of_product_convolutions_exports_with_its_symbolic_batch(exported, tmp_path):
+    """conv_impl=auto (the paper presets') plans each convolution from its shape; the
+    export's batch is symbolic, planned as batch 1. Before, the export failed on it."""
+    cfg, variables, _, _, images = exported
+    auto = config_lib.replace(cfg, model={"conv_impl": "auto"})
+    model = load_exported(export_inference(variables, auto, tmp_path / "auto.jaxexport",
+                                           platforms=("cpu",)))
+    ref = jax.device_get(jax.jit(make_inference_fn(cfg))(variables, images))
+    for got in (jax.device_get(model(images)), jax.device_get(model(images[:1]))):
+        n = got["boxes"].shape[0]
+        for k in got:
+            np.testing.assert_allclose(got[k], ref[k][:n], rtol=1e-4, atol=1e-4)
+
+
 def test_loaded_export_compiles_as_predict_does(exported):
     """The loader's jit carries predict's CPU compile options (XLA's own kernels there)."""
     from distinajax import xla_options

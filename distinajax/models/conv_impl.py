@@ -406,7 +406,9 @@ def conv_general_dilated_planned(
     if isinstance(precision, list):  # a nondiff argument of the custom VJP: hashable
         precision = tuple(precision)
     pet = None if preferred_element_type is None else jnp.dtype(preferred_element_type)
-    geo = Geometry(int(lhs.shape[0]), tuple(lhs.shape[1:3]), tuple(rhs.shape[:2]),
+    # A symbolic batch (jax.export's "b") is planned as batch 1, what predict runs most.
+    batch = lhs.shape[0] if isinstance(lhs.shape[0], (int, np.integer)) else 1
+    geo = Geometry(int(batch), tuple(lhs.shape[1:3]), tuple(rhs.shape[:2]),
                    int(rhs.shape[2]), int(rhs.shape[3]), strides,
                    jnp.result_type(lhs.dtype, rhs.dtype).name)
     plan = Plan(*planner(geo))
