@@ -224,7 +224,7 @@ def test_a_checkpoint_save_on_a_full_disk_is_one_line_and_leaves_no_partial_step
         ckpt.close()
 
 
-def test_disk_full_during_training_on_a_small_tmpfs(tmp_path, tiny_config, capsys):
+def test_disk_full_during_training_on_a_small_tmpfs(tmp_path, tiny_config):
     """The user's report, on a real 3 MB file system (root may mount one; skipped where
     mounting is not allowed): one error line naming the path, no temporary step left."""
     mnt = tmp_path / "small"
@@ -233,16 +233,19 @@ def test_disk_full_during_training_on_a_small_tmpfs(tmp_path, tiny_config, capsy
                       capture_output=True).returncode != 0:
         pytest.skip("mounting a 3 MB tmpfs is not allowed here (needs root)")
     try:
-        from distinajax.cli import train_main
-
-        code = train_main(["--config", "tiny", "--data", tiny_config.data.root, "--workdir",
-                           str(mnt / "run"), "--no-eval", "--set", "train.max_steps=4",
-                           "--set", "train.checkpoint_every_steps=1", "--set",
-                           "train.eval_every_steps=0", "--set", "train.progress=false"])
-        err = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
-        assert code == 1 and len(err) == 1, err
-        assert str(mnt / "run") in err[0] and ("No space left" in err[0]
-                                              or "no space left" in err[0]), err[0]
+        # A process of its own: orbax's threads log through handlers made at import, which
+        # capsys would not see; before, they printed 148 tracebacks in 1,100 lines.
+        proc = subprocess.run(
+            [sys.executable, "train.py", "--config", "tiny", "--data", tiny_config.data.root,
+             "--workdir", str(mnt / "run"), "--no-eval", "--set", "train.max_steps=4",
+             "--set", "train.checkpoint_every_steps=1", "--set", "train.eval_every_steps=0",
+             "--set", "train.progress=false"], cwd=ROOT, capture_output=True, text=True,
+            timeout=300)
+        err = [line for line in proc.stderr.splitlines() if "error:" in line]
+        assert proc.returncode == 1 and len(err) == 1, proc.stderr[-3000:]
+        assert str(mnt / "run") in err[0] and "no space left" in err[0], err[0]
+        assert "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) <= 3, \
+            proc.stderr[-3000:]
         assert not list((mnt / "run").rglob("*.orbax-checkpoint-tmp*"))
     finally:
         for _ in range(10):

@@ -32,6 +32,7 @@ import hashlib
 import json
 import logging
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -116,8 +117,10 @@ class Checkpointer:
         if metrics is not None and metrics.get(self.metric) is not None:
             clean = {self.metric: float(metrics[self.metric]), STEP_KEY: int(step)}
         try:
-            self.manager.save(step, args=ocp.args.Composite(**args), metrics=clean, force=True)
-            self.manager.wait_until_finished()
+            with _QuietDiskFull():
+                self.manager.save(step, args=ocp.args.Composite(**args), metrics=clean,
+                                  force=True)
+                self.manager.wait_until_finished()
         except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many types
             if not _is_disk_full(e):
                 raise
@@ -283,6 +286,47 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+_DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded")
+
+
+class _QuietDiskFull:
+    """While a save runs: orbax's and tensorstore's threads report a full disk in dozens of
+    logged tracebacks (absl ERROR records with the exception, and 'Event loop is closed'
+    from callbacks that outlive their loop). Those are dropped, since the save raises one
+    CheckpointError naming the path; every other record and exception passes. After a
+    save that failed on a full disk the filter stays (orbax's threads are still winding
+    down, and the process ends with that error)."""
+
+    def __init__(self):
+        self._hook = None
+
+    def _drop_record(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if record.exc_info and record.exc_info[1] is not None:
+            text += str(record.exc_info[1])
+        return not any(t in text for t in _DISK_FULL_TEXTS)
+
+    def _unraisable(self, info) -> None:
+        exc = info.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        if exc is not None and _is_disk_full(exc):
+            return
+        self._hook(info)
+
+    def __enter__(self) -> _QuietDiskFull:
+        self._hook = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
+        logging.getLogger("absl").addFilter(self._drop_record)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc is not None and _is_disk_full(exc):
+            return
+        sys.unraisablehook = self._hook
+        logging.getLogger("absl").removeFilter(self._drop_record)
 
 
 def _is_disk_full(exc: BaseException) -> bool:
