@@ -43,7 +43,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# On the GPU machine these come with jax/torch (the issue's list, and what those packages
+# On the GPU machine these come with jax/torch (the listed ones, and what those packages
 # pull in): never fetched, never installed over.
 PREINSTALLED = {
     "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "opencv-python",
@@ -334,7 +334,7 @@ def _times(fn: Callable[[], Any], runs: int, warmup: int) -> list[float]:
 
 def measurement_plan(plan: dict[str, Any]) -> list[tuple[str, int, str]]:
     """(kind, batch, dtype) in the order measured: per dtype the larger batches first
-    (the issue's targets), inference before training."""
+    (the GPU targets), inference before training."""
     out = []
     for i in range(max(len(plan["train_batches"]), len(plan["infer_batches"]))):
         for dtype in plan["dtypes"]:
@@ -686,7 +686,7 @@ def compare(jax_rows: list[dict], torch_rows: list[dict]) -> list[dict[str, Any]
 
 
 def targets(jax_rows: list[dict], comparison: list[dict], meta: dict) -> list[dict[str, Any]]:
-    """The issue's targets (stated for an H100), checked where measured."""
+    """The GPU targets (stated for an H100), checked where measured."""
 
     def find(kind: str, depth: int, dtype: str, batch: int) -> dict | None:
         return next((r for r in jax_rows if (r["kind"], r["depth"], r.get("dtype"), r.get("batch"))
@@ -762,7 +762,7 @@ def render(report: dict[str, Any]) -> str:
                          f"{_f(r['nms_device_ms'])} / {_f(r['nms_host_ms'])} | "
                          f"{_f(r['kept_per_img'], '.0f')} | {_f(r['compile_s'], '.0f')} |")
     if report.get("targets"):
-        lines += ["", "## Targets (the issue's, for an H100)", "", "| target | value | met |",
+        lines += ["", "## Targets (for an H100)", "", "| target | value | met |",
                   "|---|---|---|"]
         for t in report["targets"]:
             met = {True: "yes", False: "no", None: "–"}[t["met"]]

@@ -12,7 +12,7 @@ part's memory and threads do not colour the next):
     .venv/bin/python benchmarks/report.py --depths 18 50 101 --canvas 320x1024 --batch 1 \\
         --torch-python /tmp/torchvenv/bin/python --out-dir bench_report
 
-Side by side with every dtype and PyTorch variant (issue 17's rows): `--rounds N` runs the
+Side by side with every dtype and PyTorch variant (the targets' rows): `--rounds N` runs the
 JAX part and each `--torch-variants` entry (float32, bfloat16: autocast, -cl: channels_last)
 N times, alternating (JAX, torch, JAX, torch ...), so a load change hits both sides; the
 report gives per configuration the median over all timed steps of all rounds and the spread

@@ -22,6 +22,16 @@ from pathlib import Path
 from typing import IO
 
 
+def _read_umask() -> int:
+    # os.umask can only be read by setting it: done once, before any thread writes files
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "w", *, encoding: str | None = "utf-8",
                  newline: str | None = None) -> Iterator[IO]:
@@ -38,9 +48,7 @@ def atomic_write(path: str | Path, mode: str = "w", *, encoding: str | None = "u
             f.flush()
             os.fsync(f.fileno())
         with contextlib.suppress(OSError):  # mkstemp makes 0600; keep the usual mode
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
+            os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException as e:
         with contextlib.suppress(OSError):

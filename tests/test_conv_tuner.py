@@ -83,6 +83,10 @@ def test_off_and_an_exhausted_budget_give_the_rule_and_cache_nothing(tmp_path, m
     off = conv_tuner.Tuner(cache_dir=tmp_path, timer=FakeTimer())
     assert off.plan(G2) == conv_impl.measured_plan(G2) and off.timer.calls == []
     assert not tuner.cache_path.exists()
+    monkeypatch.setenv(conv_tuner.TUNING_ENV, "on")
+    monkeypatch.setattr(conv_tuner.jax, "process_count", lambda: 2)
+    several = conv_tuner.Tuner(cache_dir=tmp_path, timer=FakeTimer())
+    assert several.plan(G) == conv_impl.measured_plan(G) and several.timer.calls == []
 
 
 def test_the_run_folders_record_wins_over_the_cache_and_timing(tmp_path):

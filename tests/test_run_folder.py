@@ -243,7 +243,7 @@ def test_disk_full_during_training_on_a_small_tmpfs(tmp_path, tiny_config):
             timeout=300)
         err = [line for line in proc.stderr.splitlines() if "error:" in line]
         assert proc.returncode == 1 and len(err) == 1, proc.stderr[-3000:]
-        assert str(mnt / "run") in err[0] and "no space left" in err[0], err[0]
+        assert str(mnt / "run") in err[0] and "no space left" in err[0].lower(), err[0]
         assert "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) <= 3, \
             proc.stderr[-3000:]
         assert not list((mnt / "run").rglob("*.orbax-checkpoint-tmp*"))

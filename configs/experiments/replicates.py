@@ -21,7 +21,7 @@ def get_rows() -> list[tuple[str, dict, None]]:
     """(name, overrides, paper=None) rows added to Table IV's by `--extra`."""
     rows = [(f"BaseConv init_seed={s}", {"train": {"init_seed": s}}, None) for s in (17, 18)]
     rows.append(("BaseConv bfloat16", {"model": {"dtype": "bfloat16"}}, None))
-    # The per-shape product convolutions (issue 17): float32 auto must land where xla does;
+    # The per-shape product convolutions: float32 auto must land where xla does;
     # bfloat16 with matmul runs all convolution work as bf16 x bf16 -> f32 products.
     rows.append(("BaseConv auto", {"model": {"conv_impl": "auto"}}, None))
     for impl in ("auto", "matmul"):

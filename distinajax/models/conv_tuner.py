@@ -7,7 +7,8 @@ strides, dtype): the plan recorded in the run folder if there is one, else the o
 cache of this machine, else a short timing of every candidate form of each pass (forward,
 input gradient, weight gradient: `PASS_FORMS` / `DW_FORMS`, each compiled on its own with
 the train step's compiler options, best of `REPS` runs), within a time budget per process;
-a geometry beyond the budget gets the rule (and is timed by a later run). All forms give the
+a geometry beyond the budget gets the rule (and is timed by a later run), and so does every
+geometry of a run of several processes (they must compile one program). All forms give the
 same numbers to float32 round-off (tests/test_conv_impl.py).
 
     cache    ~/.cache/distinajax/conv_plans/<key>.json ($DISTINAJAX_CONV_CACHE), key: the
@@ -157,6 +158,9 @@ class Tuner:
             return self._choose(key, self.recorded[key], "recorded")
         if not tuning_enabled():
             return self._choose(key, self.rule(g), "rule")
+        if jax.process_count() > 1:
+            # every process must compile the same program, and timings differ between them
+            return self._choose(key, self.rule(g), "rule (several processes)")
         cached = self._read_cache().get(key)
         if cached is not None:
             return self._choose(key, Plan(*cached["plan"]), "cache", cached.get("ms"))

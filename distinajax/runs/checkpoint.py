@@ -289,12 +289,15 @@ class Checkpointer:
 
 
 _DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded")
+# orbax logs through absl; a failed write's task, never awaited, is logged by asyncio at exit
+_NOISY_LOGGERS = ("absl", "asyncio")
 
 
 class _QuietDiskFull:
     """While a save runs: orbax's and tensorstore's threads report a full disk in dozens of
-    logged tracebacks (absl ERROR records with the exception, and 'Event loop is closed'
-    from callbacks that outlive their loop). Those are dropped, since the save raises one
+    logged tracebacks (absl ERROR records with the exception, asyncio's "Task exception was
+    never retrieved" at exit, and 'Event loop is closed' from callbacks that outlive their
+    loop). Those are dropped, since the save raises one
     CheckpointError naming the path; every other record and exception passes. After a
     save that failed on a full disk the filter stays (orbax's threads are still winding
     down, and the process ends with that error)."""
@@ -319,14 +322,16 @@ class _QuietDiskFull:
     def __enter__(self) -> _QuietDiskFull:
         self._hook = sys.unraisablehook
         sys.unraisablehook = self._unraisable
-        logging.getLogger("absl").addFilter(self._drop_record)
+        for name in _NOISY_LOGGERS:
+            logging.getLogger(name).addFilter(self._drop_record)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc is not None and _is_disk_full(exc):
             return
         sys.unraisablehook = self._hook
-        logging.getLogger("absl").removeFilter(self._drop_record)
+        for name in _NOISY_LOGGERS:
+            logging.getLogger(name).removeFilter(self._drop_record)
 
 
 def _is_disk_full(exc: BaseException) -> bool:
