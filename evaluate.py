@@ -2,9 +2,10 @@
 
     python evaluate.py --workdir RUN [--checkpoint best|latest|STEP] [--split test]
                        [--data ROOT] [--set section.key=value ...]
+                       [--xla-scheduler ...] [--xla-ynnpack ...] [--compile-cache DIR|off]
 """
 
-from distinajax.cli import evaluate_main
+from distinajax.commands.evaluate import evaluate_main
 
 if __name__ == "__main__":
     raise SystemExit(evaluate_main())

@@ -2,9 +2,10 @@
 
     python train.py [--config NAME|PATH] [--workdir DIR] [--set section.key=value ...]
                     [--data ROOT] [--resume] [--print-config] [--no-eval]
+                    [--xla-scheduler ...] [--xla-ynnpack ...] [--compile-cache DIR|off]
 """
 
-from distinajax.cli import train_main
+from distinajax.commands.train import train_main
 
 if __name__ == "__main__":
     raise SystemExit(train_main())

@@ -25,7 +25,8 @@ Synthetic batch: normal-noise images with 3 boxes per image. One config is cheap
 sweep is --depths 18 50 101 --canvas 320x1024 160x512 --batch 1 8. `--layers` instead times
 every convolution shape of the model alone: forward, input gradient and weight gradient
 compiled as the train step is, and the forward alone compiled as predict's forward is (with
-`train.xla_ynnpack=auto`, without YNNPACK), in every form (xla, im2col, taps).
+`--xla-ynnpack auto`, without YNNPACK), in every form (xla, im2col, taps). The runtime flags
+(--xla-scheduler, --xla-ynnpack, else their environment variables) apply as in train.py.
 
     .venv/bin/python benchmarks/bench_model.py --depths 18 50 --canvas 320x1024 --batch 1 \
         --out /tmp/bench_model.json
@@ -62,6 +63,7 @@ import numpy as np  # noqa: E402
 from distinajax import config as config_lib  # noqa: E402
 from distinajax import xla_options  # noqa: E402
 from distinajax.anchors import AnchorGenerator  # noqa: E402
+from distinajax.commands import common  # noqa: E402
 from distinajax.decode import make_decode_fn  # noqa: E402
 from distinajax.hardware import cpu_identity  # noqa: E402
 from distinajax.inference.postprocess import to_detections  # noqa: E402
@@ -70,6 +72,7 @@ from distinajax.matching import Matcher  # noqa: E402
 from distinajax.models import conv_impl  # noqa: E402
 from distinajax.optim import make_optimizer  # noqa: E402
 from distinajax.runs.state import create_train_state  # noqa: E402
+from distinajax.runtime import RuntimeOptions  # noqa: E402
 from distinajax.training.train_step import make_train_step  # noqa: E402
 
 IMPLS = tuple(conv_impl.CONV_GENERAL_DILATED)  # ("xla", "matmul_wgrad", "matmul", "measured")
@@ -200,7 +203,9 @@ class Setup:
 
     def __init__(self, cfg: config_lib.Config, impl: str, batch: dict[str, jax.Array],
                  infer: bool, candidates: int,
-                 compiler_options: dict[str, Any] | None = None):
+                 compiler_options: dict[str, Any] | None = None,
+                 runtime: RuntimeOptions | None = None):
+        runtime = runtime or RuntimeOptions.from_env()  # the compiler choices, as train.py's
         self.impl = impl
         self.compiler_options = compiler_options or None
         self.rec: dict[str, Any] = {"conv_impl": impl}
@@ -213,14 +218,13 @@ class Setup:
         self.rec["init_s"] = time.perf_counter() - t0
         step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
                                anchors.boxes, Matcher.from_config(cfg.anchors),
-                               xla_scheduler=cfg.train.xla_scheduler,
-                               xla_ynnpack=cfg.train.xla_ynnpack)
-        self.rec["xla_scheduler"] = cfg.train.xla_scheduler
-        self.rec["xla_ynnpack"] = cfg.train.xla_ynnpack
+                               xla_scheduler=runtime.xla_scheduler,
+                               xla_ynnpack=runtime.xla_ynnpack)
+        self.rec["xla_scheduler"] = runtime.xla_scheduler
+        self.rec["xla_ynnpack"] = runtime.xla_ynnpack
         # Inference compiles as predict.py's forward does (its scheduler and kernel library),
         # plus any --xla-option.
-        infer_opts = xla_options.compiler_options(
-            cfg.train.xla_scheduler, cfg.train.xla_ynnpack, "inference")
+        infer_opts = runtime.compiler_options("inference")
         self.infer_options = {**(infer_opts or {}), **(self.compiler_options or {})} or None
         t0 = time.perf_counter()
         self.step = step.lower(state, batch).compile(compiler_options=self.compiler_options)
@@ -314,7 +318,7 @@ def bench_config(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, impl
     for impl in impls:
         log(f"  build {impl} ...")
         setups.append(Setup(cfg, impl, batch, not args.no_infer, args.candidates,
-                            parse_options(args.xla_option)))
+                            parse_options(args.xla_option), common.runtime_options(args)))
     # First step of each: the same loss from the same parameters (a cheap parity check).
     first = {s.impl: jax.device_get(s.train_once()) for s in setups}
     load0 = loadavg()
@@ -432,9 +436,8 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
                              data={"canvas": canvas})
     shapes = collect_conv_shapes(cfg, bsz)
     extra = parse_options(args.xla_option)
-    copts = {prog: {**(xla_options.compiler_options(cfg.train.xla_scheduler,
-                                                    cfg.train.xla_ynnpack, prog) or {}),
-                    **extra} or None
+    runtime = common.runtime_options(args)
+    copts = {prog: {**(runtime.compiler_options(prog) or {}), **extra} or None
              for prog in xla_options.PROGRAMS}
     # Operands in the compute dtype, as nn.Conv's promote_dtype passes them.
     cdt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -480,7 +483,7 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
             fns["dw", "gcol"] = (jax.jit(lambda x, w, g, p=p: conv_impl.weight_grad_gcol(
                 x, g, w.shape[:2], p, DIL)), (x, w, g))
         # fwd / dx / dw compile as the train step does, "infer" (the forward alone) as
-        # predict's forward does (train.xla_scheduler / xla_ynnpack), plus any --xla-option.
+        # predict's forward does (--xla-scheduler / --xla-ynnpack), plus any --xla-option.
         for form in conv_impl.PASS_FORMS:
             fns["infer", form] = fns["fwd", form]
         for (part, form), (f, ops) in fns.items():
@@ -563,6 +566,7 @@ def main() -> None:
                    help="config changes, e.g. model.head_channels=64 model.norm=group")
     p.add_argument("--out", default="", help="JSON file for all records")
     p.add_argument("--platform", default="", help="jax platform (default: jax's default)")
+    common.add_runtime(p, cache=False)
     args = p.parse_args()
     if args.platform:
         jax.config.update("jax_platforms", args.platform)

@@ -45,9 +45,11 @@ def _child(args: argparse.Namespace) -> dict[str, Any]:
     import bench_model  # the benchmark's model, batch and step, unchanged
 
     from distinajax import config as config_lib
-    from distinajax.cli import enable_compilation_cache
+    from distinajax.runtime import RuntimeOptions
 
-    enable_compilation_cache()  # JAX_COMPILATION_CACHE_DIR, set by the parent
+    # train.py's cache, in the folder the parent set (JAX_COMPILATION_CACHE_DIR); the
+    # compiler choices of the environment, as bench_model.Setup reads them
+    RuntimeOptions.from_env().enable_compile_cache()
     rec: dict[str, Any] = {"import_s": time.perf_counter() - T_START}
     h, w = (int(v) for v in args.canvas.lower().split("x"))
     cfg = config_lib.replace(bench_model.base_config(args),

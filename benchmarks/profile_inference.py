@@ -22,13 +22,14 @@ import numpy as np
 
 from distinajax import config as config_lib
 from distinajax.anchors import AnchorGenerator
+from distinajax.commands import common
 from distinajax.decode import make_decode_fn
 from distinajax.inference.postprocess import to_detections
 from distinajax.models import build_model
 from distinajax.models.distinanet import COMPUTE_DTYPES
 from distinajax.models.fpn import FPN
 from distinajax.models.resnet import ResNet
-from distinajax.xla_options import compiler_options
+from distinajax.runtime import RuntimeOptions
 
 
 def _median(fn, runs: int) -> float:
@@ -42,7 +43,7 @@ def _median(fn, runs: int) -> float:
 
 
 def profile(depth: int, canvas: tuple[int, int], batch: int, runs: int,
-            overrides: list[str]) -> dict:
+            overrides: list[str], runtime: RuntimeOptions | None = None) -> dict:
     cfg = config_lib.apply_overrides(config_lib.replace(
         config_lib.Config(), model={"depth": depth}, data={"canvas": canvas}), overrides)
     mc = cfg.model
@@ -64,8 +65,8 @@ def profile(depth: int, canvas: tuple[int, int], batch: int, runs: int,
         return {c: v[c][name] for c in v if name in v[c]}
 
     # Every stage compiles as predict.py's forward does (scheduler, kernel library).
-    jit = functools.partial(jax.jit, compiler_options=compiler_options(
-        cfg.train.xla_scheduler, cfg.train.xla_ynnpack, "inference"))
+    runtime = runtime or RuntimeOptions.from_env()
+    jit = functools.partial(jax.jit, compiler_options=runtime.compiler_options("inference"))
     f_bb = jit(lambda x: backbone.apply(sub("backbone"), x, False))
     f_fpn = jit(lambda x: fpn.apply(sub("fpn"), backbone.apply(sub("backbone"), x, False)))
     f_full = jit(lambda x: model.apply(v, x, train=False))
@@ -99,11 +100,12 @@ def main() -> None:
     p.add_argument("--runs", type=int, default=7)
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--out", default="")
+    common.add_runtime(p, cache=False)
     args = p.parse_args()
     canvas = tuple(int(s) for s in args.canvas.lower().split("x"))
     recs = []
     for d in args.depths:
-        r = profile(d, canvas, args.batch, args.runs, args.set)
+        r = profile(d, canvas, args.batch, args.runs, args.set, common.runtime_options(args))
         recs.append(r)
         prev = 0.0
         print(f"JAX ResNet-{d} {r['canvas']} batch {args.batch} (load {r['load'][0]:.2f})")

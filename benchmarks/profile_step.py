@@ -8,8 +8,8 @@ metadata) it belongs to. Printed: the totals per kind (forward convolutions and 
 backward ones, products inside scans, everything else) and the --top slowest thunks.
 
 Thunks can run two at a time on two cores, so the per-thunk times add up to more than the
-step; compare kinds with each other, not with the wall time. With `--set
-train.xla_ynnpack=off` the convolutions run on XLA's own (Eigen) thunks, which return before
+step; compare kinds with each other, not with the wall time. With `--xla-ynnpack off`
+the convolutions run on XLA's own (Eigen) thunks, which return before
 their work is done: the trace then shows them at a few ms each (ResNet-18 320x1024: 47 ms of
 convolutions in a 4.3 s step), so the table does not say where the time goes.
 
@@ -118,7 +118,11 @@ def main() -> None:
     p.add_argument("--preset", default="")
     p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--out", default="", help="JSON with every thunk's record")
+    from distinajax.commands import common
+
+    common.add_runtime(p, cache=False)
     args = p.parse_args()
+    runtime = common.runtime_options(args)
     dump = tempfile.mkdtemp(prefix="xla_dump_")
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_dump_to={dump} "
                                "--xla_dump_hlo_pass_re=NONE_ONLY_FINAL").strip()
@@ -134,7 +138,8 @@ def main() -> None:
     cfg = config_lib.replace(bench_model.base_config(args), model={"depth": args.depth},
                              data={"canvas": (h, w)}, train={"batch_size": args.batch})
     batch = jax.device_put(bench_model.synthetic_batch(cfg, args.batch))
-    setup = bench_model.Setup(cfg, args.conv_impl, batch, infer=False, candidates=0)
+    setup = bench_model.Setup(cfg, args.conv_impl, batch, infer=False, candidates=0,
+                              runtime=runtime)
     for _ in range(2):
         jax.block_until_ready(setup.train_once())
     trace_dir = tempfile.mkdtemp(prefix="trace_")
@@ -166,8 +171,8 @@ def main() -> None:
     total = sum(r["ms"] for r in rows)
     print(f"ResNet-{args.depth} {args.canvas} batch {args.batch} conv_impl={args.conv_impl}: "
           f"step {wall * 1e3:.0f} ms (traced), thunk time {total:.0f} ms per step")
-    if xla_options.ynnpack_options(cfg.train.xla_ynnpack, "train") is not None:
-        print("note: train.xla_ynnpack=off: XLA's own convolution thunks run asynchronously "
+    if xla_options.ynnpack_options(runtime.xla_ynnpack, "train") is not None:
+        print("note: --xla-ynnpack off: XLA's own convolution thunks run asynchronously "
               "and their time is missing below (see this script's docstring)")
     kinds: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0])
     for r in rows:

@@ -1,13 +1,27 @@
 """The embedded default: ResNet-18 DistinaNet on generated KITTI-format scenes, on a CPU.
 
-Generates 600 synthetic frames into cache/synthetic (once), trains at a 160x512 canvas
-with narrow heads, validates every epoch with early stopping, then evaluates the best
-checkpoint on the test split with the paper's protocol, next to a pinhole baseline
-(f * H_class / h_box on the same detections).
+Generates 600 scenes into cache/synthetic_quickstart (once; 420 train / 60 val / 120 test,
+seed 16) with the quickstart's objects: KITTI's three benchmark classes (Car, Pedestrian,
+Cyclist) in even shares at 4-32 m, 3-8 a frame (KITTI: 8 classes, 70 % cars, 3-85 m, 0-22 a
+frame; `data.synthetic_mix=kitti` gives those). Trains from scratch at a 160x512 canvas with
+64-channel FPN and heads, validates every epoch (the best validation mAP is kept), then
+evaluates that checkpoint on the test split with the paper's protocol, beside the pinhole
+prior f * H_class / h_box on the same detections, and prints a summary with the next steps.
 
 Command:  python train.py            (the same as: python train.py --config quickstart)
-Expected: about 20-27 minutes on a 2-core CPU (train, validate and the test evaluation);
-see README.md for the numbers it reached.
+Expected: about 12 minutes on a 2-core CPU, everything included; on its 120 test scenes
+mAP about 0.43 and a distance MAE about 0.7x the pinhole prior's (README.md: the numbers,
+the machine and the spread).
+
+Choices, each measured end to end (docs/results.md, "The quickstart"):
+- anchors.allow_low_quality: every object gets its best anchor even below IoU 0.5 (as
+  torchvision's RetinaNet); 36 % of these objects have no anchor at 0.5.
+- anchors.size_factor 3.0, not the 2.0 that covers more objects: 2.0 gives fewer positive
+  anchors per object (5.8 against 10.9) and trained worse (mAP 0.381 against 0.431).
+- model.distance_output_scale 10: the distance conv's unit is 10 m, so Adam's steps move
+  the output ten times as far (the paper's is 1).
+- 64-channel FPN and heads (a third fewer operations than 128) and one data worker process
+  (loading overlaps the step): 4 epochs fit the 12 minutes.
 """
 
 from distinajax.config import (
@@ -26,18 +40,16 @@ def get_config() -> Config:
     return Config(
         name="quickstart",
         model=ModelConfig(depth=18, norm="group", zero_init_residual=True,
-                          distance_head="base", fpn_channels=128, head_channels=128,
-                          head_convs=2, distance_bias_init=25.0),
-        # `python -m distinajax.data anchors` finds 1.75 best for coverage (75 % of objects
-        # against 59 % at 3.0), but measured end to end 1.75 gave the same mAP and a worse
-        # distance MAE (2.52 m vs 1.80 m, README): 3.0 stays.
-        anchors=AnchorConfig(size_factor=3.0),
+                          distance_head="base", fpn_channels=64, head_channels=64,
+                          head_convs=2, distance_bias_init=18.0, distance_output_scale=10.0),
+        anchors=AnchorConfig(size_factor=3.0, allow_low_quality=True),
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),
-        data=DataConfig(dataset="synthetic", cache_dir="cache/synthetic", synthetic_frames=600,
-                        min_side=160, max_side=512, canvas=(160, 512), max_boxes=24,
-                        max_ignore=16, hflip_prob=0.5, workers=0),
+        data=DataConfig(dataset="synthetic", cache_dir="cache/synthetic_quickstart",
+                        synthetic_frames=600, synthetic_mix="quickstart", min_side=160,
+                        max_side=512, canvas=(160, 512), max_boxes=24, max_ignore=16,
+                        hflip_prob=0.5, workers=1),
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=50,
                           clip_norm=0.1),
-        train=TrainConfig(seed=16, batch_size=4, epochs=5, patience=4, log_every=10),
+        train=TrainConfig(seed=16, batch_size=4, epochs=4, patience=4, log_every=10),
         eval=EvalConfig(batch_size=4),
     )

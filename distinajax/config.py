@@ -20,6 +20,7 @@ from typing import Any
 from distinajax.errors import UsageError
 from distinajax.presets import PresetError, get_config_value, short_repr
 from distinajax.presets import known_presets as known_presets  # where it always was
+from distinajax.runtime import FORMER_CONFIG_FIELDS, moved_field_message, note_former_fields
 
 KITTI_CLASSES = (
     "Car",
@@ -45,18 +46,9 @@ DTYPES = ("float32", "bfloat16")
 # model.remat: which parts recompute their activations in the backward pass instead of
 # keeping them (less memory, one more forward of that part per step).
 REMATS = ("none", "backbone", "heads", "all")
-# train.xla_scheduler: the order XLA's CPU compiler gives the operations of the train step,
-# the evaluation step and predict's forward (distinajax.memory.xla_scheduler_options):
-# memory (fewest live buffers), concurrency, default (XLA's own); auto: memory on CPU, the
-# backend's own elsewhere.
-XLA_SCHEDULERS = ("auto", "memory", "concurrency", "default")
-# train.xla_ynnpack: whether XLA's CPU backend runs convolutions, products and reductions on
-# YNNPACK (distinajax.xla_options): auto (nothing of programs without gradients, where XLA's
-# own kernels measured 11-17 % faster; the train step's products and reductions but not its
-# convolutions), on (XLA's default), off (none).
-XLA_YNNPACK = ("auto", "on", "off")
 DISTANCE_TARGETS = ("z", "euclidean")
 DATASETS = ("synthetic", "kitti", "csv")
+SYNTHETIC_MIXES = ("kitti", "quickstart")  # distinajax.data.synthetic.layout.MIXES
 SCHEDULES = ("constant", "cosine")
 # Names of distinajax.losses.DISTANCE_LOSSES (kept here so configs import no jax; a test
 # checks both lists agree).
@@ -136,6 +128,10 @@ class ModelConfig:
     head_convs: int = 4
     prior_prob: float = 0.01
     distance_bias_init: float = 0.0  # output bias of the distance head, metres
+    # metres per unit of the distance head's last conv (1: the paper). With Adam every weight
+    # moves about a learning rate per step, so a scale of 10 lets the output cover a 5-90 m
+    # range ten times sooner; the initial output is distance_bias_init either way.
+    distance_output_scale: float = 1.0
     # "imagenet" (torchvision's published weights for `depth`, fetched and cached), a
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
     backbone_weights: str = ""
@@ -185,6 +181,11 @@ class ModelConfig:
                 f"model.distance_uncertainty={self.distance_uncertainty!r} needs a distance "
                 "head, which model.variant=retinanet has not; set model.variant=distinanet "
                 "or bboxext, or model.distance_uncertainty=none")
+        if self.distance_output_scale != 1.0 and self.variant != "distinanet":
+            raise ConfigError(
+                f"model.distance_output_scale={self.distance_output_scale} scales the separate "
+                f"distance head's output, which model.variant={self.variant} has not; set "
+                "model.variant=distinanet or model.distance_output_scale=1")
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(
@@ -195,7 +196,7 @@ class ModelConfig:
         _check_range("model", self, {
             "num_classes": ">=1", "fpn_channels": ">=1", "head_channels": ">=1",
             "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)",
-            "distance_sigma_init": ">0", "reference_focal": ">=0"})
+            "distance_sigma_init": ">0", "reference_focal": ">=0", "distance_output_scale": ">0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -246,6 +247,9 @@ class DataConfig:
     csv_classes: str = ""  # class list file for the CSV format
     cache_dir: str = "cache/synthetic"  # where generated scenes are written once
     synthetic_frames: int = 600
+    # the objects of generated scenes: "kitti" (KITTI's classes, distances and counts) or
+    # "quickstart" (Car, Pedestrian and Cyclist in even shares at 4-32 m)
+    synthetic_mix: str = "kitti"
     classes: tuple[str, ...] = KITTI_CLASSES
     # (source_name, target) pairs; target is a class name, "ignore" or "drop".
     class_map: tuple[tuple[str, str], ...] = ()
@@ -276,6 +280,7 @@ class DataConfig:
     def __post_init__(self) -> None:
         _check_choice("data", "dataset", self.dataset, DATASETS)
         _check_choice("data", "distance_target", self.distance_target, DISTANCE_TARGETS)
+        _check_choice("data", "synthetic_mix", self.synthetic_mix, SYNTHETIC_MIXES)
         h, w = self.canvas
         if h < 32 or w < 32 or h % 32 or w % 32:
             raise ConfigError(f"data.canvas={self.canvas!r}: both sides must be positive "
@@ -330,25 +335,12 @@ class TrainConfig:
     skip_nonfinite: bool = False
     max_to_keep: int = 1  # latest checkpoints kept besides the best one
     progress: bool = True
-    # XLA_SCHEDULERS: how the CPU compiler orders the train and evaluation steps (and
-    # predict's forward). "memory" measured 21-37 % fewer XLA temporaries than XLA's default
-    # with the same numbers and no slower steps (ResNet-18/101, 320x1024; docs/performance.md,
-    # "The memory-optimised scheduler"). A CPU compiler option: other backends compile with
-    # their own scheduler.
-    xla_scheduler: str = "auto"
-    # XLA_YNNPACK: YNNPACK for the CPU backend's convolutions or not, per program. "auto" keeps
-    # the evaluation step and predict's forward off it (11-17 % faster inference, ResNet-18/50;
-    # docs/performance.md, "YNNPACK or XLA's own kernels") and the train step's convolutions
-    # (with conv_impl=auto's stem weight gradient, 6 % faster for ResNet-18 at 320x1024, the
-    # same elsewhere; "The stem's weight gradient"). A CPU compiler option: other backends
-    # ignore it.
-    xla_ynnpack: str = "auto"
+    # The XLA compiler's scheduler and kernel library are no fields here: they are choices
+    # of the machine, not of the run (distinajax.runtime: --xla-scheduler, --xla-ynnpack).
 
     def __post_init__(self) -> None:
         _check_choice("train", "early_stop_mode", self.early_stop_mode, ("auto", "min", "max"))
         _check_choice("train", "early_stop_metric", self.early_stop_metric, VAL_METRICS)
-        _check_choice("train", "xla_scheduler", self.xla_scheduler, XLA_SCHEDULERS)
-        _check_choice("train", "xla_ynnpack", self.xla_ynnpack, XLA_YNNPACK)
         _check_range("train", self, {
             "seed": ">=0", "batch_size": ">=1", "epochs": ">=1", "max_steps": ">=0",
             "steps_per_epoch": ">=0", "eval_every_epochs": ">=1", "eval_every_steps": ">=0",
@@ -450,6 +442,10 @@ def replace(config: Config, **sections: Mapping[str, Any]) -> Config:
         current = getattr(config, section)
         valid = {f.name for f in dataclasses.fields(current)}
         unknown = set(values) - valid
+        moved = [f"{section}.{k}" for k in sorted(unknown)
+                 if f"{section}.{k}" in FORMER_CONFIG_FIELDS]
+        if moved:  # a runtime choice now: name its flag
+            raise ConfigError(moved_field_message(moved[0]))
         if unknown:
             raise ConfigError(
                 f"unknown key(s) {sorted(unknown)} in section {section!r}; valid: {sorted(valid)}"
@@ -523,7 +519,6 @@ EVAL_OVERRIDES = (
     "data.train_split", "data.val_split", "data.test_split", "data.allow_split_overlap",
     "data.class_map", "data.default_focal", "data.max_boxes", "data.max_ignore",
     "data.workers", "data.worker_buffer", "model.conv_impl", "model.dtype",
-    "train.xla_scheduler", "train.xla_ynnpack",
 )
 
 
@@ -531,6 +526,8 @@ def check_eval_overrides(overrides: Sequence[str], tool: str = "evaluate.py") ->
     """Raises ConfigError for a `--set` of a trained run that is not eval.* or EVAL_OVERRIDES."""
     for item in overrides:
         path = item.split("=", 1)[0].strip()
+        if path in FORMER_CONFIG_FIELDS:  # a runtime choice now: name its flag
+            raise ConfigError(moved_field_message(path, item.partition("=")[2] or None))
         if path.startswith("eval.") or path in EVAL_OVERRIDES:
             continue
         raise ConfigError(
@@ -546,6 +543,8 @@ def apply_overrides(config: Config, overrides: Sequence[str]) -> Config:
         if "=" not in item:
             raise ConfigError(f"override {item!r} must look like section.key=value")
         path, value = item.split("=", 1)
+        if path.strip() in FORMER_CONFIG_FIELDS:  # a runtime choice now: name its flag
+            raise ConfigError(moved_field_message(path.strip(), value))
         if path == "name":
             config = dataclasses.replace(config, name=value)
             continue
@@ -574,9 +573,12 @@ def to_dict(config: Config) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def from_dict(data: Mapping[str, Any]) -> Config:
-    """Inverse of `to_dict`; unknown keys fail (a config from a newer version says so)."""
+def from_dict(data: Mapping[str, Any], source: str = "config") -> Config:
+    """Inverse of `to_dict`; unknown keys fail (a config from a newer version says so).
+    Fields of earlier versions that are runtime choices now (FORMER_CONFIG_FIELDS) are
+    dropped, with one log line per `source` when they held other than the default."""
     kwargs: dict[str, Any] = {}
+    dropped: dict[str, Any] = {}
     for f in dataclasses.fields(Config):
         if f.name not in data:
             continue
@@ -586,6 +588,8 @@ def from_dict(data: Mapping[str, Any]) -> Config:
         cls = type(getattr(Config(), f.name))
         hints = typing.get_type_hints(cls)
         values = dict(data[f.name])
+        dropped.update({f"{f.name}.{k}": values.pop(k) for k in list(values)
+                        if f"{f.name}.{k}" in FORMER_CONFIG_FIELDS})
         unknown = set(values) - set(hints)
         if unknown:
             raise ConfigError(f"unknown key(s) {sorted(unknown)} in section {f.name!r}")
@@ -596,6 +600,7 @@ def from_dict(data: Mapping[str, Any]) -> Config:
     unknown_sections = set(data) - {f.name for f in dataclasses.fields(Config)}
     if unknown_sections:
         raise ConfigError(f"unknown config section(s) {sorted(unknown_sections)}")
+    note_former_fields(source, dropped)
     return Config(**kwargs)
 
 
@@ -619,7 +624,7 @@ def load(path: str | Path) -> Config:
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a JSON object of config sections")
     try:
-        return from_dict(data)
+        return from_dict(data, source=str(path))
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
     except (TypeError, ValueError) as e:

@@ -20,7 +20,8 @@ import ctypes.util
 import functools
 from typing import Any
 
-# train.xla_scheduler -> the CPU compiler's `xla_cpu_scheduler_type` (None: XLA's default)
+# --xla-scheduler (distinajax.runtime) -> the CPU compiler's `xla_cpu_scheduler_type`
+# (None: XLA's default)
 CPU_SCHEDULERS = {
     "memory": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
     "concurrency": "CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED",
@@ -48,7 +49,7 @@ def release_freed_memory() -> bool:
 
 def xla_scheduler_options(scheduler: str, backend: str | None = None) -> dict[str, Any] | None:
     """Compiler options (for `jax.jit(compiler_options=...)`) that pick the CPU scheduler
-    `scheduler` names (config.XLA_SCHEDULERS): "auto" is "memory" on CPU. None where there
+    `scheduler` names (runtime.XLA_SCHEDULERS): "auto" is "memory" on CPU. None where there
     is nothing to set: "default", or a backend other than CPU (whose compiler has no such
     option). backend: jax.default_backend() when not given."""
     if scheduler != "auto" and scheduler not in CPU_SCHEDULERS:

@@ -17,10 +17,11 @@ weight gradient"):
      with the stem's weight gradient  ResNet-18 160x512 b8   see the section
      as conv_impl's "s2d")
 
-Outputs agree to float32 round-off. So `train.xla_ynnpack="auto"` compiles programs that
-take no gradient (the evaluation step, predict's forward, the loader of exported models)
-without YNNPACK, and the train step with its convolutions on XLA's own kernels. "on" (XLA's
-default for every program) and "off" (no YNNPACK anywhere) force one choice.
+Outputs agree to float32 round-off. So `--xla-ynnpack auto` (distinajax.runtime) compiles
+programs that take no gradient (the evaluation step, predict's forward, the loader of
+exported models) without YNNPACK, and the train step with its convolutions on XLA's own
+kernels. "on" (XLA's default for every program) and "off" (no YNNPACK anywhere) force one
+choice.
 
 The option is experimental in XLA and may be renamed. Whether this jaxlib accepts each value
 is probed once per process: "auto" falls back to XLA's default where it does not (logged),
@@ -33,10 +34,11 @@ import functools
 import logging
 from typing import Any
 
-from distinajax.config import XLA_YNNPACK as YNNPACK_CHOICES
 from distinajax.memory import xla_scheduler_options
 
 YNN_OPTION = "xla_cpu_experimental_ynn_fusion_type"
+# --xla-ynnpack (distinajax.runtime.RuntimeOptions.xla_ynnpack)
+YNNPACK_CHOICES = ("auto", "on", "off")
 PROGRAMS = ("train", "inference")
 # The value per program: nothing on YNNPACK, or everything but the convolutions.
 NONE = ""
@@ -85,8 +87,8 @@ def ynnpack_options(choice: str, program: str, backend: str | None = None
             import jax
 
             raise ValueError(
-                f"train.xla_ynnpack='off', but this jaxlib ({jax.__version__}) has no CPU "
-                f"compiler option {YNN_OPTION}: set train.xla_ynnpack to 'auto' or 'on'")
+                f"--xla-ynnpack 'off', but this jaxlib ({jax.__version__}) has no CPU "
+                f"compiler option {YNN_OPTION}: pass --xla-ynnpack 'auto' or 'on'")
         return None
     return {YNN_OPTION: value}
 
@@ -94,7 +96,8 @@ def ynnpack_options(choice: str, program: str, backend: str | None = None
 def compiler_options(scheduler: str = "auto", ynnpack: str = "auto", program: str = "train",
                      backend: str | None = None) -> dict[str, Any] | None:
     """Every XLA compiler option of one program (for `jax.jit(compiler_options=...)`):
-    the scheduler `train.xla_scheduler` names and the library choice of `train.xla_ynnpack`.
+    the scheduler `--xla-scheduler` names and the library choice of `--xla-ynnpack`
+    (`distinajax.runtime.RuntimeOptions.compiler_options` passes a process's choices).
     None when there is nothing to set."""
     out = {**(xla_scheduler_options(scheduler, backend) or {}),
            **(ynnpack_options(ynnpack, program, backend) or {})}

@@ -62,3 +62,15 @@ def tiny_config(tiny_synthetic_root):
 
     cfg = config_lib.load_preset("tiny")
     return config_lib.replace(cfg, data={"root": str(tiny_synthetic_root)})
+
+
+@pytest.fixture(scope="session")
+def tiny_models():
+    """The small model (model_helpers.SIGMA_TINY) with model.distance_uncertainty none and
+    laplace: {choice: (variables, outputs)}, initialised and run once (test_heads, test_export)."""
+    from model_helpers import SIGMA_TINY as TINY
+    from model_helpers import init_and_apply as _init
+
+    from distinajax.config import ModelConfig
+
+    return {u: _init(ModelConfig(**TINY, distance_uncertainty=u)) for u in ("none", "laplace")}

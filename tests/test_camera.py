@@ -1,13 +1,13 @@
-"""Camera-aware distance (model.camera_aware): the decode with each image's focal length,
-the focal sources (KITTI calib, CSV column, JSON sidecar, predict's --focal, the default),
-the focal after the pipeline's resize and scale augmentation, the config rules, the export
-with a focal input, and the scene generator's configurable camera."""
+"""Camera-aware distance (model.camera_aware, camera.py): the decode with each image's focal
+length, the focal sources (data/focal_sources.py: KITTI calib, JSON sidecar, predict's
+--focal, the default), the focal after the pipeline's resize and scale augmentation, the
+config rules, and the scene generator's configurable camera. The CSV focal column is tested
+in test_csv_format.py, the export with a focal input in test_export.py."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import types
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +18,7 @@ from distinajax import config as config_lib
 from distinajax.camera import make_to_metres, to_metres
 from distinajax.config import ConfigError
 from distinajax.data import pipeline as P
-from distinajax.data import read_csv_dataset, read_kitti
+from distinajax.data import read_kitti
 from distinajax.data import synthetic as syn
 from distinajax.data.focal_sources import (
     KITTI_FOCAL,
@@ -134,28 +134,6 @@ def test_a_frame_without_focal_is_refused_unless_a_default_is_given(scenes, tiny
     assert frame_focal(require_focals([own], _aware(tiny_config))[0]) == 640.0
 
 
-def test_csv_focal_column(tmp_path):
-    import cv2
-
-    for name in ("a.png", "b.png", "c.png"):
-        cv2.imwrite(str(tmp_path / name), np.zeros((40, 100, 3), np.uint8))
-    (tmp_path / "classes.csv").write_text("Car,0\n")
-    ann = tmp_path / "ann.csv"
-    ann.write_text("a.png,1,2,30,20,Car,12.5,700\na.png,5,5,20,20,Car,30,700\n"
-                   "b.png,1,2,30,20,Car,8\nc.png,,,,,,,350.5\n")
-    frames, _ = read_csv_dataset(ann, tmp_path / "classes.csv")
-    assert [f.focal for f in frames] == [700.0, None, 350.5]
-    assert frames[0].num_objects == 2 and frames[2].num_objects == 0
-    ann.write_text("a.png,1,2,30,20,Car,12.5,700\na.png,5,5,20,20,Car,30,710\n")
-    with pytest.raises(DataFormatError) as e:
-        read_csv_dataset(ann, tmp_path / "classes.csv")
-    assert (e.value.line, e.value.field) == (2, "focal") and "line 1" in e.value.message
-    ann.write_text("a.png,1,2,30,20,Car,12.5,-3\n")
-    with pytest.raises(DataFormatError) as e:
-        read_csv_dataset(ann, tmp_path / "classes.csv")
-    assert (e.value.path, e.value.line, e.value.field) == (str(ann), 1, "focal")
-
-
 def test_json_sidecar(tmp_path):
     image = tmp_path / "frame.png"
     assert read_sidecar_focal(image) is None
@@ -170,8 +148,8 @@ def test_json_sidecar(tmp_path):
 
 
 def test_predict_focal_sources_and_refusal(tmp_path, scenes):
+    from distinajax.inference.media import resolve_focals
     from distinajax.inference.predictor import Predictor
-    from distinajax.predict import resolve_focals
 
     pred = Predictor.__new__(Predictor)  # the focal logic only: no run restored
     pred.camera_aware = True
@@ -207,44 +185,6 @@ def test_config_rules(tiny_config):
     old = config_lib.to_dict(tiny_config)
     del old["model"]["camera_aware"], old["model"]["reference_focal"]  # config.json of before
     assert not config_lib.from_dict(old).model.camera_aware
-
-
-# ------------------------------------------------------------------------------- export
-
-
-def _export_config(camera_aware: bool) -> config_lib.Config:
-    return config_lib.Config(
-        model=config_lib.ModelConfig(depth=18, norm="group", group_norm_groups=4, levels=(3, 4),
-                                     fpn_channels=8, head_channels=8, head_convs=1,
-                                     num_classes=1, distance_head="base",
-                                     distance_bias_init=10.0, camera_aware=camera_aware),
-        data=config_lib.DataConfig(canvas=(64, 64), classes=("a",), min_side=64, max_side=64),
-        eval=config_lib.EvalConfig(pre_nms_topk=20, max_detections=5, score_threshold=0.0))
-
-
-def test_export_takes_the_focal_as_an_input(tmp_path):
-    pytest.importorskip("flatbuffers")
-    from distinajax.interop.export import ExportedInference, export_inference, load_exported
-    from distinajax.interop.torch_import import model_variables
-
-    cfg = _export_config(True)
-    variables = jax.device_get(model_variables(cfg, jax.random.key(0)))
-    path = export_inference(variables, cfg, tmp_path / "aware.jaxexport", platforms=("cpu",))
-    model = load_exported(path)
-    assert model.meta["camera_aware"] and model.meta["reference_focal"] > 0
-    images = np.zeros((2, 64, 64, 3), np.float32)
-    ref = model.meta["reference_focal"]
-    out = jax.device_get(model(images, focal=[ref, 2 * ref]))
-    order0, order1 = np.argsort(out["scores"][0]), np.argsort(out["scores"][1])
-    np.testing.assert_allclose(out["distances"][1][order1], 2 * out["distances"][0][order0],
-                               rtol=1e-5)
-    with pytest.raises(ValueError, match="camera-aware"):
-        model(images)
-    plain = ExportedInference(types.SimpleNamespace(platforms=("cpu",), call=lambda v, x: x),
-                              {}, {"canvas": [64, 64]})
-    assert not plain.camera_aware and "camera_aware" not in plain.meta
-    with pytest.raises(ValueError, match="not camera-aware"):
-        plain(images, focal=[1.0, 1.0])
 
 
 # ---------------------------------------------------------------------------- generator

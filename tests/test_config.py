@@ -134,7 +134,7 @@ def test_the_package_list_names_every_package_folder():
 
 def _train_error(capsys, argv: list[str]) -> tuple[int, str]:
     """train.py's exit code and its one stderr line (no traceback)."""
-    from distinajax.cli import train_main
+    from distinajax.commands.train import train_main
 
     code = train_main(argv)
     err = capsys.readouterr().err
@@ -224,7 +224,7 @@ def test_data_of_a_csv_file_reads_it_as_csv(tmp_path):
 def test_train_data_of_a_csv_file_uses_its_class_list(tmp_path, capsys):
     import json
 
-    from distinajax.cli import train_main
+    from distinajax.commands.train import train_main
 
     (tmp_path / "c.csv").write_text("Car,0\nCyclist,1\n")
     assert train_main(["--config", "tiny", "--data", str(tmp_path / "ann.csv"), "--set",

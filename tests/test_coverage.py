@@ -8,9 +8,9 @@ import argparse
 import numpy as np
 import pytest
 
+from distinajax.commands.data import main as data_main
 from distinajax.data import coverage as cov
 from distinajax.data import pipeline
-from distinajax.data.__main__ import main as data_main
 from distinajax.data.records import FrameAnnotation
 
 # One level (P3, stride 8), one square anchor shape: anchors are size_factor * 8 px squares

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from distinajax.commands.data import main
 from distinajax.config import KITTI_CLASSES
 from distinajax.data import (
     DataFormatError,
@@ -17,7 +18,6 @@ from distinajax.data import (
     read_kitti,
     write_csv_dataset,
 )
-from distinajax.data.__main__ import main
 
 H, W = 40, 100
 
@@ -274,3 +274,25 @@ def test_symlink_loop_is_named_as_a_loop_not_a_missing_image(tmp_path):
     frames, summary = read_csv_dataset(ann, cls, on_error="collect")
     assert [f.frame_id for f in frames] == ["images/a.png"] and summary.rejected_frames == 1
     assert "symlink loop" in summary.format() and "no image" not in summary.format()
+
+
+def test_csv_focal_column(tmp_path):
+    import cv2
+
+    for name in ("a.png", "b.png", "c.png"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((40, 100, 3), np.uint8))
+    (tmp_path / "classes.csv").write_text("Car,0\n")
+    ann = tmp_path / "ann.csv"
+    ann.write_text("a.png,1,2,30,20,Car,12.5,700\na.png,5,5,20,20,Car,30,700\n"
+                   "b.png,1,2,30,20,Car,8\nc.png,,,,,,,350.5\n")
+    frames, _ = read_csv_dataset(ann, tmp_path / "classes.csv")
+    assert [f.focal for f in frames] == [700.0, None, 350.5]
+    assert frames[0].num_objects == 2 and frames[2].num_objects == 0
+    ann.write_text("a.png,1,2,30,20,Car,12.5,700\na.png,5,5,20,20,Car,30,710\n")
+    with pytest.raises(DataFormatError) as e:
+        read_csv_dataset(ann, tmp_path / "classes.csv")
+    assert (e.value.line, e.value.field) == (2, "focal") and "line 1" in e.value.message
+    ann.write_text("a.png,1,2,30,20,Car,12.5,-3\n")
+    with pytest.raises(DataFormatError) as e:
+        read_csv_dataset(ann, tmp_path / "classes.csv")
+    assert (e.value.path, e.value.line, e.value.field) == (str(ann), 1, "focal")

@@ -1,12 +1,18 @@
 """jax.export of the whole inference (forward, decode, device NMS): the same detections as the
-model path and the host NMS, symbolic batch, cpu and cuda lowered, the format checked."""
+model path and the host NMS, symbolic batch, cpu and cuda lowered, the format checked, the
+focal length as an input of a camera-aware model and the sigmas of distance uncertainty."""
 
 from __future__ import annotations
+
+import json
+import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from model_helpers import CANVAS
+from model_helpers import SIGMA_TINY as TINY
 
 from distinajax import config as config_lib
 from distinajax.interop.export import export_inference, load_exported, make_inference_fn
@@ -167,7 +173,7 @@ def test_old_format_is_a_clear_one_line_error(exported, tmp_path):
 
 
 def test_cli_export_from_run_folder(exported, tmp_path, monkeypatch):
-    from distinajax import convert
+    from distinajax.commands import convert
     from distinajax.interop import export as export_mod
 
     cfg, variables, _, model, images = exported
@@ -191,7 +197,7 @@ def test_cli_export_from_run_folder(exported, tmp_path, monkeypatch):
 def test_unknown_export_platform_is_a_clear_error(exported, tmp_path, capsys):
     """`--platforms foo`: one line naming the valid platforms, before any work; the library
     call refuses it the same way."""
-    from distinajax import convert
+    from distinajax.commands import convert
     from distinajax.interop.export import PLATFORMS, export_inference
 
     cfg, variables, _, _, _ = exported
@@ -204,3 +210,58 @@ def test_unknown_export_platform_is_a_clear_error(exported, tmp_path, capsys):
     with pytest.raises(ValueError, match="valid: cpu, cuda, rocm, tpu"):
         export_inference(variables, cfg, out, platforms=("foo",))
     assert not out.exists()
+
+
+# -------------------------------------------------------------------------- camera-aware
+
+
+def _export_config(camera_aware: bool) -> config_lib.Config:
+    return config_lib.Config(
+        model=config_lib.ModelConfig(depth=18, norm="group", group_norm_groups=4, levels=(3, 4),
+                                     fpn_channels=8, head_channels=8, head_convs=1,
+                                     num_classes=1, distance_head="base",
+                                     distance_bias_init=10.0, camera_aware=camera_aware),
+        data=config_lib.DataConfig(canvas=(64, 64), classes=("a",), min_side=64, max_side=64),
+        eval=config_lib.EvalConfig(pre_nms_topk=20, max_detections=5, score_threshold=0.0))
+
+
+def test_export_takes_the_focal_as_an_input(tmp_path):
+    pytest.importorskip("flatbuffers")
+    from distinajax.interop.export import ExportedInference, export_inference, load_exported
+    from distinajax.interop.torch_import import model_variables
+
+    cfg = _export_config(True)
+    variables = jax.device_get(model_variables(cfg, jax.random.key(0)))
+    path = export_inference(variables, cfg, tmp_path / "aware.jaxexport", platforms=("cpu",))
+    model = load_exported(path)
+    assert model.meta["camera_aware"] and model.meta["reference_focal"] > 0
+    images = np.zeros((2, 64, 64, 3), np.float32)
+    ref = model.meta["reference_focal"]
+    out = jax.device_get(model(images, focal=[ref, 2 * ref]))
+    order0, order1 = np.argsort(out["scores"][0]), np.argsort(out["scores"][1])
+    np.testing.assert_allclose(out["distances"][1][order1], 2 * out["distances"][0][order0],
+                               rtol=1e-5)
+    with pytest.raises(ValueError, match="camera-aware"):
+        model(images)
+    plain = ExportedInference(types.SimpleNamespace(platforms=("cpu",), call=lambda v, x: x),
+                              {}, {"canvas": [64, 64]})
+    assert not plain.camera_aware and "camera_aware" not in plain.meta
+    with pytest.raises(ValueError, match="not camera-aware"):
+        plain(images, focal=[1.0, 1.0])
+
+
+# ---------------------------------------------------------------------- distance uncertainty
+
+
+def test_export_carries_sigmas(tmp_path, tiny_models):
+    from distinajax.interop.export import export_inference
+
+    cfg = config_lib.replace(config_lib.load_preset("tiny"), model={
+        **TINY, "distance_uncertainty": "laplace"}, data={"canvas": CANVAS})
+    variables, _ = tiny_models["laplace"]
+    path = export_inference(variables, cfg, tmp_path / "m.jaxexport", platforms=("cpu",))
+    with np.load(path) as z:
+        meta = json.loads(z["__meta__"].tobytes().decode())
+    assert set(meta["outputs"]) == {"boxes", "scores", "labels", "distances", "levels",
+                                    "valid", "sigmas"}
+    assert meta["outputs"]["sigmas"].endswith(f"[b,{cfg.eval.max_detections}]")

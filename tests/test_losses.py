@@ -1,4 +1,5 @@
-"""Losses against values worked by hand, with the formula written out beside each one."""
+"""Losses against values worked by hand, with the formula written out beside each one (also
+the NLLs of distance uncertainty)."""
 
 from __future__ import annotations
 
@@ -11,15 +12,20 @@ import numpy as np
 import optax
 import pytest
 
+from distinajax import config as config_lib
 from distinajax import losses
 from distinajax.config import ConfigError, LossConfig
 from distinajax.losses import (
     DISTANCE_LOSSES,
+    LOG_SCALE_MAX,
+    LOG_SCALE_MIN,
     detection_loss,
     focal_loss,
+    gaussian_nll,
     huber_loss,
     l1_loss,
     l2_loss,
+    laplace_nll,
     log_cosh_loss,
     make_detection_loss,
     resolve_distance_loss,
@@ -367,3 +373,79 @@ def test_a_distance_loss_passed_in_code_is_recorded_so_resume_rebuilds_it(tiny_c
     run.ckpt.close()
     saved = config_lib.load(tmp_path / "run" / "config.json")
     assert saved.loss.distance_loss == "distinajax.losses:l1_loss"
+
+
+# -------------------------------------------------------------- distance uncertainty
+
+
+LOG4, LOG3 = math.log(4.0), math.log(3.0)
+
+
+def test_nll_analytic_values():
+    # d = 12, d* = 10, b = s = 4: Laplace 2/4 + ln 4, Gaussian 4/(2*16) + ln 4.
+    f = lambda fn, p, t, s: float(fn(jnp.float32(p), jnp.float32(t), jnp.float32(s)))  # noqa: E731
+    assert f(laplace_nll, 12, 10, LOG4) == pytest.approx(0.5 + 1.3862944, abs=1e-6)
+    assert f(gaussian_nll, 12, 10, LOG4) == pytest.approx(0.125 + 1.3862944, abs=1e-6)
+    assert f(laplace_nll, 30, 36, LOG3) == pytest.approx(2.0 + 1.0986123, abs=1e-6)
+    # The clamp [ln 0.1, ln 150]: a log-scale of -10 acts as b = 0.1, of +10 as b = 150.
+    assert f(laplace_nll, 12, 10, -10.0) == pytest.approx(20.0 - 2.3025851, abs=1e-4)
+    assert f(laplace_nll, 12, 10, 10.0) == pytest.approx(2 / 150 + 5.0106353, abs=1e-5)
+    assert f(gaussian_nll, 12, 10, -10.0) == pytest.approx(0.5 * 4 / 0.01 - 2.3025851, abs=1e-3)
+    np.testing.assert_allclose([LOG_SCALE_MIN, LOG_SCALE_MAX], np.log([0.1, 150.0]))
+
+
+@pytest.mark.parametrize("fn", [laplace_nll, gaussian_nll])
+def test_nll_gradient_wrt_log_scale_is_zero_at_the_error(fn):
+    # Laplace: d/dlog b = 1 - |e|/b = 0 at b = |e|; Gaussian: 1 - e^2/s^2 = 0 at s = |e|.
+    grad = jax.grad(fn, argnums=2)
+    for pred, target in ((12.0, 10.0), (7.0, 10.0), (40.0, 33.5)):
+        at = jnp.float32(math.log(abs(pred - target)))
+        assert float(grad(jnp.float32(pred), jnp.float32(target), at)) == pytest.approx(
+            0.0, abs=1e-5)
+        # below the optimum the NLL wants a larger scale, above it a smaller one
+        assert float(grad(jnp.float32(pred), jnp.float32(target), at - 0.5)) < 0
+        assert float(grad(jnp.float32(pred), jnp.float32(target), at + 0.5)) > 0
+
+
+def _loss_inputs(with_scale: bool):
+    out = {
+        "cls_logits": jnp.array([[[-2.0, 1.0], [0.5, -1.0], [1.5, 0.0]]]),
+        "box_deltas": jnp.array([[[0.1, 0.0, -0.2, 0.3], [0.0] * 4, [0.2, 0.1, 0.0, -0.1]]]),
+        "distance": jnp.array([[12.0, 5.0, 30.0]]),
+    }
+    if with_scale:
+        out["distance_log_scale"] = jnp.array([[LOG4, 0.0, LOG3]])
+    tgt = {"labels": jnp.array([[0, -1, 1]]), "box": jnp.zeros((1, 3, 4)),
+           "distance": jnp.array([[10.0, 0.0, 36.0]])}
+    return out, tgt
+
+
+def test_detection_loss_uses_the_nll_weighted_by_gamma():
+    out, tgt = _loss_inputs(True)
+    cfg = config_lib.LossConfig(distance_weight=0.5)
+    total, terms = jax.jit(make_detection_loss(cfg, uncertainty="laplace"))(out, tgt)
+    want = ((0.5 + math.log(4)) + (2.0 + math.log(3))) / 2  # mean over the 2 positives
+    assert float(terms["distance"]) == pytest.approx(want, rel=1e-6)
+    assert float(total) == pytest.approx(
+        float(terms["cls"] + terms["box"]) + 0.5 * want, rel=1e-6)
+    _, g = jax.jit(make_detection_loss(cfg, uncertainty="gaussian"))(out, tgt)
+    assert float(g["distance"]) == pytest.approx(
+        ((0.125 + math.log(4)) + (36 / 18 + math.log(3))) / 2, rel=1e-6)
+    # The background anchor's log-scale gets no gradient.
+    grads = jax.grad(lambda o: make_detection_loss(cfg, uncertainty="laplace")(o, tgt)[0])(out)
+    assert float(grads["distance_log_scale"][0, 1]) == 0.0
+    # Off: the plain distance losses as before, whatever the outputs lack.
+    plain, _ = _loss_inputs(False)
+    _, t = make_detection_loss(config_lib.LossConfig(distance_loss="l1"))(plain, tgt)
+    assert float(t["distance"]) == pytest.approx((2.0 + 6.0) / 2)
+
+
+def test_loss_and_outputs_must_agree():
+    out, tgt = _loss_inputs(True)
+    with pytest.raises(ValueError, match="log-scale but the loss has no distance_nll"):
+        detection_loss(out, tgt)
+    plain, _ = _loss_inputs(False)
+    with pytest.raises(ValueError, match="outputs have no distance_log_scale"):
+        detection_loss(plain, tgt, distance_nll=laplace_nll)
+    with pytest.raises(ConfigError, match="distance_uncertainty='cauchy'"):
+        make_detection_loss(config_lib.LossConfig(), uncertainty="cauchy")

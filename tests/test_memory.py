@@ -62,7 +62,7 @@ def test_without_malloc_trim_nothing_happens(monkeypatch):
     assert memory.release_freed_memory() is False
 
 
-# ------------------------------------------------------------------ train.xla_scheduler
+# ------------------------------------------------------------------ --xla-scheduler
 def test_scheduler_options_per_choice_and_backend():
     from distinajax.memory import xla_scheduler_options
 
@@ -78,14 +78,15 @@ def test_scheduler_options_per_choice_and_backend():
         xla_scheduler_options("fast", "cpu")
 
 
-def test_config_choices_match_the_options():
-    from distinajax.config import XLA_SCHEDULERS, ConfigError, TrainConfig
+def test_runtime_choices_match_the_options():
     from distinajax.memory import CPU_SCHEDULERS
+    from distinajax.runtime import XLA_SCHEDULERS, RuntimeOptionError, RuntimeOptions
 
     assert set(XLA_SCHEDULERS) == {"auto", *CPU_SCHEDULERS}
-    assert TrainConfig().xla_scheduler == "auto"
-    with pytest.raises(ConfigError, match=r"train\.xla_scheduler='fast'"):
-        TrainConfig(xla_scheduler="fast")
+    assert RuntimeOptions().xla_scheduler == "auto"
+    with pytest.raises(RuntimeOptionError, match=r"--xla-scheduler 'fast' is not valid; "
+                                                 r"choose one of \['auto', 'memory'"):
+        RuntimeOptions(xla_scheduler="fast")
 
 
 @pytest.mark.slow

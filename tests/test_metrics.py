@@ -1,4 +1,5 @@
-"""Evaluation protocol against cases worked by hand."""
+"""Evaluation protocol (evaluation/metrics.py, its evaluator, AP, table and plots) against
+cases worked by hand; the distance metrics alone: test_distance_metrics.py."""
 
 from __future__ import annotations
 
@@ -14,12 +15,12 @@ from distinajax.evaluation import (
     GroundTruth,
     box_ioa,
     box_iou,
-    distance_metrics,
     evaluate,
     format_table,
     voc_ap,
 )
 from distinajax.evaluation.plots import plot_mae_by_distance, plot_mae_by_level, plot_pr_curves
+from distinajax.evaluation.table import format_calibration
 
 NAMES = ["Car", "Pedestrian", "Cyclist"]
 
@@ -260,42 +261,22 @@ def test_bad_labels_raise():
         ev.add(dets([], []), gts([box(0)], [-1]))
 
 
-# --- distance metrics -----------------------------------------------------------------------
-
-
-def test_distance_metrics_hand_pairs():
-    d = np.array([10.0, 20.0])
-    d_hat = np.array([11.0, 18.0])
-    m = distance_metrics(d_hat, d)
-    # errors +1, -2
-    assert m["MAE"] == pytest.approx((1 + 2) / 2)  # 1.5
-    assert m["RMSE"] == pytest.approx(math.sqrt((1 + 4) / 2))  # sqrt(2.5)
-    assert m["MRE"] == pytest.approx((1 / 10 + 2 / 20) / 2)  # 0.1, divided by the GT d
-    rmsle = math.sqrt(((math.log(12) - math.log(11)) ** 2 + (math.log(19) - math.log(21)) ** 2) / 2)
-    assert m["RMSLE"] == pytest.approx(rmsle)
-    # ratios 11/10 = 1.1 and 20/18 = 1.11, both < 1.25
-    assert m["delta1"] == 1.0
-    assert m["count"] == 2
-
-
-def test_distance_metrics_delta_and_clamping():
-    # Pairs (d_hat, d): (40, 30) ratio 1.33 fails; (12, 10) 1.2 passes; (-1, 4) d_hat clamped.
-    m = distance_metrics(np.array([40.0, 12.0, -1.0]), np.array([30.0, 10.0, 4.0]))
-    assert m["delta1"] == pytest.approx(1 / 3)
-    assert m["MAE"] == pytest.approx((10 + 2 + 5) / 3)
-    assert m["MRE"] == pytest.approx((10 / 30 + 2 / 10 + 5 / 4) / 3)
-    # RMSLE uses log(1 + max(d_hat, 0)): the third term is log(1) - log(5).
-    terms = [math.log(41) - math.log(31), math.log(13) - math.log(11), 0 - math.log(5)]
-    assert m["RMSLE"] == pytest.approx(math.sqrt(sum(t * t for t in terms) / 3))
-
-
-def test_distance_metrics_empty_and_invalid():
-    assert distance_metrics(np.zeros(0), np.zeros(0)) == {
-        "MAE": None, "RMSE": None, "MRE": None, "RMSLE": None, "delta1": None, "count": 0,
-    }  # fmt: skip
-    # A pair without a usable GT distance (NaN, or 0) is left out.
-    m = distance_metrics(np.array([11.0, 5.0, 3.0]), np.array([10.0, np.nan, 0.0]))
-    assert m["count"] == 1 and m["MAE"] == pytest.approx(1.0)
+def test_evaluator_reports_calibration_only_when_asked():
+    det = Detections(boxes=[[0, 0, 10, 10], [20, 0, 30, 10]], scores=[0.9, 0.8],
+                     labels=[0, 0], distances=[11.0, 25.0], sigmas=[2.0, 1.0])
+    gt = GroundTruth(boxes=[[0, 0, 10, 10], [20, 0, 30, 10]], labels=[0, 0],
+                     distances=[10.0, 20.0], truncation=[0, 0], occlusion=[0, 0])
+    ev = DetectionEvaluator(1, ["Car"], distance_uncertainty="laplace")
+    ev.add(det, gt)
+    cal = ev.compute()["calibration"]
+    # |err| 1 with b 2 (inside 50 %: 1.39), |err| 5 with b 1 (outside 90 %: 2.30)
+    assert cal["coverage"] == {"50": 0.5, "90": 0.5} and cal["count"] == 2
+    assert "in 50% int." in format_calibration({"calibration": cal})
+    plain = DetectionEvaluator(1, ["Car"])
+    plain.add(det, gt)
+    assert "calibration" not in plain.compute()
+    with pytest.raises(ValueError, match="distance_uncertainty='beta'"):
+        DetectionEvaluator(1, ["Car"], distance_uncertainty="beta")
 
 
 def test_distance_uses_matched_gt():

@@ -288,7 +288,7 @@ def test_predict_detections_match_for_device_and_host_nms(tiny_run):
 
 def test_predict_cli_nms_flag(capsys):
     """--nms picks the path (default: the run's eval.nms); anything else is refused."""
-    from distinajax.predict import build_parser
+    from distinajax.commands.predict import build_parser
 
     base = ["in.png", "--workdir", "run", "--out", "out"]
     assert build_parser().parse_args(base).nms is None

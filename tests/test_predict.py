@@ -1,8 +1,10 @@
-"""`python -m distinajax.predict` on images and a video, the input expansion and the drawing."""
+"""`python -m distinajax.predict` (commands/predict.py) on images and a video, and the input
+expansion (inference/media.py); the drawing: test_inference_draw.py."""
 
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,15 +15,8 @@ import numpy as np
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.evaluation.metrics import Detections, GroundTruth
-from distinajax.inference.draw import (
-    GT_COLOR,
-    class_color,
-    detection_text,
-    draw_detections,
-    format_distance,
-)
-from distinajax.predict import collect_inputs, kitti_label_path, main
+from distinajax.commands.predict import main
+from distinajax.inference.media import collect_inputs, kitti_label_path
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI_SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_sample"
@@ -160,7 +155,7 @@ def test_predict_again_into_the_same_folder_overwrites_nothing(predicted, capsys
 def test_predictions_file_is_whole_after_a_failure_or_ctrl_c(predicted, monkeypatch, capsys):
     """predictions.jsonl is written to a temporary file and renamed: a failure mid-run
     leaves no cut file (and no temporary one); Ctrl-C keeps the complete records so far."""
-    import distinajax.predict as predict_mod
+    import distinajax.commands.predict as predict_mod
 
     images, _, out, _, records = predicted
     run = Path(records[0]["output"]).parents[1] / "run"
@@ -219,26 +214,6 @@ def test_main_reports_bad_inputs(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_draw_detections_paints_box_and_label():
-    img = np.full((120, 400, 3), 40, np.uint8)
-    det = Detections(boxes=[[100.0, 50.0, 200.0, 110.0], [0.0, 0.0, 30.0, 20.0]],
-                     scores=[0.9, 0.5], labels=[0, 3], distances=[12.34, 3.0])
-    gt = GroundTruth(boxes=[[300.0, 30.0, 380.0, 80.0]], labels=[1], distances=[20.0])
-    out = draw_detections(img, det, ["Car", "Van", "Truck", "Pedestrian"], ground_truth=gt)
-    assert out.shape == img.shape and np.array_equal(img, np.full_like(img, 40))  # a copy
-    assert tuple(out[80, 100]) == class_color(0)  # left edge of the Car box
-    assert tuple(out[110, 150]) == class_color(0)  # bottom edge
-    assert tuple(out[55, 340]) == (40, 40, 40)  # inside the GT box: untouched
-    assert tuple(out[55, 300]) == GT_COLOR  # its left edge
-    # Labels: filled in the class colour above the box / inside at the image top.
-    label = out[30:50, 100:200].reshape(-1, 3)
-    assert np.sum(np.all(label == class_color(0), axis=1)) > 200
-    assert np.sum(np.all(out[0:20, 0:60].reshape(-1, 3) == class_color(3), axis=1)) > 50
-    assert tuple(out[115, 10]) == (40, 40, 40)  # far from everything: untouched
-    assert detection_text("Car", 0.9, 12.34) == "Car 0.90 12.3 m"
-    assert format_distance(float("nan")) == "? m"
-
-
 def test_top_level_wrapper_help():
     res = subprocess.run([sys.executable, str(ROOT / "predict.py"), "--help"],
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
@@ -246,7 +221,7 @@ def test_top_level_wrapper_help():
 
 
 def test_an_empty_folder_and_symlink_loops_are_named(tmp_path, capsys):
-    from distinajax.predict import unreadable_image
+    from distinajax.inference.media import unreadable_image
 
     empty = tmp_path / "frames"
     empty.mkdir()
@@ -263,3 +238,38 @@ def test_an_empty_folder_and_symlink_loops_are_named(tmp_path, capsys):
                  str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert f"{loop}: is a symlink loop" in err and "no such file" not in err
+
+
+def test_runtime_flags_reach_the_compiled_forward(predicted, monkeypatch, tmp_path):
+    """--xla-scheduler and --xla-ynnpack (else their environment variables) are what the
+    forward pass compiles with: the options builder of distinajax.xla_options sees them."""
+    import distinajax.inference.program as program
+
+    seen: list[tuple] = []
+    real = program.compiler_options
+    monkeypatch.setattr(program, "compiler_options",
+                        lambda *a, **k: seen.append(a) or real(*a, **k))
+    images, _, _, _, records = predicted
+    run = Path(records[0]["output"]).parents[1] / "run"
+    argv = ["--workdir", str(run), str(images[0]), "--out", str(tmp_path / "o"), "--score", "0"]
+    monkeypatch.setenv("DISTINAJAX_XLA_YNNPACK", "on")
+    monkeypatch.delenv("DISTINAJAX_XLA_SCHEDULER", raising=False)
+    assert main([*argv, "--xla-scheduler", "default"]) == 0
+    assert seen[-1] == ("default", "on", "inference")
+    assert main([*argv, "--xla-ynnpack", "auto"]) == 0  # the flag over the environment
+    assert seen[-1] == ("auto", "auto", "inference")
+
+
+def test_a_run_of_an_earlier_version_still_predicts(predicted, tmp_path, caplog):
+    """A config.json with the compiler choices that are flags now (train.xla_*) restores:
+    the fields are dropped, and one log line names the flag that keeps a non-default one."""
+    images, _, _, _, records = predicted
+    run = shutil.copytree(Path(records[0]["output"]).parents[1] / "run", tmp_path / "old")
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["train"].update(xla_scheduler="default", xla_ynnpack="auto")
+    (run / "config.json").write_text(json.dumps(cfg))
+    with caplog.at_level("WARNING", logger="distinajax.runtime"):
+        assert main(["--workdir", str(run), str(images[0]), "--out", str(tmp_path / "o"),
+                     "--score", "0"]) == 0
+    notes = [r.getMessage() for r in caplog.records if "xla_scheduler" in r.getMessage()]
+    assert len(notes) == 1 and "--xla-scheduler default" in notes[0], notes

@@ -1,7 +1,7 @@
 """Reading `.pth` without torch: torch.save's layouts, a pickle that must not run, bad files.
 
 The files are written by `pth_files` exactly as torch.save lays them out (see its
-docstring), so these tests need no torch; `test_interop.test_against_torch_modules` reads a
+docstring), so these tests need no torch; `test_torch_import.test_against_torch_modules` reads a
 real torch.save file where torch is installed.
 """
 

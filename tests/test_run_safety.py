@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from distinajax import config as config_lib
-from distinajax.cli import evaluate_main, train_main
+from distinajax.commands.evaluate import evaluate_main
+from distinajax.commands.train import train_main
 from distinajax.config import ConfigError
 from distinajax.errors import cli_entry
 from distinajax.training.workdir import RunExistsError, prepare_workdir
@@ -92,10 +93,13 @@ def test_resume_with_a_different_config_names_the_fields(tiny_config, tiny_prese
     longer = config_lib.replace(tiny_config, train={"epochs": 7})
     got = prepare_workdir(run, longer, resume=True, overwrite=False, log=lambda s: None)
     assert got.train.epochs == 7
-    # the compiler's operation order: the same numbers (test_memory), so changeable too
-    other = config_lib.replace(tiny_config, train={"xla_scheduler": "default"})
-    got = prepare_workdir(run, other, resume=True, overwrite=False, log=lambda s: None)
-    assert got.train.xla_scheduler == "default"
+    # a config.json of an earlier version, with the compiler choices that are runtime flags
+    # now (--xla-scheduler, --xla-ynnpack): it resumes, the fields dropped
+    old = json.loads((run / "config.json").read_text())
+    old["train"].update(xla_scheduler="auto", xla_ynnpack="auto")
+    (run / "config.json").write_text(json.dumps(old))
+    assert prepare_workdir(run, tiny_config, resume=True, overwrite=False,
+                           log=lambda s: None) == tiny_config
     assert prepare_workdir(run, None, resume=True, overwrite=False,
                            log=lambda s: None) == tiny_config
 
@@ -266,4 +270,4 @@ def test_evaluate_refuses_set_of_what_the_model_was_trained_with(tiny_config, tm
     line = _one_error_line(capsys)
     assert code == 2 and item.split("=")[0] in line and "train a new run" in line
     config_lib.check_eval_overrides(["eval.score_threshold=0.3", "data.root=/x",
-                                     "data.split_dir=/y", "train.xla_ynnpack=off"])
+                                     "data.split_dir=/y", "model.conv_impl=xla"])

@@ -1,11 +1,13 @@
 """The evaluation runner: oracle consistency of the two distance paths, and evaluate_run
 end to end on a tiny trained run, checked against an independent scoring of the same
 checkpoint's predictions (predict.py's path), its plots against their inputs and its
-printed tables against results.json."""
+printed tables against results.json; a tiny run with distance uncertainty evaluated with the
+calibration keys."""
 
 from __future__ import annotations
 
 import json
+import math
 import re
 
 import cv2
@@ -360,3 +362,44 @@ def test_evaluate_data_reads_a_generated_set_and_never_regenerates_it(evaluated,
                      out_dir=tmp_path / "eval_refused", log=lambda s: None)
     assert f"--data {other}" in str(err.value)
     assert _snapshot(other) == before
+
+
+# ------------------------------------------------------------- distance uncertainty
+
+
+@pytest.fixture(scope="module")
+def laplace_run(tmp_path_factory):
+    """A 3-step tiny run with model.distance_uncertainty=laplace on 10 generated frames."""
+    from distinajax.data import synthetic
+    from distinajax.training.loop import train_and_evaluate
+
+    root = tmp_path_factory.mktemp("uncertainty_data")
+    synthetic.generate(root, frames=10, seed=16)
+    cfg = config_lib.replace(
+        config_lib.load_preset("tiny"), model={"distance_uncertainty": "laplace"},
+        data={"root": str(root), "synthetic_frames": 10},
+        train={"max_steps": 3, "log_every": 1, "progress": False})
+    workdir = tmp_path_factory.mktemp("uncertainty_run")
+    summary = train_and_evaluate(cfg, workdir, log=lambda s: None)
+    return workdir, summary
+
+
+def test_tiny_laplace_trains_and_evaluates_with_calibration(laplace_run):
+    from distinajax.evaluation.runner import evaluate_run
+
+    workdir, _ = laplace_run
+    logs = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()
+            if line.strip()]
+    losses = [v for r in logs for k, v in r.items()
+              if k.split("/")[-1] in ("loss", "distance") and isinstance(v, float)]
+    assert losses and all(math.isfinite(v) for v in losses)
+    lines: list[str] = []
+    results = evaluate_run(workdir, checkpoint="latest", split="train", log=lines.append)
+    saved = json.loads((workdir / "eval_train" / "results.json").read_text())
+    cal = saved["calibration"]
+    assert cal["distribution"] == "laplace"
+    assert set(cal["coverage"]) == {"50", "90"} and len(cal["reliability"]["observed"]) == 9
+    assert cal["count"] == results["distance"]["pooled"]["count"]
+    assert math.isfinite(results["losses"]["distance"])
+    assert (workdir / "eval_train" / "reliability.png").stat().st_size > 0
+    assert "in 90% int." in "\n".join(lines)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from distinajax.commands.data import main
 from distinajax.data import DataFormatError, make_split, read_split, write_split
-from distinajax.data.__main__ import main
 
 KITTI_IDS = [f"{i:06d}" for i in range(7481)]
 

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from distinajax import config as config_lib
-from distinajax import sweep
+from distinajax.commands import sweep as sweep_command
+from distinajax.training import sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 # The paper's tables as a CSV, beside the project (like the shared data): ../shared/paper.
@@ -183,7 +184,7 @@ def test_render_errors_name_the_file_and_line(tmp_path, capsys):
     assert "| SILog | 0.200 | – |" in sweep.render_from_csv("table5", bad,
                                                            extra=extra).read_text()
     bad.write_text("name,mAP\nL1,0.1\n")
-    assert sweep.main(["table5", "--render", str(bad)]) == 2
+    assert sweep_command.main(["table5", "--render", str(bad)]) == 2
     assert "t.csv:1: no 'row' column" in capsys.readouterr().err
     bad.write_text("row,mAP\nL1,zero\n")
     with pytest.raises(ValueError, match=r"t\.csv:2: mAP: 'zero' is not a number"):

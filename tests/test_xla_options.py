@@ -1,4 +1,4 @@
-"""train.xla_ynnpack: which programs the CPU backend compiles with YNNPACK's kernels, and that
+"""--xla-ynnpack: which programs the CPU backend compiles with YNNPACK's kernels, and that
 the choice reaches the compiled train step, evaluation step and predict forward."""
 
 from __future__ import annotations
@@ -47,17 +47,31 @@ def test_a_jaxlib_without_the_option(monkeypatch):
     monkeypatch.setattr(xla_options, "ynn_option_supported", lambda value="": False)
     assert ynnpack_options("auto", "inference", "cpu") is None
     assert compiler_options("auto", "auto", "inference", "cpu") == MEMORY
-    with pytest.raises(ValueError, match=r"train\.xla_ynnpack='off'.*'auto' or 'on'"):
+    with pytest.raises(ValueError, match=r"--xla-ynnpack 'off'.*--xla-ynnpack 'auto' or 'on'"):
         ynnpack_options("off", "inference", "cpu")
 
 
-def test_config_choices():
-    from distinajax.config import XLA_YNNPACK, ConfigError, TrainConfig
+def test_runtime_choices():
+    from distinajax.runtime import XLA_YNNPACK, RuntimeOptionError, RuntimeOptions
 
     assert XLA_YNNPACK == xla_options.YNNPACK_CHOICES
-    assert TrainConfig().xla_ynnpack == "auto"
-    with pytest.raises(ConfigError, match=r"train\.xla_ynnpack='yes'"):
-        TrainConfig(xla_ynnpack="yes")
+    assert RuntimeOptions().xla_ynnpack == "auto"
+    with pytest.raises(RuntimeOptionError, match=r"--xla-ynnpack 'yes' is not valid"):
+        RuntimeOptions(xla_ynnpack="yes")
+
+
+def test_the_default_runtime_compiles_what_auto_always_did(supported):
+    """No flag and no environment variable: the options of "auto", "auto" for every program
+    and backend, as every compile had before the choices left the config."""
+    from distinajax.runtime import RuntimeOptions
+
+    default = RuntimeOptions.from_env({})
+    assert default == RuntimeOptions()
+    for program in xla_options.PROGRAMS:
+        for backend in ("cpu", "gpu"):
+            assert default.compiler_options(program, backend) == compiler_options(
+                "auto", "auto", program, backend)
+    assert default.compiler_options("train", "cpu") == {**MEMORY, **CONVS_OFF}
 
 
 def test_this_jaxlib_accepts_the_option():
@@ -135,3 +149,9 @@ def test_the_choice_reaches_every_compiled_program(tiny_config):
     assert fusions["on"] > fusions["auto"]
     eval_step, _ = make_evaluation_steps(config_lib.replace(cfg, eval={"nms": "host"}), model)
     assert _ynn_fusions(eval_step.lower(state.variables(), batch).compile()) == 0
+    # evaluate.py's --xla-ynnpack on reaches the evaluation step (its RuntimeOptions)
+    from distinajax.runtime import RuntimeOptions
+
+    eval_on, _ = make_evaluation_steps(config_lib.replace(cfg, eval={"nms": "host"}), model,
+                                       runtime=RuntimeOptions(xla_ynnpack="on"))
+    assert _ynn_fusions(eval_on.lower(state.variables(), batch).compile()) > 0

@@ -297,24 +297,6 @@ def format_report(current: CoverageReport, best: CoverageReport,
 # ------------------------------------------------------------------------------ the command
 
 
-def add_parser(commands: argparse._SubParsersAction) -> None:
-    """Registers the `anchors` subcommand on `python -m distinajax.data`."""
-    p = commands.add_parser(
-        "anchors", help="anchor coverage of a dataset and the best anchors.size_factor",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("root", nargs="?", default=None,
-                   help="KITTI root (image_2/, label_2/) or a CSV annotations file "
-                        "(default: the config's data; generated scenes are made once)")
-    p.add_argument("--config", default="quickstart",
-                   help="preset in configs/ or a .py path (canvas, resize, anchors, levels)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a config field (repeatable)")
-    p.add_argument("--csv-classes", default=None, help="class list file (CSV format)")
-    p.add_argument("--grid", type=parse_grid, default=parse_grid(DEFAULT_GRID),
-                   help=f"size factors to try: start:stop:step or a,b,c (default "
-                        f"{DEFAULT_GRID})")
-
-
 def _load(cfg, root: str | None, csv_classes: str | None,
           log: Callable[[str], None]) -> tuple[list[FrameAnnotation], tuple[str, ...], str]:
     """-> (frames, class names, where they came from) for the config's data or ROOT."""

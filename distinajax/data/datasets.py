@@ -17,6 +17,7 @@ CSV class list, or `data.classes`); call it before building a model.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -49,16 +50,20 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
 
     field = "data.root" if data_cfg.root else "data.cache_dir"
     root = Path(data_cfg.root or data_cfg.cache_dir)
-    if synthetic.is_complete(root, frames=data_cfg.synthetic_frames, seed=seed):
+    frames, mix = data_cfg.synthetic_frames, data_cfg.synthetic_mix
+    if synthetic.is_complete(root, frames=frames, seed=seed, mix=mix):
         return root
     manifest = synthetic.read_manifest(root)
     if not replace and manifest is not None and manifest.get("complete", True) is True:
         key = manifest.get("key", {})
-        settings = ", ".join(f"{k}={key.get(k)}" for k in ("frames", "seed", "camera",
-                                                           "layouts_csv") if key.get(k))
+        settings = ", ".join(f"{k}={key.get(k, 'kitti' if k == 'mix' else None)}"
+                             for k in ("generator_version", "frames", "seed", "mix",
+                                       "camera", "layouts_csv")
+                             if key.get(k) or k == "mix")  # fmt: skip
         raise DatasetError(
             f"{field}={root} holds a complete generated set made with other settings "
-            f"({settings}) than this run's (frames={data_cfg.synthetic_frames}, seed={seed}); "
+            f"({settings}) than this run's (generator_version={synthetic.GENERATOR_VERSION}, "
+            f"frames={frames}, seed={seed}, mix={mix}); "
             f"evaluation does not replace it. To evaluate on that set, pass --data {root} "
             "(read as KITTI); to evaluate on the run's own scenes, point "
             f"--set {field}=... at a new folder (they are regenerated there); nothing was "
@@ -76,9 +81,13 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
             f"the generator made: set {field} to one (e.g. --set {field}=cache/synthetic_new)"
             f"{hint}; nothing was written"
         ) from e
-    log(f"generating {data_cfg.synthetic_frames} synthetic KITTI-format frames into {root} "
-        f"(seed {seed}; done once, then reused)")
-    stats = synthetic.generate(root, frames=data_cfg.synthetic_frames, seed=seed)
+    # Two processes where the set is large enough to repay starting them; the frames do not
+    # depend on the worker count.
+    workers = min(2, os.cpu_count() or 1) if frames >= 100 else 1
+    log(f"generating {frames} synthetic KITTI-format frames ({mix} objects) into {root} "
+        f"(seed {seed}, {workers} process{'es' if workers > 1 else ''}; done once, then reused)")
+    stats = synthetic.generate(root, frames=frames, seed=seed, mix=mix,
+                               workers=workers if workers > 1 else 0)
     fps = stats.get("frames_per_second")
     if fps:
         log(f"generated at {fps:.1f} frames/s")

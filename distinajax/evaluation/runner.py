@@ -23,6 +23,7 @@ from distinajax.data.splits import overlap_note
 from distinajax.evaluation import plots
 from distinajax.evaluation.eval_step import make_eval_step
 from distinajax.evaluation.evaluator import DetectionEvaluator
+from distinajax.evaluation.examples import EXAMPLES, paint_examples
 from distinajax.evaluation.nms_free import add_stats, reduce_stats
 from distinajax.evaluation.table import format_distance_comparison, format_table
 from distinajax.files import atomic_write_text
@@ -35,6 +36,7 @@ from distinajax.memory import release_freed_memory
 from distinajax.models.distinanet import has_distance, has_uncertainty
 from distinajax.runs.folder import restore_run
 from distinajax.runs.run_folder import RunFolder
+from distinajax.runtime import RuntimeOptions
 
 # Mean 3D height per KITTI class (metres), measured on all 40,570 KITTI training objects:
 # the pinhole baseline's prior, d = f * H_class / h_box.
@@ -52,12 +54,14 @@ def pinhole_distances(det: Detections, class_names: Sequence[str], focal: float)
     return (focal * heights[det.labels] / h_box).astype(np.float32)
 
 
-def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
-                          ) -> tuple[Callable, Callable]:
+def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None,
+                          runtime: RuntimeOptions | None = None) -> tuple[Callable, Callable]:
     """-> (jitted eval step returning losses, NMS-free sums and detections, jitted decode).
     With eval.nms resolving to 'device' the decode includes the device NMS (padded, with
-    `valid`), else it is the top-k that `to_detections` runs the host NMS on.
+    `valid`), else it is the top-k that `to_detections` runs the host NMS on. runtime: the
+    compiler's choices (default: the environment's, `RuntimeOptions.from_env`).
     Build once per run and pass to `evaluate_frames(steps=...)` to compile once."""
+    runtime = runtime or RuntimeOptions.from_env()
     anchors = AnchorGenerator.from_config(config.anchors, config.model.levels)(
         config.data.canvas)
     decode = make_decode(config)
@@ -71,8 +75,8 @@ def make_evaluation_steps(config: Config, model, loss_fn: Callable | None = None
     step = make_eval_step(model, loss_fn, anchors.boxes,
                           Matcher.from_config(config.anchors), decode_fn=decode,
                           to_metres=camera_to_metres(config),
-                          xla_scheduler=config.train.xla_scheduler,
-                          xla_ynnpack=config.train.xla_ynnpack)
+                          xla_scheduler=runtime.xla_scheduler,
+                          xla_ynnpack=runtime.xla_ynnpack)
     return step, decode
 
 
@@ -88,16 +92,21 @@ def evaluate_frames(
     loss_fn: Callable | None = None,
     steps: tuple[Callable, Callable] | None = None,
     log: Callable[[str], None] = print,
+    runtime: RuntimeOptions | None = None,
+    examples: int = 0,
 ) -> dict[str, Any]:
     """The paper protocol, the NMS-free metrics, the losses and (optionally) inference
-    timing over `frames`; one forward pass per batch feeds all metrics."""
+    timing over `frames`; one forward pass per batch feeds all metrics. runtime: how the
+    steps compile when `steps` is not given (`make_evaluation_steps`), and the timing.
+    examples: the first that many frames' (image path, detections, ground truth) come back
+    under "examples" (not JSON: `evaluate_run` paints them)."""
     from distinajax.parallel import make_mesh, shard_batch
 
     ec, dc = config.eval, config.data
     if ec.max_frames:
         frames = frames[: ec.max_frames]
     mesh = make_mesh()
-    step, decode = steps or make_evaluation_steps(config, model, loss_fn)
+    step, decode = steps or make_evaluation_steps(config, model, loss_fn, runtime)
     names = list(dc.classes)
     kw = dict(num_classes=len(names), class_names=names, iou_threshold=ec.match_iou,
               distance_bin=ec.distance_bin, levels=tuple(config.model.levels))
@@ -108,6 +117,7 @@ def evaluate_frames(
     baseline = DetectionEvaluator(**kw, difficulties=()) if pinhole else None
     sums = stats = None
     timed_batches: list[dict] = []
+    kept: list[tuple[str, Detections, GroundTruth]] = []
     ds = pipeline.build_eval_dataset(frames, dc, batch_size=ec.batch_size)
     for batch in pipeline.make_iterator(ds, workers=0):
         dev = shard_batch(batch, mesh)
@@ -127,6 +137,8 @@ def evaluate_frames(
             frame = frames[int(idx)]
             gt = GroundTruth.from_annotation(frame)
             evaluator.add(det, gt)
+            if len(kept) < examples:
+                kept.append((frame.image_path, det, gt))
             # KITTI frames whose calib was unreadable (counted by the reader) have no focal
             # length: only their pinhole comparison is dropped. Other formats carry no calib
             # and use KITTI's focal length.
@@ -155,13 +167,15 @@ def evaluate_frames(
         b = baseline.compute(include_curves=False)
         results["pinhole_baseline"] = {"distance": b["distance"],
                                        "note": "f * H_class / h_box on the same detections"}
-    results["timing"] = _time_inference(model, variables, decode, timed_batches, config) \
-        if timing else None
+    results["timing"] = _time_inference(model, variables, decode, timed_batches, config,
+                                        runtime) if timing else None
+    if examples:
+        results["examples"] = kept
     return results
 
 
 def _time_inference(model, variables: dict, decode, batches: list[dict],
-                    config: Config) -> dict | None:
+                    config: Config, runtime: RuntimeOptions | None = None) -> dict | None:
     """Mean seconds per image of forward + device decode + NMS (where eval.nms puts it), after
     a warm-up batch; the batches are already on the device, so data loading is excluded."""
     if not batches:
@@ -169,8 +183,9 @@ def _time_inference(model, variables: dict, decode, batches: list[dict],
     if len(batches) == 1:  # a split of one full batch: time that batch again once compiled
         batches = batches * 2
     ec = config.eval
-    predict = make_predict_fn(model, config.train.xla_scheduler,  # as predict.py compiles it
-                              config.train.xla_ynnpack)
+    runtime = runtime or RuntimeOptions.from_env()
+    predict = make_predict_fn(model, runtime.xla_scheduler,  # as predict.py compiles it
+                              runtime.xla_ynnpack)
     times = []
     for i, dev in enumerate(batches):
         t0 = time.perf_counter()
@@ -225,8 +240,11 @@ def evaluate_run(
     overrides: Sequence[str] = (),
     out_dir: str | Path | None = None,
     log: Callable[[str], None] = print,
+    runtime: RuntimeOptions | None = None,
+    examples: int = 4,
 ) -> dict[str, Any]:
-    """Evaluates a run on a split; writes results.json and plots into out_dir."""
+    """Evaluates a run on a split; writes results.json and plots into out_dir. runtime:
+    how its programs compile (default: the environment's, `RuntimeOptions.from_env`)."""
     workdir = Path(workdir)
     config = trained = config_lib.load(RunFolder(workdir).config)
     config_lib.check_eval_overrides(overrides)
@@ -249,7 +267,9 @@ def evaluate_run(
         log(f"loss.distance_loss={config.loss.distance_loss!r} cannot be rebuilt from "
             "config.json: the reported loss uses Huber's distance term (the metrics do not "
             "depend on it)")
-    results = evaluate_frames(config, model, variables, frames, log=log)
+    results = evaluate_frames(config, model, variables, frames, log=log,
+                              runtime=runtime or RuntimeOptions.from_env(), examples=examples)
+    kept = results.pop("examples", [])
     note = overlap_note(info)
     if note:  # the train split shares frames with this one, on purpose: every result says so
         results["split_overlap"] = {"note": note, **info["split_overlap"]}
@@ -270,9 +290,13 @@ def evaluate_run(
     plots.plot_mae_by_level(results, out / "mae_by_level.png")
     if results.get("calibration"):
         plots.plot_reliability(results, out / "reliability.png")
+    painted = paint_examples(kept, config.data.classes, out / EXAMPLES)
     t = results.get("timing") or {}
     log(f"\n{config.name} @ step {step}, split {split} ({len(frames)} frames)")
     log(format_table(results, mit_seconds=t.get("mean_seconds_per_image")))
     log(format_distance_comparison(results))
-    log(f"wrote {out / 'results.json'} and plots in {out}")
+    log(f"wrote {out / 'results.json'} and plots in {out}"
+        + (f"; {len(painted)} painted test frames in {out / EXAMPLES}" if painted else ""))
+    results["run"]["out_dir"] = str(out)
+    results["run"]["examples"] = [str(p) for p in painted]
     return results

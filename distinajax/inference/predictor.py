@@ -1,6 +1,7 @@
 """`Predictor`: a restored run for batched inference on images of any size, and the
-JSON records of its detections. The library behind predict.py, which adds the command
-line, file and video handling; `Predictor(workdir).predict(images)` works without it."""
+JSON records of its detections. The library behind predict.py (its files and videos:
+`inference.media`; its command line: `commands.predict`); `Predictor(workdir).predict(images)`
+works without them."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from distinajax.inference.postprocess import to_detections
 from distinajax.inference.program import camera_to_metres, make_decode, make_predict_fn
 from distinajax.nms import resolve_nms
 from distinajax.runs.folder import restore_run
+from distinajax.runtime import RuntimeOptions
 
 
 class Predictor:
@@ -37,7 +39,10 @@ class Predictor:
         max_detections: int = 100,
         batch_size: int | None = None,
         nms: str | None = None,
+        runtime: RuntimeOptions | None = None,
     ):
+        """runtime: how the forward pass compiles (default: the environment's choices,
+        `RuntimeOptions.from_env`)."""
         self.config, model, variables, self.step = restore_run(workdir, checkpoint)
         self.checkpoint = checkpoint
         self.class_names = list(self.config.data.classes)
@@ -51,8 +56,8 @@ class Predictor:
         self._variables = variables
         self.camera_aware = bool(self.config.model.camera_aware)
         self._to_metres = camera_to_metres(self.config)  # None for a plain run
-        self._forward = make_predict_fn(model, self.config.train.xla_scheduler,
-                                        self.config.train.xla_ynnpack)
+        runtime = runtime or RuntimeOptions.from_env()
+        self._forward = make_predict_fn(model, runtime.xla_scheduler, runtime.xla_ynnpack)
         # nms: 'auto' | 'device' | 'host', default the run's eval.nms (distinajax.nms).
         self.nms = resolve_nms(nms or self.config.eval.nms)
         self._decode = make_decode(self.config, nms=self.nms,

@@ -481,7 +481,7 @@ def _measured_rule(g: Geometry) -> Plan:
     if g.cin <= IM2COL_MAX_CIN:
         # The stem on RGB: lax's forward and input gradient, and its strided weight gradient
         # at stride 1 after space-to-depth (21.8 ms against 92-135 ms in every other form,
-        # with the train step's convolutions on XLA's own kernels: train.xla_ynnpack=auto;
+        # with the train step's convolutions on XLA's own kernels: --xla-ynnpack auto;
         # on YNNPACK it is 155 ms, docs/performance.md "The stem's weight gradient").
         # CBAM's 2-channel 7x7 (stride 1): lax's throughout.
         return Plan("xla", "xla", "s2d") if g.strides != (1, 1) else XLA_PLAN

@@ -75,7 +75,8 @@ class DistinaNet(nn.Module):
             dist_head = make_distance_head(
                 cfg.distance_head, a, channels=ch, norm_kind=cfg.norm,
                 bias_init=cfg.distance_bias_init, dtype=dtype, conv_impl=impl,
-                log_scale_init=log_scale_init, name="distance", remat=remat_heads,
+                log_scale_init=log_scale_init, output_scale=cfg.distance_output_scale,
+                name="distance", remat=remat_heads,
             )
         cls, box, dist, log_scale = [], [], [], []
         for key in pyramid:  # heads share weights across levels

@@ -113,15 +113,22 @@ class _DistanceOutput(nn.Module):
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
     log_scale_init: float | None = None  # None: no log-scale output (the paper)
+    # metres per unit of the conv's output (model.distance_output_scale; 1 = the paper). Adam
+    # moves every weight about a learning rate per step, so the output moves `scale` times
+    # faster in metres; the initial output stays bias_init.
+    output_scale: float = 1.0
 
     @nn.compact
     def __call__(self, x: jax.Array) -> DistanceOut:
         d = conv(
             self.num_anchors, 3, name="output", dtype=self.dtype,
             kernel_init=nn.initializers.normal(0.01),
-            bias_init=nn.initializers.constant(self.bias_init), conv_impl=self.conv_impl,
+            bias_init=nn.initializers.constant(self.bias_init / self.output_scale),
+            conv_impl=self.conv_impl,
         )(x)
         d = _flatten(d, 1)[..., 0]
+        if self.output_scale != 1.0:  # the paper's program stays exactly as it was
+            d = d * self.output_scale
         if self.log_scale_init is None:
             return d
         s = conv(
@@ -141,12 +148,13 @@ class BaseConvDistanceHead(nn.Module):
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
     log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
+    output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
         x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
-                               self.log_scale_init, name="head")(x)
+                               self.log_scale_init, self.output_scale, name="head")(x)
 
 
 class BottleneckDistanceHead(nn.Module):
@@ -162,6 +170,7 @@ class BottleneckDistanceHead(nn.Module):
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
     log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
+    output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
@@ -173,7 +182,7 @@ class BottleneckDistanceHead(nn.Module):
                      dtype=self.dtype)(x)
             x = nn.relu(x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
-                               self.log_scale_init, name="head")(x)
+                               self.log_scale_init, self.output_scale, name="head")(x)
 
 
 class CBAM(nn.Module):
@@ -212,6 +221,7 @@ class CBAMDistanceHead(nn.Module):
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
     log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
+    output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
@@ -220,7 +230,7 @@ class CBAMDistanceHead(nn.Module):
                      conv_impl=self.conv_impl)(x)
             x = CBAM(dtype=self.dtype, conv_impl=self.conv_impl, name=f"cbam{i + 1}")(x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
-                               self.log_scale_init, name="head")(x)
+                               self.log_scale_init, self.output_scale, name="head")(x)
 
 
 class DynamicBranchingDistanceHead(nn.Module):
@@ -233,6 +243,7 @@ class DynamicBranchingDistanceHead(nn.Module):
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
     log_scale_init: float | None = None  # _DistanceOutput's; None: no log-scale
+    output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
@@ -249,7 +260,7 @@ class DynamicBranchingDistanceHead(nn.Module):
             gate[:, None, None, 0:1] * local + gate[:, None, None, 1:2] * glob[:, None, None, :]
         )
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
-                               self.log_scale_init, name="head")(mixed)
+                               self.log_scale_init, self.output_scale, name="head")(mixed)
 
 
 def make_distance_head(
@@ -262,6 +273,7 @@ def make_distance_head(
     dtype: Any = jnp.float32,
     conv_impl: str = "xla",
     log_scale_init: float | None = None,
+    output_scale: float = 1.0,
     name: str = "distance_head",
     remat: bool = False,
 ) -> nn.Module:
@@ -269,7 +281,7 @@ def make_distance_head(
     head returns (distance, log_scale), both [B, N] (see _DistanceOutput). `remat`: the
     head recomputes its activations in the backward pass (same parameters)."""
     kw: dict[str, Any] = dict(dtype=dtype, conv_impl=conv_impl, log_scale_init=log_scale_init,
-                              name=name)
+                              output_scale=output_scale, name=name)
     if kind == "bottleneck":
         head_norm = "group" if norm_kind == "group" else "batch"
         cls, args = BottleneckDistanceHead, (num_anchors, channels, head_norm, bias_init)

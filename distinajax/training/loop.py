@@ -56,6 +56,7 @@ from distinajax.runs.checkpoint import Checkpointer
 from distinajax.runs.run_folder import SPLIT_FILES, RunFolder
 from distinajax.runs.run_folder import SUMMARY as SUMMARY_NAME
 from distinajax.runs.state import TrainState, create_train_state
+from distinajax.runtime import RuntimeOptions
 from distinajax.training.logs import MetricsLogger, plot_training_curves
 from distinajax.training.train_step import LOSS_TERMS, make_train_step
 from distinajax.training.workdir import prepare_workdir, truncate_metrics
@@ -157,8 +158,7 @@ def validate(state: TrainState, model, frames, config: Config, loss_fn: Callable
     with process_local():
         check_batch_divides(config.eval.batch_size, "eval.batch_size")
         r = evaluate_frames(config, model, to_process_local(state.variables()), frames,
-                            timing=False,
-                            pinhole=False, loss_fn=loss_fn, steps=steps)
+                            timing=False, pinhole=False, loss_fn=loss_fn, steps=steps)
     out: dict[str, Any] = {f"val/{k}": v for k, v in r["losses"].items()}
     for k, v in (r["nms_free"] or {}).items():
         out[f"val/{k.lower()}" if k in ("MAE", "RMSE", "MRE", "RMSLE") else f"val/{k}"] = v
@@ -179,6 +179,7 @@ def train_and_evaluate(
     distance_loss: str | Callable | None = None,
     log: Callable[[str], None] = print,
     stop_after_steps: int | None = None,
+    runtime: RuntimeOptions | None = None,
 ) -> dict[str, Any]:
     """Trains `config` in `workdir`; returns the final summary (also in summary.json).
 
@@ -186,6 +187,7 @@ def train_and_evaluate(
     move a run already in `workdir` aside instead of refusing. distance_loss: overrides
     config.loss.distance_loss with any callable `(pred, target) -> elementwise loss`.
     stop_after_steps: end the process-local loop early (tests simulate an interruption).
+    runtime: how the steps compile (default: the environment's, `RuntimeOptions.from_env`).
     SIGINT stops after the current step with a checkpoint (TrainingInterrupted).
     """
     maybe_initialize_distributed()  # before process_index() below touches a device
@@ -196,7 +198,7 @@ def train_and_evaluate(
     lock = folder.lock(log) if is_main_process() else contextlib.nullcontext()
     with lock:
         run = setup_run(config, workdir, resume=resume, overwrite=overwrite,
-                        distance_loss=distance_loss, log=log)
+                        distance_loss=distance_loss, log=log, runtime=runtime)
         try:
             start_step = restore_run_state(run) if resume else 0
             finished = _finished_summary(run, start_step) if resume else None
@@ -284,7 +286,8 @@ class Run:
 
 
 def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overwrite: bool,
-              distance_loss: str | Callable | None, log: Callable[[str], None]) -> Run:
+              distance_loss: str | Callable | None, log: Callable[[str], None],
+              runtime: RuntimeOptions | None = None) -> Run:
     """Config, data, model, initial state, jitted steps, checkpointer and data iterator.
     Everything that can fail on the config alone fails first, before data or compile time;
     config.json is written once data, model and loss have loaded. A new run that fails
@@ -295,7 +298,8 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
     before = {n for n in SPLIT_FILES if (folder.path / n).exists()}
     try:
         return _setup_run(config, workdir, resume=resume, overwrite=overwrite,
-                          distance_loss=distance_loss, log=log)
+                          distance_loss=distance_loss, log=log,
+                          runtime=runtime or RuntimeOptions.from_env())
     except BaseException:
         if fresh and is_main_process() and not folder.config.exists():
             for name in SPLIT_FILES:
@@ -305,7 +309,8 @@ def setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overw
 
 
 def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, overwrite: bool,
-               distance_loss: str | Callable | None, log: Callable[[str], None]) -> Run:
+               distance_loss: str | Callable | None, log: Callable[[str], None],
+               runtime: RuntimeOptions) -> Run:
     maybe_initialize_distributed()
     main = is_main_process()
     if not main:
@@ -373,8 +378,8 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
                                  Matcher.from_config(config.anchors),
                                  skip_nonfinite=tc.skip_nonfinite,
                                  to_metres=camera_to_metres(config),
-                                 xla_scheduler=tc.xla_scheduler,
-                                 xla_ynnpack=tc.xla_ynnpack)
+                                 xla_scheduler=runtime.xla_scheduler,
+                                 xla_ynnpack=runtime.xla_ynnpack)
     mode = config_lib.metric_mode(tc.early_stop_metric, tc.early_stop_mode)
     dataset = pipeline.build_train_dataset(
         train_frames, config.data, seed=run_seed, batch_size=tc.batch_size // jax.process_count(),
@@ -383,7 +388,7 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
     return Run(
         config=config, workdir=workdir, log=log, main=main, model=model, state=state,
         mesh=mesh, loss_fn=loss_fn, train_step=train_step,
-        eval_steps=make_evaluation_steps(config, model, loss_fn),
+        eval_steps=make_evaluation_steps(config, model, loss_fn, runtime),
         train_frames=train_frames, val_frames=val_frames,
         ckpt=Checkpointer(RunFolder(workdir).checkpoints, metric=tc.early_stop_metric, mode=mode,
                           keep_latest=max(tc.max_to_keep, 1) + 1),
@@ -584,8 +589,7 @@ def _record_conv_plans(run: Run, announce: bool = False) -> None:
 def _validate_and_save(run: Run, step: int, tlog: _TrainLog) -> dict[str, Any]:
     tc = run.config.train
     tv = time.time()
-    val = validate(run.state, run.model, run.val_frames, run.config, run.loss_fn,
-                   run.eval_steps)
+    val = validate(run.state, run.model, run.val_frames, run.config, run.loss_fn, run.eval_steps)
     val["val/seconds"] = time.time() - tv
     if tc.early_stop_metric not in val:
         raise ConfigError(
@@ -598,14 +602,10 @@ def _validate_and_save(run: Run, step: int, tlog: _TrainLog) -> dict[str, Any]:
 def write_summary(run: Run, result: LoopResult) -> dict[str, Any]:
     """summary.json (atomically) and the training curves; -> the summary."""
     summary = {
-        "config": run.config.name,
-        "steps": result.step,
-        "total_steps": run.total_steps,
-        "stopped_early": result.stopped_early,
-        "best": run.stopper.state(),
-        "skipped_steps": run.skipped,
-        "init_seconds": run.init_seconds,
-        "compile_seconds": result.compile_seconds,
+        "config": run.config.name, "steps": result.step,
+        "total_steps": run.total_steps, "stopped_early": result.stopped_early,
+        "best": run.stopper.state(), "skipped_steps": run.skipped,
+        "init_seconds": run.init_seconds, "compile_seconds": result.compile_seconds,
         "last_validation": result.last_validation,
         "devices": [str(d) for d in jax.devices()],
     }

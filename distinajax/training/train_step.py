@@ -50,10 +50,10 @@ def make_train_step(
     outputs with the batch's `focal` [B] before the loss (so the loss is in metres); None
     for a plain model (the outputs go to the loss untouched).
 
-    xla_scheduler: config.XLA_SCHEDULERS, the CPU compiler's operation order
-    (`distinajax.memory.xla_scheduler_options`; "auto": memory-optimised on CPU).
-    xla_ynnpack: config.XLA_YNNPACK, whether the CPU backend's kernels are YNNPACK's
-    (`distinajax.xla_options`; "auto": XLA's default for a train step).
+    xla_scheduler: runtime.XLA_SCHEDULERS (--xla-scheduler), the CPU compiler's operation
+    order (`distinajax.memory.xla_scheduler_options`; "auto": memory-optimised on CPU).
+    xla_ynnpack: runtime.XLA_YNNPACK (--xla-ynnpack), whether the CPU backend's kernels are
+    YNNPACK's (`distinajax.xla_options`; "auto": the convolutions on XLA's own).
 
     Returned metrics: loss, cls, box, distance (0 for a model without a distance output,
     `model.variant=retinanet`), num_pos, grad_norm, learning_rate, and

@@ -19,15 +19,14 @@ class RunExistsError(UsageError, RuntimeError):
 
 
 # Fields that may differ between a run's config.json and the config given with --resume:
-# they change how long or how verbosely the run goes on, or how its steps are compiled
-# (train.xla_scheduler: the same numbers, bit for bit; train.xla_ynnpack: the same to float32
-# round-off), not what it trains. Changing the
-# length recomputes the learning-rate schedule for the new total (logged). Not
+# they change how long or how verbosely the run goes on, not what it trains (how its steps
+# compile is no config field: distinajax.runtime's flags may change on any resume). Changing
+# the length recomputes the learning-rate schedule for the new total (logged). Not
 # `data.workers`: grain's iterator state is laid out per worker (a 2-worker state does not
 # restore into a 0-worker iterator), so the data position needs the same worker count.
 SAFE_ON_RESUME = (
     "train.epochs", "train.max_steps", "train.patience", "train.progress", "train.log_every",
-    "train.xla_scheduler", "train.xla_ynnpack", "data.worker_buffer", "eval.batch_size", "eval.nms",
+    "data.worker_buffer", "eval.batch_size", "eval.nms",
     "data.allow_split_overlap",  # a run of before trained on shared frames: say so, go on
 )
 

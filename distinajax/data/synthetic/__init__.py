@@ -36,14 +36,14 @@ Modules, each using only those above it:
     cli         the command line (`python -m distinajax.data.synthetic`)
 
 Python API:
-    generate(out_dir, frames, seed=16, layouts_csv=None, workers=0, camera=KITTI_CAMERA)
-        -> stats dict
+    generate(out_dir, frames, seed=16, layouts_csv=None, workers=0, camera=KITTI_CAMERA,
+             mix="kitti") -> stats dict    # mix: MIXES, "quickstart" for the quickstart
     is_complete(out_dir, frames, seed=16, layouts_csv=None, camera=KITTI_CAMERA) -> bool
     check_output_folder(out_dir) -> files it wrote earlier; ForeignFolderError otherwise
     render_frame(seed, index, layout=None, camera=KITTI_CAMERA)
         -> (image [H, W, 3] BGR ([375, 1242, 3] for KITTI's camera), labels, objects)
     Camera(focal, cx, cy, height, width); KITTI_CAMERA.scaled(0.6): focal x0.6
-    sample_layout(seed, index) -> (scene, objects)     # the layout of a frame, no rendering
+    sample_layout(seed, index, mix=KITTI_MIX) -> (scene, objects)  # no rendering
     load_kitti_layouts(csv_path) -> [(filename, objects)]
     box_corners(h, w, l, x, y, z, ry) / project(points) / observation_angle(ry, x, z)
 """
@@ -95,10 +95,15 @@ from distinajax.data.synthetic.layout import (
     CLASS_DIMS,
     COUNT_HIST,
     EGO_BOX,
+    KITTI_MIX,
+    MIXES,
+    QUICKSTART_MIX,
     Z_QUANTILES,
+    ObjectMix,
     dress,
     fit_road,
     load_kitti_layouts,
+    object_mix,
     sample_layout,
     sample_objects,
     sample_scene,
@@ -121,16 +126,20 @@ __all__ = [
     "IMAGE_H",
     "IMAGE_W",
     "KITTI_CAMERA",
+    "KITTI_MIX",
     "MANIFEST",
     "MIN_BOX_HEIGHT",
     "MIN_DEPTH",
     "MIN_VISIBLE",
+    "MIXES",
     "P2",
     "PNG_PARAMS",
+    "QUICKSTART_MIX",
     "Z_NEAR",
     "Z_QUANTILES",
     "ForeignFolderError",
     "Label",
+    "ObjectMix",
     "Scene",
     "SceneObject",
     "Camera",
@@ -147,6 +156,7 @@ __all__ = [
     "label_objects",
     "load_kitti_layouts",
     "main",
+    "object_mix",
     "observation_angle",
     "owned_files",
     "project",

@@ -1,8 +1,9 @@
-"""python -m distinajax.data.synthetic: see `distinajax.data.synthetic.cli`."""
+"""`python -m distinajax.data.synthetic`: the command line is distinajax.commands.synthetic
+(this entry point imports that top layer, and nothing imports it)."""
 
 import sys
 
-from distinajax.data.synthetic.cli import main
+from distinajax.commands.synthetic import main
 
 if __name__ == "__main__":
     sys.exit(main())

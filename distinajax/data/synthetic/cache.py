@@ -24,11 +24,11 @@ import numpy as np
 from distinajax.data.records import DatasetError
 from distinajax.data.splits import make_split, write_split
 from distinajax.data.synthetic.camera import KITTI, Camera, calib_text
-from distinajax.data.synthetic.layout import load_kitti_layouts
+from distinajax.data.synthetic.layout import load_kitti_layouts, object_mix
 from distinajax.data.synthetic.render import render_frame
 from distinajax.data.synthetic.scene import SceneObject
 
-GENERATOR_VERSION = 1  # bump when the rendering changes: older caches are then regenerated
+GENERATOR_VERSION = 2  # bump when frames or labels change: older caches are then regenerated
 MANIFEST = "synthetic.json"
 GENERATOR = "distinajax.data.synthetic"  # the manifest's mark of who wrote the folder
 
@@ -45,8 +45,8 @@ def frame_id(index: int) -> str:
 
 
 def _write_frame(out: Path, seed: int, index: int, layout: Sequence[SceneObject] | None,
-                 camera: Camera = KITTI) -> dict[str, Any]:  # fmt: skip
-    image, labels, _ = render_frame(seed, index, layout, camera)
+                 camera: Camera = KITTI, mix: str = "kitti") -> dict[str, Any]:  # fmt: skip
+    image, labels, _ = render_frame(seed, index, layout, camera, object_mix(mix))
     fid = frame_id(index)
     ok, png = cv2.imencode(".png", image, PNG_PARAMS)
     if not ok:
@@ -61,16 +61,17 @@ def _write_frame(out: Path, seed: int, index: int, layout: Sequence[SceneObject]
     }
 
 
-def _write_chunk(args: tuple[str, int, list[int], list | None, Camera]
+def _write_chunk(args: tuple[str, int, list[int], list | None, Camera, str]
                  ) -> list[dict[str, Any]]:  # fmt: skip
-    out, seed, indices, layouts, camera = args
+    out, seed, indices, layouts, camera, mix = args
     cv2.setNumThreads(1)
-    return [_write_frame(Path(out), seed, i, None if layouts is None else layouts[j], camera)
+    return [_write_frame(Path(out), seed, i, None if layouts is None else layouts[j], camera,
+                         mix)
             for j, i in enumerate(indices)]  # fmt: skip
 
 
 def _manifest_key(frames: int, seed: int, layouts_csv: str | Path | None,
-                  camera: Camera = KITTI) -> dict[str, Any]:  # fmt: skip
+                  camera: Camera = KITTI, mix: str = "kitti") -> dict[str, Any]:  # fmt: skip
     key: dict[str, Any] = {"generator_version": GENERATOR_VERSION, "frames": int(frames),
                            "seed": int(seed), "layouts_csv": None}  # fmt: skip
     if layouts_csv is not None:
@@ -79,6 +80,9 @@ def _manifest_key(frames: int, seed: int, layouts_csv: str | Path | None,
     if not camera.is_kitti:  # KITTI's camera keeps the key of sets made before cameras
         key["camera"] = {"focal": camera.focal, "cx": camera.cx, "cy": camera.cy,
                          "height": camera.height, "width": camera.width}
+    if mix != "kitti":  # KITTI's mix keeps the key of sets made before mixes
+        object_mix(mix)  # an unknown name fails here, before anything is compared or written
+        key["mix"] = mix
     return key
 
 
@@ -95,12 +99,13 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any] | None:
 
 
 def is_complete(out_dir: str | Path, frames: int, seed: int = 16,
-                layouts_csv: str | Path | None = None, camera: Camera = KITTI) -> bool:  # fmt: skip
+                layouts_csv: str | Path | None = None, camera: Camera = KITTI,
+                mix: str = "kitti") -> bool:  # fmt: skip
     """True when out_dir holds a finished set made with these settings (a generation in
     progress, or one interrupted, has a manifest with "complete": false)."""
     manifest = read_manifest(out_dir)
     if manifest is None or manifest.get("key") != _manifest_key(frames, seed, layouts_csv,
-                                                                 camera):
+                                                                 camera, mix):
         return False
     if manifest.get("complete", True) is not True:  # manifests before v2 were written last
         return False
@@ -196,11 +201,14 @@ def generate(
     overwrite: bool = False,
     log: Callable[[str], None] | None = None,
     camera: Camera = KITTI,
+    mix: str = "kitti",
 ) -> dict[str, Any]:
     """Writes a KITTI-layout set of `frames` synthetic frames into out_dir; returns stats.
 
     camera: renders through another camera (focal length, principal point, image size; the
     calib files hold its P2); the scenes stay those of `seed` (camera.py).
+    mix: the name of the object mix (`layout.MIXES`: "kitti", "quickstart"); ignored for the
+    objects of `layouts_csv`.
 
     Idempotent: when out_dir already holds a complete set with the same settings (see
     `is_complete`) nothing is rendered and the stored stats come back with "cached": True.
@@ -217,7 +225,7 @@ def generate(
     out = Path(out_dir)
     if frames < 1:
         raise ValueError(f"frames={frames} must be >= 1")
-    if not overwrite and is_complete(out, frames, seed, layouts_csv, camera):
+    if not overwrite and is_complete(out, frames, seed, layouts_csv, camera, mix):
         stats = dict(read_manifest(out)["stats"])
         stats["cached"] = True
         return stats
@@ -230,7 +238,7 @@ def generate(
         picked = [groups[i % len(groups)] for i in range(frames)]
         sources = [name for name, _ in picked]
         layouts = [objs for _, objs in picked]
-    key = _manifest_key(frames, seed, layouts_csv, camera)
+    key = _manifest_key(frames, seed, layouts_csv, camera, mix)
     files = frame_files(frames)
     out.mkdir(parents=True, exist_ok=True)
     _write_manifest(out, {"generator": GENERATOR, "complete": False, "key": key,
@@ -245,7 +253,7 @@ def generate(
 
         chunk = max(1, min(16, frames // (4 * workers) or 1))
         tasks = [(str(out), seed, indices[i : i + chunk],
-                  None if layouts is None else layouts[i : i + chunk], camera)
+                  None if layouts is None else layouts[i : i + chunk], camera, mix)
                  for i in range(0, frames, chunk)]  # fmt: skip
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             for res in pool.map(_write_chunk, tasks):
@@ -255,7 +263,7 @@ def generate(
     else:
         for i in indices:
             results.append(_write_frame(out, seed, i, None if layouts is None else layouts[i],
-                                        camera))
+                                        camera, mix))
             if log and (i + 1) % 100 == 0:
                 log(f"  {i + 1}/{frames} frames")
     seconds = time.perf_counter() - start

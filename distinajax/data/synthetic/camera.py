@@ -151,3 +151,34 @@ def calib_text(camera: Camera | None = None) -> str:
     calib = CALIB if camera is None or camera.is_kitti else camera.calib()
     lines = [f"{k}: " + " ".join(f"{float(v):.12e}" for v in vals) for k, vals in calib.items()]
     return "\n".join(lines) + "\n\n"
+
+
+def camera_from_args(focal: float | None = None, focal_scale: float | None = None,
+                     principal_point: str | None = None, image_size: str | None = None
+                     ) -> Camera:  # fmt: skip
+    """The Camera of the generator's camera options (`python -m distinajax.data.synthetic`
+    --focal, --focal-scale, --principal-point CX,CY, --image-size HxW; None: KITTI's
+    value). Raises ValueError naming the option and the expected form."""
+    values: dict = {}
+    if focal is not None:
+        values["focal"] = float(focal)
+    if focal_scale is not None:
+        if not focal_scale > 0:
+            raise ValueError(f"--focal-scale {focal_scale}: must be > 0")
+        values["focal"] = KITTI.focal * float(focal_scale)
+    if principal_point is not None:
+        try:
+            values["cx"], values["cy"] = (float(v) for v in principal_point.split(","))
+        except ValueError:
+            raise ValueError(f"--principal-point {principal_point!r}: expected CX,CY in "
+                             "pixels, e.g. 609.5,172.9") from None
+    if image_size is not None:
+        try:
+            values["height"], values["width"] = (int(v) for v in image_size.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--image-size {image_size!r}: expected HxW in pixels, e.g. "
+                             "375x1242") from None
+    try:
+        return Camera(**{**dataclasses.asdict(KITTI), **values})
+    except ValueError as e:
+        raise ValueError(f"camera options: {e}") from None

@@ -108,6 +108,8 @@ def label_objects(objects: Sequence[SceneObject], all_ops: Sequence[Sequence[_Op
             continue  # entirely hidden or outside the frame: no label, as in KITTI
         cols = np.flatnonzero(vis.any(0))
         rows = np.flatnonzero(vis.any(1))
+        if cols[-1] == cols[0] or rows[-1] == rows[0]:
+            continue  # a sliver one pixel wide or high: a box of no area, not labelled
         box = (float(x0 + cols[0]), float(y0 + rows[0]), float(x0 + cols[-1]),
                float(y0 + rows[-1]))  # fmt: skip
         labels.append(_label(o, k, box, min(1.0, n_vis / n_own), _box_truncation(o, camera)))

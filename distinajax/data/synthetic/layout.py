@@ -58,6 +58,42 @@ COUNT_HIST = (0, 988, 940, 857, 831, 792, 659, 544, 411, 379, 271, 218, 152, 126
 EGO_BOX = (-1.1, 1.1, -5.0, 2.0)  # x0 x1 z0 z1 of the camera car; objects keep out of it
 
 
+@dataclasses.dataclass(frozen=True)
+class ObjectMix:
+    """What the objects of sampled layouts are: class shares, distances and counts.
+
+    class_counts: relative frequency per class; z_quantiles: (percent, metres) pairs that the
+    distance of an object is interpolated from; count_hist: how many frames hold 0, 1, ...
+    objects (relative). Scenes (road, look) are sampled the same way for every mix.
+    """
+
+    name: str
+    class_counts: dict[str, float]
+    z_quantiles: tuple[tuple[float, float], ...]
+    count_hist: tuple[float, ...]
+
+
+# KITTI's statistics: the default, and the mix of every set made before mixes existed.
+KITTI_MIX = ObjectMix("kitti", CLASS_COUNTS, Z_QUANTILES, COUNT_HIST)
+# The quickstart's scenes: KITTI's three benchmark classes in even shares, at 4-32 m (at a
+# 160x512 canvas a pedestrian there is 16-130 px tall), 3-8 objects a frame. A detector
+# trained from scratch for minutes on a CPU learns these; KITTI's long tail of rare classes
+# and 12-px far objects needs ImageNet weights and hours.
+QUICKSTART_MIX = ObjectMix(
+    "quickstart", {"Car": 4.0, "Pedestrian": 3.0, "Cyclist": 3.0}, ((0, 4.0), (100, 32.0)),
+    (0, 0, 0, 1, 1, 1, 1, 1, 1),
+)  # fmt: skip
+MIXES = {m.name: m for m in (KITTI_MIX, QUICKSTART_MIX)}
+
+
+def object_mix(name: str) -> ObjectMix:
+    """The named mix; a ValueError lists the known ones."""
+    try:
+        return MIXES[name]
+    except KeyError:
+        raise ValueError(f"unknown object mix {name!r}; choose one of {sorted(MIXES)}") from None
+
+
 def _jitter(rng: np.random.Generator, base: Sequence[float], amount: float) -> np.ndarray:
     return np.clip(np.asarray(base, np.float64) + rng.uniform(-amount, amount, 3), 0, 255)
 
@@ -172,8 +208,8 @@ def _sample_dims(rng: np.random.Generator, cls: str) -> np.ndarray:
     return np.clip(mean + std * np.clip(rng.standard_normal(3), -2.0, 2.0), lo, hi)
 
 
-def _sample_z(rng: np.random.Generator) -> float:
-    q, z = np.asarray(Z_QUANTILES).T
+def _sample_z(rng: np.random.Generator, mix: ObjectMix = KITTI_MIX) -> float:
+    q, z = np.asarray(mix.z_quantiles, np.float64).T
     return float(np.interp(rng.uniform(0, 100), q, z))
 
 
@@ -241,17 +277,19 @@ def _slot(rng: np.random.Generator, scene: Scene, slot: str, cls: str, z: float
     raise ValueError(slot)
 
 
-def sample_objects(rng: np.random.Generator, scene: Scene) -> list[SceneObject]:
-    """A KITTI-like layout: count, classes, sizes and distances drawn from KITTI's statistics,
-    positions in lanes, parking lanes and sidewalks, no two footprints overlapping.
+def sample_objects(rng: np.random.Generator, scene: Scene,
+                   mix: ObjectMix = KITTI_MIX) -> list[SceneObject]:  # fmt: skip
+    """A KITTI-like layout: count, classes, sizes and distances drawn from the mix (KITTI's
+    statistics by default), positions in lanes, parking lanes and sidewalks, no two
+    footprints overlapping.
 
     Values are rounded to the label precision (0.01) before rendering, so the labels describe
     the rendered geometry exactly.
     """
-    counts = np.asarray(COUNT_HIST, np.float64)
+    counts = np.asarray(mix.count_hist, np.float64)
     n = int(rng.choice(len(counts), p=counts / counts.sum()))
-    names = list(CLASS_COUNTS)
-    class_p = np.asarray([CLASS_COUNTS[c] for c in names], np.float64)
+    names = list(mix.class_counts)
+    class_p = np.asarray([mix.class_counts[c] for c in names], np.float64)
     class_p /= class_p.sum()
     ego = np.array([[EGO_BOX[0], EGO_BOX[2]], [EGO_BOX[1], EGO_BOX[2]],
                     [EGO_BOX[1], EGO_BOX[3]], [EGO_BOX[0], EGO_BOX[3]]])  # fmt: skip
@@ -263,10 +301,10 @@ def sample_objects(rng: np.random.Generator, scene: Scene) -> list[SceneObject]:
         h, w, l = _sample_dims(rng, cls)  # noqa: E741
         slots, weights = zip(*_CLASS_SLOTS[cls], strict=True)
         wp = np.asarray(weights) / sum(weights)
-        z = _sample_z(rng)
+        z = _sample_z(rng, mix)
         for attempt in range(24):
             if attempt and attempt % 6 == 0:
-                z = _sample_z(rng)  # this depth has no free slot: try another one
+                z = _sample_z(rng, mix)  # this depth has no free slot: try another one
             pos = _slot(rng, scene, slots[int(rng.choice(len(slots), p=wp))], cls, z)
             if pos is None:
                 continue
@@ -326,14 +364,15 @@ def _hidden(box: np.ndarray, z: float, others: Sequence[tuple[np.ndarray, float]
     return False
 
 
-def sample_layout(seed: int, index: int) -> tuple[Scene, list[SceneObject]]:
+def sample_layout(seed: int, index: int, mix: ObjectMix = KITTI_MIX
+                  ) -> tuple[Scene, list[SceneObject]]:  # fmt: skip
     """The scene and objects of frame `index` of a generated set, without rendering.
 
     Draws from the same generator, in the same order, as `render_frame(seed, index)`.
     """
     rng = np.random.default_rng([seed, index])
     scene = sample_scene(rng)
-    return scene, sample_objects(rng, scene)
+    return scene, sample_objects(rng, scene, mix)
 
 
 def load_kitti_layouts(csv_path: str | Path) -> list[tuple[str, list[SceneObject]]]:

@@ -30,7 +30,14 @@ from distinajax.data.synthetic.camera import (
 )
 from distinajax.data.synthetic.draw import _circle, _fix, _hexa_ops, _line, _Op, _replay, _Shader
 from distinajax.data.synthetic.labels import Label, label_objects
-from distinajax.data.synthetic.layout import dress, fit_road, sample_objects, sample_scene
+from distinajax.data.synthetic.layout import (
+    KITTI_MIX,
+    ObjectMix,
+    dress,
+    fit_road,
+    sample_objects,
+    sample_scene,
+)
 from distinajax.data.synthetic.parts import _BUILDERS, _Ball, _Disc, _Hexa, _Rod
 from distinajax.data.synthetic.scene import Color, Scene, SceneObject, _in_front
 
@@ -174,18 +181,19 @@ def render_scene(scene: Scene, objects: Sequence[SceneObject], rng: np.random.Ge
 
 
 def render_frame(seed: int, index: int, layout: Sequence[SceneObject] | None = None,
-                 camera: Camera = KITTI
+                 camera: Camera = KITTI, mix: ObjectMix = KITTI_MIX
                  ) -> tuple[np.ndarray, list[Label], list[SceneObject]]:  # fmt: skip
     """Frame `index` of the set made with `seed`: (image, labels, objects), rendered
     through `camera` (the scene and its objects do not depend on it).
 
     layout: objects (e.g. from `load_kitti_layouts`) to render instead of sampled ones; they
     are dressed with colours from the frame's generator, on a straight road.
+    mix: the classes, distances and counts of sampled objects (KITTI's by default).
     """
     rng = np.random.default_rng([seed, index])
     if layout is None:
         scene = sample_scene(rng)
-        objects = sample_objects(rng, scene)
+        objects = sample_objects(rng, scene, mix)
     else:
         scene = fit_road(sample_scene(rng, straight=True), layout)
         objects = [dress(rng, o) for o in layout]

@@ -21,7 +21,7 @@ import pytest
 from pth_files import write_pth
 
 from distinajax import config as config_lib
-from distinajax import convert
+from distinajax.commands import convert
 from distinajax.interop import weights
 from distinajax.interop.errors import WeightDownloadError, WeightFileError
 from distinajax.interop.torch_import import load_state_dict, model_variables

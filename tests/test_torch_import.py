@@ -750,7 +750,7 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
     """convert -> run folder restore_run can read -> training-time init from it."""
     from safetensors.numpy import save_file
 
-    from distinajax import convert
+    from distinajax.commands import convert
     from distinajax.runs.folder import restore_run
 
     cfg, abstract, sd, _ = narrow
@@ -808,7 +808,7 @@ def test_cli_converts_to_a_run_folder(narrow, tmp_path):
 
 def test_convert_refuses_a_folder_holding_the_users_files(tmp_path, capsys):
     """Before, `convert --out DIR` replaced the user's own DIR/config.json, exit 0."""
-    from distinajax import convert
+    from distinajax.commands import convert
 
     imagenet = random_state_dict(tv_resnet_shapes(18), np.random.default_rng(17))
     src = write_pth(tmp_path / "resnet18-imagenet.pth", imagenet)
@@ -830,7 +830,7 @@ def test_convert_refuses_a_folder_holding_the_users_files(tmp_path, capsys):
 def test_cli_takes_an_imagenet_checkpoint_without_backbone_only(narrow, tmp_path):
     """A backbone-only .pth: the ResNet is imported, the rest starts fresh, no flag needed;
     `--mode full` still refuses it with the hint."""
-    from distinajax import convert
+    from distinajax.commands import convert
     from distinajax.runs.folder import restore_run
 
     imagenet = random_state_dict(tv_resnet_shapes(18), np.random.default_rng(17))

@@ -1,5 +1,7 @@
-"""KITTI's easy / moderate / hard levels beside the paper protocol: the GT filter, the
-devkit's ignore rules on hand-built cases, the output, and the counts on real frames."""
+"""KITTI's easy / moderate / hard levels beside the paper protocol (evaluation/voc_matching.py's
+KITTI_LEVELS, through the evaluator and the printed table): the GT filter, the devkit's
+ignore rules on hand-built cases, the output, and the counts on real frames. The VOC rule
+itself is tested in test_metrics.py."""
 
 from __future__ import annotations
 

@@ -15,6 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from distinajax.commands.data import main
 from distinajax.config import KITTI_CLASSES
 from distinajax.data import (
     DataFormatError,
@@ -25,7 +26,6 @@ from distinajax.data import (
     read_image_size,
     read_kitti,
 )
-from distinajax.data.__main__ import main
 from distinajax.data.kitti import LABEL_FIELDS
 
 PROJECT = Path(__file__).resolve().parents[1]
