@@ -235,7 +235,11 @@ def test_every_visible_object_is_labelled_and_small_ones_are_dontcare():
         ids: list[np.ndarray] = []
         image, labels = syn.render_scene(scene, layout, rng, ids_out=ids)
         visible = set(np.unique(ids[0]).tolist()) - {0}
-        assert {lab.index + 1 for lab in labels} == visible
+
+        # a sliver one pixel wide or high is a box of no area: not labelled
+        masks = {k: ids[0] == k for k in visible}
+        slivers = {k for k, m in masks.items() if m.any(0).sum() == 1 or m.any(1).sum() == 1}
+        assert {lab.index + 1 for lab in labels} == visible - slivers
         for lab in labels:
             x1, y1, x2, y2 = lab.box
             mask = ids[0] == lab.index + 1
@@ -280,6 +284,32 @@ def test_layout_statistics_follow_kitti():
         for i in range(len(prints)):
             for j in range(i):
                 assert syn.scene._separating_axis(prints[i], prints[j]) is not None
+
+
+def test_quickstart_mix_holds_its_classes_distances_and_counts_and_kitti_s_is_unchanged(
+        tmp_path):
+    layouts = [syn.sample_layout(SEED, i, syn.QUICKSTART_MIX)[1] for i in range(100)]
+    counts = np.array([len(objs) for objs in layouts])
+    z = np.array([o.z for objs in layouts for o in objs])
+    classes = collections.Counter(o.cls for objs in layouts for o in objs)
+    assert set(classes) == {"Car", "Pedestrian", "Cyclist"}, classes
+    assert min(classes.values()) / sum(classes.values()) > 0.2  # even shares, not KITTI's
+    assert z.min() >= 4.0 and z.max() <= 32.0 and counts.max() <= 8
+    assert counts.mean() > 4.0  # 3-8 drawn; a crowded road may leave one out
+    # The scenes (road, look) are those of KITTI's mix: only the objects differ.
+    scene_q = syn.sample_layout(SEED, 3, syn.QUICKSTART_MIX)[0]
+    scene_k = syn.sample_layout(SEED, 3)[0]
+    assert scene_q.kind == scene_k.kind and scene_q.lane_w == scene_k.lane_w
+    # A set made with one mix is not the other's: its manifest key names the mix, and a
+    # KITTI-mix set keeps the key it had before mixes existed (no "mix" entry).
+    syn.generate(tmp_path / "q", frames=2, seed=SEED, mix="quickstart")
+    syn.generate(tmp_path / "k", frames=2, seed=SEED)
+    assert syn.read_manifest(tmp_path / "q")["key"]["mix"] == "quickstart"
+    assert "mix" not in syn.read_manifest(tmp_path / "k")["key"]
+    assert not syn.is_complete(tmp_path / "q", frames=2, seed=SEED)
+    assert syn.is_complete(tmp_path / "q", frames=2, seed=SEED, mix="quickstart")
+    with pytest.raises(ValueError, match="unknown object mix 'nope'"):
+        syn.generate(tmp_path / "x", frames=2, seed=SEED, mix="nope")
 
 
 # ---------------------------------------------------------------------------------------------
