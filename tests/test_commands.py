@@ -12,6 +12,7 @@ import logging
 from pathlib import Path
 
 import pytest
+from cli_helpers import one_error_line as _one_error_line
 
 from distinajax import config as config_lib
 from distinajax import runtime as runtime_lib
@@ -26,14 +27,6 @@ from distinajax.commands.sweep import build_parser as sweep_parser
 from distinajax.commands.train import build_parser as train_parser
 from distinajax.commands.train import train_main
 from distinajax.runtime import RuntimeOptionError, RuntimeOptions
-
-
-def _one_error_line(capsys) -> str:
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    return lines[0]
 
 
 def _actions(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
