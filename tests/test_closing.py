@@ -44,3 +44,12 @@ def test_summary_without_test_evaluation_says_so(tmp_path):
                            None, 75.0)
     assert "skipped (--no-eval)" in text and "1 min 15 s" in text
     assert "Car, Pedestrian, Cyclist" in text and "kept step 4" in text
+
+
+def test_summary_of_a_run_tested_on_its_training_frames_says_so(tmp_path):
+    cfg = config_lib.load_preset("quickstart")
+    results = {"mAP": 0.9, "per_class": {}, "run": {"frames": 30},
+               "split_overlap": {"note": "note: the train split also holds ..."}}
+    text = closing_summary(cfg, tmp_path, {"steps": 5, "best": {}}, results)
+    assert "30 frames training also used (data.allow_split_overlap)" in text
+    assert "not used in training" not in text

@@ -83,11 +83,11 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
         ) from e
     # Two processes where the set is large enough to repay starting them; the frames do not
     # depend on the worker count.
-    workers = min(2, os.cpu_count() or 1) if frames >= 100 else 1
+    workers = 2 if frames >= 100 and (os.cpu_count() or 1) >= 2 else 0  # 0: this process
     log(f"generating {frames} synthetic KITTI-format frames ({mix} objects) into {root} "
-        f"(seed {seed}, {workers} process{'es' if workers > 1 else ''}; done once, then reused)")
-    stats = synthetic.generate(root, frames=frames, seed=seed, mix=mix,
-                               workers=workers if workers > 1 else 0)
+        f"(seed {seed}, {max(workers, 1)} process{'es' if workers else ''}; done once, then "
+        "reused)")
+    stats = synthetic.generate(root, frames=frames, seed=seed, mix=mix, workers=workers)
     fps = stats.get("frames_per_second")
     if fps:
         log(f"generated at {fps:.1f} frames/s")

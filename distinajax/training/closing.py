@@ -79,8 +79,12 @@ def closing_summary(config: Config, workdir: str | Path, summary: dict[str, Any]
                         if p.get("has_gt"))  # fmt: skip
         pooled = results.get("distance", {}).get("pooled", {})
         prior = (results.get("pinhole_baseline") or {}).get("distance", {}).get("pooled", {})
+        # a run that allows the split overlap (e.g. fitting 30 frames) was tested on frames
+        # it trained on: the summary says so instead of "not used in training"
+        seen = ("frames training also used (data.allow_split_overlap)"
+                if results.get("split_overlap") else "frames not used in training")
         lines += [
-            f"Test ({info.get('frames', '?')} frames not used in training): mAP "
+            f"Test ({info.get('frames', '?')} {seen}): mAP "
             f"{_fmt(results.get('mAP'))} at IoU 0.5 ({aps})",
             f"  distance MAE {_fmt(pooled.get('MAE'), '.2f')} m on {pooled.get('count', 0)} "
             f"matched detections; the pinhole prior f*H_class/h_box on the same detections: "
