@@ -132,6 +132,11 @@ class ModelConfig:
     # moves about a learning rate per step, so a scale of 10 lets the output cover a 5-90 m
     # range ten times sooner; the initial output is distance_bias_init either way.
     distance_output_scale: float = 1.0
+    # The distance output at pyramid level l is multiplied by this ** (lowest level - l)
+    # (1: the paper). The heads share their weights across levels, so they see an object
+    # and one twice its size in pixels (one level up, half as far away) alike; 2 gives the
+    # pinhole camera's 1 / size between levels and leaves the heads the rest to learn.
+    distance_level_factor: float = 1.0
     # "imagenet" (torchvision's published weights for `depth`, fetched and cached), a
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
     backbone_weights: str = ""
@@ -186,6 +191,11 @@ class ModelConfig:
                 f"model.distance_output_scale={self.distance_output_scale} scales the separate "
                 f"distance head's output, which model.variant={self.variant} has not; set "
                 "model.variant=distinanet or model.distance_output_scale=1")
+        if self.distance_level_factor != 1.0 and self.variant == "retinanet":
+            raise ConfigError(
+                f"model.distance_level_factor={self.distance_level_factor} scales distances, "
+                "which model.variant=retinanet does not predict; set model.variant=distinanet "
+                "or bboxext, or model.distance_level_factor=1")
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(
@@ -196,7 +206,8 @@ class ModelConfig:
         _check_range("model", self, {
             "num_classes": ">=1", "fpn_channels": ">=1", "head_channels": ">=1",
             "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)",
-            "distance_sigma_init": ">0", "reference_focal": ">=0", "distance_output_scale": ">0"})
+            "distance_sigma_init": ">0", "reference_focal": ">=0", "distance_output_scale": ">0",
+            "distance_level_factor": ">0"})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,11 +17,18 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_HOME / "distinajax
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Tests check behaviour, not speed: XLA's backend optimisations double compile time, and the
-# tiny models here run for a few steps only.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-    ).strip()
+# tiny models here run for a few steps only. Without them, the CPU compiler's older
+# elemental emitters compile the tiny train step in about half the time of its fusion
+# emitters (3.7 against 6.8 s on a 2-core AMD EPYC) to the same loss bit for bit and the same
+# step time; with the optimisations on, the fusion emitters are the faster to compile.
+for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
+
+# What a test that runs many steps compiles its step with instead (`.compile(compiler_options=
+# OPTIMISED)`): the CPU compiler's full optimisation, with the fusion emitters its learned
+# bounds were measured with.
+OPTIMISED = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
 
 # conv_impl=auto times the convolution forms of every new shape on this CPU (a cache per
 # machine): the suite keeps the fitted rule, and tests/test_conv_tuner.py tests the tuner.

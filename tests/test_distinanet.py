@@ -219,6 +219,29 @@ def test_bboxext_splits_box_and_distance() -> None:
     assert "distance" not in variables["params"]
 
 
+@pytest.mark.parametrize("variant", ["distinanet", "bboxext"])
+def test_distance_level_factor_scales_each_level_and_nothing_else(variant: str) -> None:
+    """model.distance_level_factor f: level l's distances are the paper model's times
+    f ** (3 - l), from the same parameters; boxes and scores are untouched."""
+    base = dict(TINY, variant=variant, distance_bias_init=20.0, distance_uncertainty="laplace")
+    out1, v1 = heads_at_init(ModelConfig(**base), CANVAS)
+    out2, v2 = heads_at_init(ModelConfig(**base, distance_level_factor=2.0), CANVAS)
+    assert jax.tree_util.tree_map(jnp.shape, v1) == jax.tree_util.tree_map(jnp.shape, v2)
+    factor = np.concatenate([np.full(n, 2.0 ** (3 - lv)) for lv, n in
+                             zip((3, 4, 5, 6, 7), AnchorGenerator()(CANVAS).counts, strict=True)])
+    np.testing.assert_allclose(out2["distance"], np.asarray(out1["distance"]) * factor,
+                               rtol=1e-6)
+    np.testing.assert_allclose(out2["distance_log_scale"],
+                               np.asarray(out1["distance_log_scale"]) + np.log(factor),
+                               rtol=1e-6, atol=1e-6)
+    for key in ("cls_logits", "box_deltas"):
+        np.testing.assert_array_equal(out1[key], out2[key])
+    with pytest.raises(ConfigError, match="distance_level_factor"):
+        ModelConfig(variant="retinanet", distance_level_factor=2.0)
+    with pytest.raises(ConfigError, match="distance_level_factor"):
+        ModelConfig(distance_level_factor=0.0)
+
+
 def test_retinanet_has_no_distance_head_and_no_distance_output() -> None:
     """`model.variant=retinanet`: the reference RetinaNet's tree (backbone, fpn,
     classification, regression with 4 values per anchor), no distance output, and no

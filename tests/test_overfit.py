@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import OPTIMISED
 
 from distinajax.anchors import AnchorGenerator
 from distinajax.config import LossConfig, ModelConfig
@@ -149,7 +150,7 @@ def fit(seed: int = SEED, image_seed: int = SEED, miswire: str | None = None) ->
     # conftest.py compiles the suite without backend optimisations; for STEPS steps they
     # pay for themselves (about 3x faster steps for a somewhat longer compile).
     step = step.lower(params, stats, opt_state).compile(
-        compiler_options={"xla_backend_optimization_level": 3})
+        compiler_options=OPTIMISED)
     terms_seen, finite_seen, matches = [], [], None
     first_stats = stats
     for _ in range(STEPS):

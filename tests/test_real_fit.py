@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import shared_data_path
+from conftest import OPTIMISED, shared_data_path
 
 from distinajax import config as config_lib
 from distinajax.anchors import AnchorGenerator
@@ -141,7 +141,7 @@ def fit(seed: int = SEED, miswire: str | None = None) -> dict:
     # conftest.py compiles the suite without backend optimisations; this loop runs 70
     # steps, where they still pay for themselves (0.5 s instead of 1.3 s a step).
     step = step.lower(state, batch).compile(
-        compiler_options={"xla_backend_optimization_level": 3})
+        compiler_options=OPTIMISED)
     history = []
     for _ in range(STEPS):
         state, metrics = step(state, batch)

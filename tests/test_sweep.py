@@ -218,6 +218,26 @@ def test_config_key_ignores_the_name_only():
     assert key(t4, 0) != key(t4, 0, epochs=7)
 
 
+def test_fields_added_later_keep_earlier_keys_at_their_default():
+    """A row written before a field existed keeps its key while the field is at the value
+    every earlier row had; set to anything else, the key changes."""
+    import hashlib
+
+    cfg = config_lib.Config()
+    data = config_lib.to_dict(cfg)
+    data.pop("name")
+    for path in sweep.LATER_FIELDS:  # what a row's config held before these fields
+        section, field = path.split(".")
+        del data[section][field]
+    for path in sweep.FORMER_CONFIG_FIELDS:
+        section, field = path.split(".")
+        data[section][field] = "auto"
+    before = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    assert sweep.config_key(cfg) == before
+    assert sweep.config_key(config_lib.apply_overrides(
+        cfg, ["model.distance_level_factor=2"])) != before
+
+
 def test_finished_row_results_are_read_back_into_the_table(tmp_path, monkeypatch):
     spec = sweep.load_tables()["table4"]
     for row, _, _ in spec["rows"]:

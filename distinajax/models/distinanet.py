@@ -31,6 +31,8 @@ class DistinaNet(nn.Module):
     `distance` at all: losses, steps and evaluation treat the absent key as "no distance"
     (distance loss 0, distance metrics None), and its parameter tree is the reference
     RetinaNet's (backbone, fpn, classification, regression).
+    `config.distance_level_factor` f multiplies level l's distances by f ** (levels[0] - l)
+    (and adds its log to the log-scale): one convention for every variant.
     `config.conv_impl` ("auto" resolved here, at trace time, for the default backend) is
     passed to every submodule as its `conv_impl` field.
     """
@@ -84,16 +86,24 @@ class DistinaNet(nn.Module):
             cls.append(cls_head(p))
             reg = box_head(p)
             box.append(reg[..., :4])
+            d = s = None
             if cfg.variant == "bboxext":
-                dist.append(reg[..., 4])
-                if uncertain:
-                    log_scale.append(reg[..., 5])
+                d = reg[..., 4]
+                s = reg[..., 5] if uncertain else None
             elif dist_head is not None:
                 d = dist_head(p, train)
                 if uncertain:
                     d, s = d
-                    log_scale.append(s.astype(jnp.float32))
-                dist.append(d.astype(jnp.float32))
+            if d is None:
+                continue
+            d = d.astype(jnp.float32)
+            if cfg.distance_level_factor != 1.0:  # the paper's program stays as it was
+                lf = cfg.distance_level_factor ** (cfg.levels[0] - int(key[1:]))
+                d = d * lf
+                s = None if s is None else s.astype(jnp.float32) + math.log(lf)
+            dist.append(d)
+            if s is not None:
+                log_scale.append(s.astype(jnp.float32))
         out = {
             "cls_logits": jnp.concatenate(cls, axis=1),
             "box_deltas": jnp.concatenate(box, axis=1),
