@@ -10,28 +10,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from distinajax.errors import UsageError
+from distinajax.config_checks import ConfigError as ConfigError  # where it always was
+from distinajax.config_checks import check_choice, check_range
 from distinajax.presets import PresetError, get_config_value, short_repr
 from distinajax.presets import known_presets as known_presets  # where it always was
 from distinajax.runtime import FORMER_CONFIG_FIELDS, moved_field_message, note_former_fields
 
-KITTI_CLASSES = (
-    "Car",
-    "Van",
-    "Truck",
-    "Pedestrian",
-    "Person_sitting",
-    "Cyclist",
-    "Tram",
-    "Misc",
-)
+KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram",
+                 "Misc")
 
 DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
@@ -55,43 +47,6 @@ SCHEDULES = ("constant", "cosine")
 DISTANCE_LOSS_NAMES = ("huber", "l1", "l2", "logcosh", "smoothl1")
 # eval.nms: where NMS runs (distinajax.nms.resolve_nms).
 NMS_SETTINGS = ("auto", "device", "host")
-
-
-class ConfigError(UsageError, ValueError):
-    """A configuration value is unknown or invalid; the message lists valid choices."""
-
-
-def _check_choice(section: str, name: str, value: Any, choices: Sequence[Any]) -> None:
-    if value not in choices:
-        raise ConfigError(
-            f"{section}.{name}={value!r} is not valid; choose one of {list(choices)}"
-        )
-
-
-def _check_range(section: str, obj: Any, rules: Mapping[str, str]) -> None:
-    """rules: field -> one of '>0', '>=0', '>=1', '[0,1]', '(0,1]', '(0,1)', applied to a
-    number or to every element of a tuple. The message names the field and the range.
-    First, any float of `obj` that is not finite is an error, ruled or not (every section
-    calls this): `inf` passes '>0' and would train on, `nan` fails every rule unclearly."""
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if any(isinstance(v, float) and not math.isfinite(v)
-               for v in (value if isinstance(value, tuple) else (value,))):
-            raise ConfigError(f"{section}.{f.name}={value!r} is not a finite number; give a "
-                              "finite value")
-    tests: dict[str, Callable[[float], bool]] = {
-        ">0": lambda v: v > 0, ">=0": lambda v: v >= 0, ">=1": lambda v: v >= 1,
-        "[0,1]": lambda v: 0 <= v <= 1, "(0,1]": lambda v: 0 < v <= 1,
-        "(0,1)": lambda v: 0 < v < 1,
-    }
-    for name, rule in rules.items():
-        value = getattr(obj, name)
-        values = value if isinstance(value, tuple) else (value,)
-        for v in values:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v \
-                    or not tests[rule](v):
-                raise ConfigError(f"{section}.{name}={value!r} is out of range: must be {rule}"
-                                  + (" (each value)" if isinstance(value, tuple) else ""))
 
 
 # Keys that validation writes (training/loop.validate); early stopping and the best
@@ -119,6 +74,9 @@ class ModelConfig:
     train_norm_affine: bool = True  # frozen BN: scale/bias trainable or not
     zero_init_residual: bool = False  # last norm of each block starts at 0 (from scratch)
     group_norm_groups: int = 32
+    # channels of the ResNet's stem and first stage, doubled per stage (torchvision's and the
+    # paper's 64; less is for tests and CPU trials: ImageNet weights need 64)
+    backbone_width: int = 64
     levels: tuple[int, ...] = (3, 4, 5, 6, 7)
     distance_head: str = "bottleneck"
     variant: str = "distinanet"  # distinanet | bboxext
@@ -132,10 +90,9 @@ class ModelConfig:
     # moves about a learning rate per step, so a scale of 10 lets the output cover a 5-90 m
     # range ten times sooner; the initial output is distance_bias_init either way.
     distance_output_scale: float = 1.0
-    # The distance output at pyramid level l is multiplied by this ** (lowest level - l)
-    # (1: the paper). The heads share their weights across levels, so they see an object
-    # and one twice its size in pixels (one level up, half as far away) alike; 2 gives the
-    # pinhole camera's 1 / size between levels and leaves the heads the rest to learn.
+    # Level l's distances are multiplied by this ** (lowest level - l) (1: the paper). The
+    # heads share weights across levels, so they see an object and one twice its size (a
+    # level up, half as far) alike; 2 gives the pinhole's 1 / size between levels.
     distance_level_factor: float = 1.0
     # "imagenet" (torchvision's published weights for `depth`, fetched and cached), a
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
@@ -168,14 +125,14 @@ class ModelConfig:
     reference_focal: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_choice("model", "depth", self.depth, DEPTHS)
-        _check_choice("model", "norm", self.norm, NORMS)
-        _check_choice("model", "distance_head", self.distance_head, DISTANCE_HEADS)
-        _check_choice("model", "variant", self.variant, VARIANTS)
-        _check_choice("model", "dtype", self.dtype, DTYPES)
-        _check_choice("model", "conv_impl", self.conv_impl, CONV_IMPLS)
-        _check_choice("model", "remat", self.remat, REMATS)
-        _check_choice("model", "distance_uncertainty", self.distance_uncertainty,
+        check_choice("model", "depth", self.depth, DEPTHS)
+        check_choice("model", "norm", self.norm, NORMS)
+        check_choice("model", "distance_head", self.distance_head, DISTANCE_HEADS)
+        check_choice("model", "variant", self.variant, VARIANTS)
+        check_choice("model", "dtype", self.dtype, DTYPES)
+        check_choice("model", "conv_impl", self.conv_impl, CONV_IMPLS)
+        check_choice("model", "remat", self.remat, REMATS)
+        check_choice("model", "distance_uncertainty", self.distance_uncertainty,
                       DISTANCE_UNCERTAINTIES)
         if self.camera_aware and self.variant == "retinanet":
             raise ConfigError(
@@ -196,6 +153,9 @@ class ModelConfig:
                 f"model.distance_level_factor={self.distance_level_factor} scales distances, "
                 "which model.variant=retinanet does not predict; set model.variant=distinanet "
                 "or bboxext, or model.distance_level_factor=1")
+        if self.norm == "group" and self.backbone_width % self.group_norm_groups:
+            raise ConfigError(f"model.group_norm_groups={self.group_norm_groups} must divide "
+                              f"model.backbone_width={self.backbone_width}")
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(
@@ -203,9 +163,10 @@ class ModelConfig:
             )
         if len(set(levels)) != len(levels) or tuple(sorted(levels)) != levels:
             raise ConfigError(f"model.levels={levels!r} must be strictly increasing")
-        _check_range("model", self, {
+        check_range("model", self, {
             "num_classes": ">=1", "fpn_channels": ">=1", "head_channels": ">=1",
             "head_convs": ">=0", "group_norm_groups": ">=1", "prior_prob": "(0,1)",
+            "backbone_width": ">=1",
             "distance_sigma_init": ">0", "reference_focal": ">=0", "distance_output_scale": ">0",
             "distance_level_factor": ">0"})
 
@@ -222,7 +183,7 @@ class AnchorConfig:
     def __post_init__(self) -> None:
         if not self.ratios or not self.scales:
             raise ConfigError("anchors.ratios and anchors.scales need at least one value each")
-        _check_range("anchors", self, {"ratios": ">0", "scales": ">0", "size_factor": ">0"})
+        check_range("anchors", self, {"ratios": ">0", "scales": ">0", "size_factor": ">0"})
         if not 0.0 < self.bg_iou <= self.fg_iou <= 1.0:
             raise ConfigError(
                 f"anchors: need 0 < bg_iou <= fg_iou <= 1, got {self.bg_iou}, {self.fg_iou}"
@@ -245,8 +206,8 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         if ":" not in self.distance_loss:
-            _check_choice("loss", "distance_loss", self.distance_loss, DISTANCE_LOSS_NAMES)
-        _check_range("loss", self, {
+            check_choice("loss", "distance_loss", self.distance_loss, DISTANCE_LOSS_NAMES)
+        check_range("loss", self, {
             "distance_weight": ">=0", "huber_delta": ">0", "smoothl1_beta": ">0",
             "focal_alpha": "[0,1]", "focal_gamma": ">=0", "box_beta": ">0"})
 
@@ -289,14 +250,14 @@ class DataConfig:
     worker_buffer: int = 2
 
     def __post_init__(self) -> None:
-        _check_choice("data", "dataset", self.dataset, DATASETS)
-        _check_choice("data", "distance_target", self.distance_target, DISTANCE_TARGETS)
-        _check_choice("data", "synthetic_mix", self.synthetic_mix, SYNTHETIC_MIXES)
+        check_choice("data", "dataset", self.dataset, DATASETS)
+        check_choice("data", "distance_target", self.distance_target, DISTANCE_TARGETS)
+        check_choice("data", "synthetic_mix", self.synthetic_mix, SYNTHETIC_MIXES)
         h, w = self.canvas
         if h < 32 or w < 32 or h % 32 or w % 32:
             raise ConfigError(f"data.canvas={self.canvas!r}: both sides must be positive "
                               "multiples of 32 (the P5 stride), so every level has anchors")
-        _check_range("data", self, {
+        check_range("data", self, {
             "synthetic_frames": ">=1", "min_side": ">=1", "max_side": ">=1", "max_boxes": ">=1",
             "max_ignore": ">=0", "hflip_prob": "[0,1]", "scale_jitter": ">0", "workers": ">=0",
             "worker_buffer": ">=1", "default_focal": ">=0"})
@@ -317,9 +278,9 @@ class OptimConfig:
     weight_decay: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_choice("optim", "schedule", self.schedule, SCHEDULES)
+        check_choice("optim", "schedule", self.schedule, SCHEDULES)
         # clip_norm 0 turns clipping off (distinajax/optim.py); negative values are errors.
-        _check_range("optim", self, {"learning_rate": ">0", "warmup_steps": ">=0",
+        check_range("optim", self, {"learning_rate": ">0", "warmup_steps": ">=0",
                                      "clip_norm": ">=0", "weight_decay": ">=0"})
 
 
@@ -350,15 +311,15 @@ class TrainConfig:
     # of the machine, not of the run (distinajax.runtime: --xla-scheduler, --xla-ynnpack).
 
     def __post_init__(self) -> None:
-        _check_choice("train", "early_stop_mode", self.early_stop_mode, ("auto", "min", "max"))
-        _check_choice("train", "early_stop_metric", self.early_stop_metric, VAL_METRICS)
-        _check_range("train", self, {
+        check_choice("train", "early_stop_mode", self.early_stop_mode, ("auto", "min", "max"))
+        check_choice("train", "early_stop_metric", self.early_stop_metric, VAL_METRICS)
+        check_range("train", self, {
             "seed": ">=0", "batch_size": ">=1", "epochs": ">=1", "max_steps": ">=0",
             "steps_per_epoch": ">=0", "eval_every_epochs": ">=1", "eval_every_steps": ">=0",
             "checkpoint_every_steps": ">=0", "patience": ">=0", "log_every": ">=1",
             "max_to_keep": ">=0"})
         if self.init_seed is not None:
-            _check_range("train", self, {"init_seed": ">=0"})
+            check_range("train", self, {"init_seed": ">=0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -376,8 +337,8 @@ class EvalConfig:
     nms: str = "auto"
 
     def __post_init__(self) -> None:
-        _check_choice("eval", "nms", self.nms, NMS_SETTINGS)
-        _check_range("eval", self, {
+        check_choice("eval", "nms", self.nms, NMS_SETTINGS)
+        check_range("eval", self, {
             "score_threshold": "[0,1]", "nms_iou": "[0,1]", "max_detections": ">=1",
             "pre_nms_topk": ">=1", "match_iou": "(0,1]", "distance_bin": ">0",
             "batch_size": ">=1", "max_frames": ">=0"})
@@ -409,6 +370,9 @@ def validate_for_training(config: Config) -> None:
             "them is an identity and the backbone trains without normalisation. Set "
             "model.backbone_weights=imagenet (or a weights file / run folder), or "
             "model.norm=group to train from scratch")
+    if m.backbone_weights.strip().lower() == "imagenet" and m.backbone_width != 64:
+        raise ConfigError(f"model.backbone_weights=imagenet is torchvision's ResNet, 64 wide; "
+                          f"set model.backbone_width=64 (not {m.backbone_width})")
     if m.backbone_weights.strip().lower() == "imagenet" and m.norm == "group":
         raise ConfigError(
             "model.backbone_weights=imagenet holds BatchNorm statistics, which a "

@@ -132,7 +132,10 @@ def test_memory_scheduler_same_step_fewer_temporaries(tiny_config):
         step = make_train_step(model, tx, schedule, make_detection_loss(cfg.loss),
                                anchors.boxes, Matcher.from_config(cfg.anchors), donate=False,
                                xla_scheduler=choice)
-        compiled = step.lower(state, batch).compile()
+        # With the fusion emitters users compile with (tests/conftest.py turns them off for
+        # compile time): the older emitters' round-off depends on the operation order.
+        compiled = step.lower(state, batch).compile(
+            compiler_options={"xla_cpu_use_fusion_emitters": True})
         new_state, metrics = compiled(state, batch)
         out[choice] = (compiled.memory_analysis().temp_size_in_bytes,
                        jax.device_get((new_state, metrics)))

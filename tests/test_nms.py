@@ -264,7 +264,13 @@ def test_evaluation_results_match_for_device_and_host_nms(tiny_run, tiny_synthet
     def plain(r: dict) -> str:
         return json.dumps(r, sort_keys=True, default=lambda x: np.asarray(x).tolist())
 
-    assert plain(dev) == plain(host)
+    # The validation losses come from the same outputs but are summed in two different
+    # programs (the device NMS's and the host's), whose float32 round-off may differ.
+    dev_losses, host_losses = dev.pop("losses"), host.pop("losses")
+    assert set(dev_losses) == set(host_losses)
+    for key, value in dev_losses.items():
+        assert value == pytest.approx(host_losses[key], rel=1e-6), key
+    assert plain(dev) == plain(host)  # every detection metric, bit for bit
 
 
 def test_predict_detections_match_for_device_and_host_nms(tiny_run):

@@ -119,3 +119,34 @@ def test_resnet50_parameter_layout() -> None:
     assert "layer1_1/downsample_0/kernel" not in p
     assert p["layer4_2/bn3/scale"].shape == (2048,) and s["layer4_2/bn3/var"].shape == (2048,)
     assert not any(k.endswith("/bias") and "/conv" in k for k in p)  # convs have no bias
+
+
+@pytest.mark.parametrize("depth", [18, 50])
+def test_backbone_width_scales_every_stage_and_keeps_the_layers(depth: int) -> None:
+    """model.backbone_width w: the same layers (names) with w / 64 of torchvision's
+    channels at every stage, so about (w / 64)^2 of the parameters."""
+    x = jnp.zeros((1, 64, 64, 3))
+    full = jax.eval_shape(functools.partial(ResNet(depth=depth).init, train=False), KEY, x)
+    narrow_model = ResNet(depth=depth, width=16)
+    narrow = jax.eval_shape(functools.partial(narrow_model.init, train=False), KEY, x)
+    assert flat(full).keys() == flat(narrow).keys()
+    feats = jax.eval_shape(narrow_model.apply, narrow, x)
+    assert [feats[k].shape[-1] for k in ("C3", "C4", "C5")] == [
+        c // 4 for c in CHANNELS["basic" if depth == 18 else "bottleneck"]]
+    count = lambda t: sum(np.prod(v.shape) for v in flat(t["params"]).values())  # noqa: E731
+    assert 0.05 < count(narrow) / count(full) < 0.08  # (16 / 64)^2 = 0.0625, plus the stem
+
+
+def test_backbone_width_is_checked() -> None:
+    from distinajax import config as config_lib
+    from distinajax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="group_norm_groups=32 must divide "
+                                          "model.backbone_width=16"):
+        ModelConfig(norm="group", backbone_width=16)
+    with pytest.raises(ConfigError, match="backbone_width"):
+        ModelConfig(backbone_width=0)
+    cfg = config_lib.replace(config_lib.Config(), model={"backbone_weights": "imagenet",
+                                                         "norm": "frozen", "backbone_width": 32})
+    with pytest.raises(ConfigError, match="set model.backbone_width=64"):
+        config_lib.validate_for_training(cfg)

@@ -504,7 +504,8 @@ def test_round_trip_reference_width_resnet18(tmp_path):
     assert same_tree(back, vals)
     assert not report.fresh and not report.skipped
     inferred = infer_model_config(sd)
-    assert inferred == dict(depth=18, fpn_channels=256, num_classes=8, head_channels=256,
+    assert inferred == dict(depth=18, backbone_width=64, fpn_channels=256, num_classes=8,
+                            head_channels=256,
                             head_convs=4, variant="distinanet", distance_head="bottleneck")
 
 

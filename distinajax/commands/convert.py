@@ -102,7 +102,7 @@ def resolve_import_config(args: argparse.Namespace, state_dict: dict,
     if not args.no_infer:
         inferred = infer_model_config(state_dict, cfg.anchors.num_anchors)
         if args.backbone_only or is_backbone_only(state_dict):
-            inferred = {k: v for k, v in inferred.items() if k == "depth"}
+            inferred = {k: v for k, v in inferred.items() if k in ("depth", "backbone_width")}
         if inferred:
             log("from the checkpoint: " + ", ".join(f"{k}={v}" for k, v in inferred.items()))
         model.update(inferred)

@@ -140,8 +140,8 @@ def infer_source_distance_head(state_dict: Mapping[str, Any]) -> str | None:
 
 
 def infer_model_config(state_dict: Mapping[str, Any], num_anchors: int = 9) -> dict[str, Any]:
-    """ModelConfig fields a checkpoint implies: depth, num_classes, variant, distance_head,
-    fpn_channels, head_channels, head_convs (only those it determines). A 4-value box head
+    """ModelConfig fields a checkpoint implies: depth, backbone_width, num_classes, variant,
+    distance_head, fpn_channels, head_channels, head_convs (only those it determines). A 4-value box head
     with no distance head is variant `retinanet`, with one `distinanet`; 5 values `bboxext`."""
     sd, _ = normalize_state_dict(state_dict)
     out: dict[str, Any] = {}
@@ -153,6 +153,8 @@ def infer_model_config(state_dict: Mapping[str, Any], num_anchors: int = 9) -> d
     for depth, (k, c) in RESNET_SPECS.items():
         if k == kind and tuple(c) == tuple(counts):
             out["depth"] = depth
+    if "conv1.weight" in sd:  # the stem's output channels: the backbone's width
+        out["backbone_width"] = int(sd["conv1.weight"].shape[0])
     if "fpn.P5_1.weight" in sd:
         out["fpn_channels"] = int(sd["fpn.P5_1.weight"].shape[0])
     cls_w = sd.get("classificationModel.output.weight")
@@ -410,6 +412,11 @@ def _hints(sd: Mapping[str, np.ndarray], template: Mapping[str, Any], kind: str 
     if "depth" in src and depth is not None and src["depth"] != depth:
         hints.append(f"the checkpoint is a ResNet-{src['depth']}, the model a ResNet-{depth}: "
                      f"set model.depth={src['depth']} (CLI --depth)")
+    stem = template.get("params", {}).get("backbone", {}).get("conv1", {}).get("kernel")
+    if "backbone_width" in src and stem is not None and src["backbone_width"] != stem.shape[-1]:
+        hints.append(f"the checkpoint's ResNet is {src['backbone_width']} channels wide at the "
+                     f"stem, the model's {stem.shape[-1]}: set "
+                     f"model.backbone_width={src['backbone_width']}")
     if not template.get("batch_stats") and any(k.endswith("running_mean") for k in unexpected):
         hints.append("the model uses GroupNorm (no running statistics) but the checkpoint has "
                      "BatchNorm statistics: set model.norm=frozen or batch")

@@ -58,6 +58,7 @@ class DistinaNet(nn.Module):
             dtype=dtype,
             conv_impl=impl,
             remat=cfg.remat in ("backbone", "all"),
+            width=cfg.backbone_width,
             name="backbone",
         )(images, train)
         pyramid = FPN(cfg.levels, cfg.fpn_channels, dtype, impl, name="fpn")(feats)

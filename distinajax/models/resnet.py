@@ -114,6 +114,7 @@ class ResNet(nn.Module):
     zero_init_residual: bool = False
     dtype: Any = jnp.float32
     conv_impl: str = "xla"  # which convolution every conv runs (models/conv_impl.py)
+    width: int = 64  # the stem's and first stage's channels, doubled per stage (torchvision)
     # Recompute each block's activations in the backward pass (model.remat): the parameter
     # tree is unchanged (nn.remat keeps the module's name).
     remat: bool = False
@@ -127,10 +128,11 @@ class ResNet(nn.Module):
         if self.remat:  # `train` (argument 2, after self and x) selects code: static
             block_cls = nn.remat(block_cls, static_argnums=(2,))
         x = x.astype(self.dtype)
-        x = conv(64, 7, 2, bias=False, name="conv1", dtype=self.dtype,
+        w = self.width
+        x = conv(w, 7, 2, bias=False, name="conv1", dtype=self.dtype,
                  conv_impl=self.conv_impl)(x)
         x = norm(
-            self.norm_kind, train, name="bn1", channels=64,
+            self.norm_kind, train, name="bn1", channels=w,
             trainable_affine=self.trainable_affine, groups=self.groups, dtype=self.dtype,
         )(x)
         x = nn.relu(x)
@@ -138,7 +140,7 @@ class ResNet(nn.Module):
         # pooling.max_pool is nn.max_pool's forward with a cheaper gradient (its docstring).
         x = max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))
         features = {}
-        for stage, (planes, count) in enumerate(zip((64, 128, 256, 512), counts, strict=True)):
+        for stage, (planes, count) in enumerate(zip((w, 2 * w, 4 * w, 8 * w), counts, strict=True)):
             for b in range(count):
                 stride = 2 if (stage > 0 and b == 0) else 1
                 x = block_cls(
