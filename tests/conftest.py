@@ -34,6 +34,10 @@ OPTIMISED = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters":
 # machine): the suite keeps the fitted rule, and tests/test_conv_tuner.py tests the tuner.
 os.environ.setdefault("DISTINAJAX_CONV_TUNING", "off")
 
+# The tiny preset's model at ResNet-18's full width (configs/tiny.py narrows it), for tests
+# that need a 2-step run to detect something already.
+FULL_WIDTH = {"backbone_width": 64, "group_norm_groups": 32}
+
 # Real KITTI files live beside the project, never inside it: ../shared/data.
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -37,8 +37,9 @@ def flat(tree) -> dict[str, object]:
 
 # ------------------------------------------------- model.distance_uncertainty, run at CANVAS
 
-SIGMA_TINY = dict(depth=18, norm="group", distance_head="base", fpn_channels=16,
-                  head_channels=16, head_convs=1, levels=(3, 4))
+SIGMA_TINY = dict(depth=18, norm="group", group_norm_groups=8, backbone_width=16,
+                  distance_head="base", fpn_channels=16, head_channels=16, head_convs=1,
+                  levels=(3, 4))
 
 
 def init_and_apply(cfg: ModelConfig):

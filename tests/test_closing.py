@@ -7,6 +7,8 @@ import re
 import shlex
 from pathlib import Path
 
+from conftest import FULL_WIDTH
+
 from distinajax import config as config_lib
 from distinajax.training.closing import closing_summary
 
@@ -17,7 +19,8 @@ def test_train_py_ends_with_a_summary_whose_files_exist(tiny_synthetic_root, tmp
     run = tmp_path / "run"
     code = train_main(["--config", "tiny", "--workdir", str(run),
                        "--set", f"data.root={tiny_synthetic_root}", "--set", "train.max_steps=2",
-                       "--set", "train.eval_every_steps=2"])  # fmt: skip
+                       "--set", "train.eval_every_steps=2",  # full width: see FULL_WIDTH
+                       *(f"--set=model.{k}={v}" for k, v in FULL_WIDTH.items())])  # fmt: skip
     out = capsys.readouterr().out
     assert code == 0
     tail = out[out.rindex("Trained ResNet-18"):]

@@ -14,6 +14,7 @@ import cv2
 import jax
 import numpy as np
 import pytest
+from conftest import FULL_WIDTH
 
 from distinajax import config as config_lib
 from distinajax.anchors import AnchorGenerator
@@ -104,7 +105,10 @@ def trained_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("runner_data")
     synthetic.generate(root, frames=10, seed=16)
     cfg = config_lib.load_preset("tiny")
+    # At ResNet-18's full width: after 2 steps the tiny preset's quarter-width backbone
+    # detects nothing yet, and these tests need true and false positives.
     cfg = config_lib.replace(cfg, data={"root": str(root), "synthetic_frames": 10},
+                             model=FULL_WIDTH,
                              train={"max_steps": 2, "log_every": 1, "progress": False})
     workdir = tmp_path_factory.mktemp("runner_run")
     train_and_evaluate(cfg, workdir, log=lambda s: None)
