@@ -20,6 +20,9 @@ Choices, each measured end to end (docs/results.md, "The quickstart"):
   anchors per object (5.8 against 10.9) and trained worse (mAP 0.381 against 0.431).
 - model.distance_output_scale 10: the distance conv's unit is 10 m, so Adam's steps move
   the output ten times as far (the paper's is 1).
+- model.distance_level_factor 2: each pyramid level's distances are half the level's below
+  (an object twice the size in pixels is half as far), so the heads, which share their
+  weights across levels, learn only the rest (the paper's is 1).
 - 64-channel FPN and heads (a third fewer operations than 128) and one data worker process
   (loading overlaps the step): 4 epochs fit the 12 minutes.
 """
@@ -41,7 +44,8 @@ def get_config() -> Config:
         name="quickstart",
         model=ModelConfig(depth=18, norm="group", zero_init_residual=True,
                           distance_head="base", fpn_channels=64, head_channels=64,
-                          head_convs=2, distance_bias_init=18.0, distance_output_scale=10.0),
+                          head_convs=2, distance_bias_init=18.0, distance_output_scale=10.0,
+                          distance_level_factor=2.0),
         anchors=AnchorConfig(size_factor=3.0, allow_low_quality=True),
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),
         data=DataConfig(dataset="synthetic", cache_dir="cache/synthetic_quickstart",
