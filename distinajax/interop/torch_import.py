@@ -141,8 +141,9 @@ def infer_source_distance_head(state_dict: Mapping[str, Any]) -> str | None:
 
 def infer_model_config(state_dict: Mapping[str, Any], num_anchors: int = 9) -> dict[str, Any]:
     """ModelConfig fields a checkpoint implies: depth, backbone_width, num_classes, variant,
-    distance_head, fpn_channels, head_channels, head_convs (only those it determines). A 4-value box head
-    with no distance head is variant `retinanet`, with one `distinanet`; 5 values `bboxext`."""
+    distance_head, fpn_channels, head_channels, head_convs (only those it determines). A
+    4-value box head with no distance head is variant `retinanet`, with one `distinanet`; 5
+    values `bboxext`."""
     sd, _ = normalize_state_dict(state_dict)
     out: dict[str, Any] = {}
     counts = []
