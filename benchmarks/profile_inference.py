@@ -58,7 +58,7 @@ def profile(depth: int, canvas: tuple[int, int], batch: int, runs: int,
                                   not np.any(a) else a for k, a in zip(keys, leaves, strict=True)])
     backbone = ResNet(depth=mc.depth, norm_kind=mc.norm, trainable_affine=mc.train_norm_affine,
                       groups=mc.group_norm_groups, zero_init_residual=mc.zero_init_residual,
-                      dtype=dtype)
+                      dtype=dtype, width=mc.backbone_width)
     fpn = FPN(mc.levels, mc.fpn_channels, dtype)
 
     def sub(name):

@@ -24,7 +24,7 @@ Choices, each measured end to end (docs/results.md, "The quickstart"):
   (an object twice the size in pixels is half as far), so the heads, which share their
   weights across levels, learn only the rest (the paper's is 1).
 - 64-channel FPN and heads (a third fewer operations than 128) and one data worker process
-  (loading overlaps the step): 4 epochs fit the 12 minutes.
+  (loading overlaps the step): 4 epochs fit in about 10 minutes.
 """
 
 from distinajax.config import (

@@ -75,7 +75,8 @@ class ModelConfig:
     zero_init_residual: bool = False  # last norm of each block starts at 0 (from scratch)
     group_norm_groups: int = 32
     # channels of the ResNet's stem and first stage, doubled per stage (torchvision's and the
-    # paper's 64; less is for tests and CPU trials: ImageNet weights need 64)
+    # paper's 64; less is for tests and CPU trials: ImageNet weights need 64). GroupNorm
+    # uses the largest divisor of a layer's channels up to group_norm_groups.
     backbone_width: int = 64
     levels: tuple[int, ...] = (3, 4, 5, 6, 7)
     distance_head: str = "bottleneck"
@@ -88,11 +89,14 @@ class ModelConfig:
     distance_bias_init: float = 0.0  # output bias of the distance head, metres
     # metres per unit of the distance head's last conv (1: the paper). With Adam every weight
     # moves about a learning rate per step, so a scale of 10 lets the output cover a 5-90 m
-    # range ten times sooner; the initial output is distance_bias_init either way.
+    # range ten times sooner; the initial output is distance_bias_init either way (at the
+    # lowest level: see distance_level_factor).
     distance_output_scale: float = 1.0
     # Level l's distances are multiplied by this ** (lowest level - l) (1: the paper). The
     # heads share weights across levels, so they see an object and one twice its size (a
-    # level up, half as far) alike; 2 gives the pinhole's 1 / size between levels.
+    # level up, half as far) alike; 2 gives the pinhole's 1 / size between levels. The
+    # initial distance and sigma of level l are distance_bias_init and distance_sigma_init
+    # times the same factor.
     distance_level_factor: float = 1.0
     # "imagenet" (torchvision's published weights for `depth`, fetched and cached), a
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
@@ -153,9 +157,16 @@ class ModelConfig:
                 f"model.distance_level_factor={self.distance_level_factor} scales distances, "
                 "which model.variant=retinanet does not predict; set model.variant=distinanet "
                 "or bboxext, or model.distance_level_factor=1")
-        if self.norm == "group" and self.backbone_width % self.group_norm_groups:
-            raise ConfigError(f"model.group_norm_groups={self.group_norm_groups} must divide "
-                              f"model.backbone_width={self.backbone_width}")
+        if self.distance_uncertainty != "none" and self.distance_level_factor != 1.0 and \
+                self.distance_sigma_init > 0 and self.distance_level_factor > 0 and self.levels:
+            sig = [self.distance_sigma_init * self.distance_level_factor ** (self.levels[0] - lv)
+                   for lv in self.levels]  # each level's initial sigma: inside the loss' clamp
+            if not 0.1 <= min(sig) <= max(sig) <= 150.0:
+                raise ConfigError(
+                    f"model.distance_level_factor={self.distance_level_factor} starts the "
+                    f"levels' sigma at {min(sig):.3g}-{max(sig):.3g} m, outside the loss' "
+                    "0.1-150 m, where it gets no gradient; choose a factor or "
+                    "model.distance_sigma_init that keeps every level inside")
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(

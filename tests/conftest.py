@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,14 +23,33 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # elemental emitters compile the tiny train step in about half the time of its fusion
 # emitters (3.7 against 6.8 s on a 2-core AMD EPYC) to the same loss bit for bit and the same
 # step time; with the optimisations on, the fusion emitters are the faster to compile.
-for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
-    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+
+
+def _xla_knows(flag: str) -> bool:
+    """Whether this jaxlib's XLA accepts `flag` (an unknown flag in XLA_FLAGS aborts every
+    process): asked once, in a subprocess, and remembered for the xdist workers."""
+    key = "DISTINAJAX_TESTS_XLA_" + flag.lstrip("-").split("=")[0].upper()
+    if key not in os.environ:
+        probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1)"],
+                               env=dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu"),
+                               capture_output=True, timeout=300)
+        os.environ[key] = "1" if probe.returncode == 0 else "0"
+    return os.environ[key] == "1"
+
+
+_FUSION = "--xla_cpu_use_fusion_emitters=false"
+for _flag in ("--xla_backend_optimization_level=0", _FUSION):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", "") and \
+            (_flag != _FUSION or _xla_knows(_flag)):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 # What a test that runs many steps compiles its step with instead (`.compile(compiler_options=
 # OPTIMISED)`): the CPU compiler's full optimisation, with the fusion emitters its learned
 # bounds were measured with.
-OPTIMISED = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
+# FUSION_EMITTERS: compiler options that turn them back on (empty where the flag is unknown).
+FUSION_EMITTERS = ({"xla_cpu_use_fusion_emitters": True}
+                   if _FUSION.split("=")[0] in os.environ.get("XLA_FLAGS", "") else {})
+OPTIMISED = {"xla_backend_optimization_level": 3, **FUSION_EMITTERS}
 
 # conv_impl=auto times the convolution forms of every new shape on this CPU (a cache per
 # machine): the suite keeps the fitted rule, and tests/test_conv_tuner.py tests the tuner.

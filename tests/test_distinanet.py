@@ -240,6 +240,10 @@ def test_distance_level_factor_scales_each_level_and_nothing_else(variant: str) 
         ModelConfig(variant="retinanet", distance_level_factor=2.0)
     with pytest.raises(ConfigError, match="distance_level_factor"):
         ModelConfig(distance_level_factor=0.0)
+    # P7's sigma would start at 3 m / 3^4 = 0.037 m, below the loss' clamp (no gradient)
+    with pytest.raises(ConfigError, match="0.037-3 m, outside the loss' 0.1-150 m"):
+        ModelConfig(distance_uncertainty="laplace", distance_level_factor=3.0)
+    ModelConfig(distance_uncertainty="laplace", distance_level_factor=3.0, levels=(3, 4, 5))
 
 
 def test_retinanet_has_no_distance_head_and_no_distance_output() -> None:

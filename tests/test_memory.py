@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import FUSION_EMITTERS
 
 # Run in a fresh interpreter: a long-lived test worker's heap (other tests' freed memory,
 # reused by the allocations below) would hide the rise this measures.
@@ -134,8 +135,7 @@ def test_memory_scheduler_same_step_fewer_temporaries(tiny_config):
                                xla_scheduler=choice)
         # With the fusion emitters users compile with (tests/conftest.py turns them off for
         # compile time): the older emitters' round-off depends on the operation order.
-        compiled = step.lower(state, batch).compile(
-            compiler_options={"xla_cpu_use_fusion_emitters": True})
+        compiled = step.lower(state, batch).compile(compiler_options=FUSION_EMITTERS)
         new_state, metrics = compiled(state, batch)
         out[choice] = (compiled.memory_analysis().temp_size_in_bytes,
                        jax.device_get((new_state, metrics)))

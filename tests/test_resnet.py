@@ -141,9 +141,9 @@ def test_backbone_width_is_checked() -> None:
     from distinajax import config as config_lib
     from distinajax.config import ConfigError
 
-    with pytest.raises(ConfigError, match="group_norm_groups=32 must divide "
-                                          "model.backbone_width=16"):
-        ModelConfig(norm="group", backbone_width=16)
+    ModelConfig(norm="group", group_norm_groups=32, backbone_width=16)  # largest divisor
+    with pytest.raises(ConfigError, match="group_norm_groups"):
+        ModelConfig(norm="group", group_norm_groups=0, backbone_width=16)
     with pytest.raises(ConfigError, match="backbone_width"):
         ModelConfig(backbone_width=0)
     cfg = config_lib.replace(config_lib.Config(), model={"backbone_weights": "imagenet",

@@ -234,6 +234,8 @@ def test_fields_added_later_keep_earlier_keys_at_their_default():
         data[section][field] = "auto"
     before = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
     assert sweep.config_key(cfg) == before
+    # the default config's key as the rows written before any of these fields had it
+    assert before == "81eb541756f99e1f"
     assert sweep.config_key(config_lib.apply_overrides(
         cfg, ["model.distance_level_factor=2"])) != before
 

@@ -628,6 +628,11 @@ def test_backbone_only_and_hints(narrow):
     with pytest.raises(WeightImportError) as e:
         convert_state_dict(imagenet, gn, mode="backbone")
     assert any("GroupNorm" in h for h in e.value.hints)
+    narrow16 = fill(model_variables(narrow_config(backbone_width=16), abstract=True),
+                    np.random.default_rng(0))
+    with pytest.raises(WeightImportError) as e:
+        convert_state_dict(imagenet, narrow16, mode="backbone")
+    assert any("--set model.backbone_width=64" in h for h in e.value.hints)
 
 
 def test_other_distance_head_in_detection_mode(narrow):
@@ -745,6 +750,30 @@ def test_against_torch_modules(tmp_path):
 
 
 # ----------------------------------------------------------------- CLI and run folders
+
+
+def test_a_reference_detector_gets_the_papers_distance_output_whatever_the_preset(narrow):
+    """The PyTorch reference's distance outputs are plain metres at every level: importing
+    it with a preset that rescales them (quickstart) sets both fields back to 1 and says so;
+    a --set still decides, and a backbone-only file leaves them to the preset."""
+    from distinajax.commands import convert
+
+    _, _, sd, _ = narrow
+    parse = convert._import_parser().parse_args
+    logs: list[str] = []
+    cfg = convert.resolve_import_config(
+        parse(["x.pth", "--out", "o", "--config", "quickstart", "--norm", "frozen"]), sd,
+        log=logs.append)
+    assert (cfg.model.distance_output_scale, cfg.model.distance_level_factor) == (1.0, 1.0)
+    assert "distance_output_scale=1.0, distance_level_factor=1.0" in logs[0]
+    cfg = convert.resolve_import_config(
+        parse(["x.pth", "--out", "o", "--config", "quickstart", "--norm", "frozen",
+               "--set", "model.distance_level_factor=2"]), sd, log=logs.append)
+    assert cfg.model.distance_level_factor == 2.0
+    backbone = {k: v for k, v in sd.items() if k.startswith("backbone.")}
+    cfg = convert.resolve_import_config(
+        parse(["x.pth", "--out", "o", "--config", "quickstart"]), backbone, log=logs.append)
+    assert cfg.model.distance_level_factor == 2.0 and cfg.model.backbone_width == 64
 
 
 def test_cli_converts_to_a_run_folder(narrow, tmp_path):

@@ -417,7 +417,8 @@ def _hints(sd: Mapping[str, np.ndarray], template: Mapping[str, Any], kind: str 
     if "backbone_width" in src and stem is not None and src["backbone_width"] != stem.shape[-1]:
         hints.append(f"the checkpoint's ResNet is {src['backbone_width']} channels wide at the "
                      f"stem, the model's {stem.shape[-1]}: set "
-                     f"model.backbone_width={src['backbone_width']}")
+                     f"model.backbone_width={src['backbone_width']} (CLI --set "
+                     f"model.backbone_width={src['backbone_width']})")
     if not template.get("batch_stats") and any(k.endswith("running_mean") for k in unexpected):
         hints.append("the model uses GroupNorm (no running statistics) but the checkpoint has "
                      "BatchNorm statistics: set model.norm=frozen or batch")
