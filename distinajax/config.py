@@ -34,6 +34,8 @@ VARIANTS = ("distinanet", "bboxext", "retinanet")
 # model.distance_uncertainty: the distribution whose log-scale the distance head also predicts
 # (distinajax.losses.DISTANCE_NLLS); "none" is the paper's model.
 DISTANCE_UNCERTAINTIES = ("none", "laplace", "gaussian")
+# sigma (metres) is clamped to this range in the loss and the decode (losses.LOG_SCALE_*)
+SIGMA_CLAMP = (0.1, 150.0)
 DTYPES = ("float32", "bfloat16")
 # model.remat: which parts recompute their activations in the backward pass instead of
 # keeping them (less memory, one more forward of that part per step).
@@ -157,16 +159,6 @@ class ModelConfig:
                 f"model.distance_level_factor={self.distance_level_factor} scales distances, "
                 "which model.variant=retinanet does not predict; set model.variant=distinanet "
                 "or bboxext, or model.distance_level_factor=1")
-        if self.distance_uncertainty != "none" and self.distance_level_factor != 1.0 and \
-                self.distance_sigma_init > 0 and self.distance_level_factor > 0 and self.levels:
-            sig = [self.distance_sigma_init * self.distance_level_factor ** (self.levels[0] - lv)
-                   for lv in self.levels]  # each level's initial sigma: inside the loss' clamp
-            if not 0.1 <= min(sig) <= max(sig) <= 150.0:
-                raise ConfigError(
-                    f"model.distance_level_factor={self.distance_level_factor} starts the "
-                    f"levels' sigma at {min(sig):.3g}-{max(sig):.3g} m, outside the loss' "
-                    "0.1-150 m, where it gets no gradient; choose a factor or "
-                    "model.distance_sigma_init that keeps every level inside")
         levels = tuple(self.levels)
         if not levels or any(lv not in (3, 4, 5, 6, 7) for lv in levels):
             raise ConfigError(
@@ -180,6 +172,17 @@ class ModelConfig:
             "backbone_width": ">=1",
             "distance_sigma_init": ">0", "reference_focal": ">=0", "distance_output_scale": ">0",
             "distance_level_factor": ">0"})
+        if self.distance_uncertainty != "none" and self.distance_level_factor != 1.0:
+            # each level's initial sigma must lie inside the clamp
+            sig = [self.distance_sigma_init * self.distance_level_factor ** (self.levels[0] - lv)
+                   for lv in self.levels]
+            lo, hi = SIGMA_CLAMP
+            if not lo <= min(sig) <= max(sig) <= hi:
+                raise ConfigError(
+                    f"model.distance_level_factor={self.distance_level_factor} starts the "
+                    f"levels' sigma at {min(sig):.3g}-{max(sig):.3g} m, outside the loss' "
+                    f"{lo:g}-{hi:g} m, where it gets no gradient; choose a factor or "
+                    "model.distance_sigma_init that keeps every level inside")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from distinajax.config import ConfigError
+from distinajax.config import SIGMA_CLAMP, ConfigError
 
 DistanceLoss = Callable[[jax.Array, jax.Array], jax.Array]
 DistanceNLL = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -33,8 +33,7 @@ DistanceNLL = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 # every KITTI distance (labels end near 90 m): a wider scale only says "no idea". Outside the
 # range the gradient w.r.t. the log-scale is 0 (a hard clip); the head starts at
 # log(model.distance_sigma_init), inside it.
-LOG_SCALE_MIN = math.log(0.1)
-LOG_SCALE_MAX = math.log(150.0)
+LOG_SCALE_MIN, LOG_SCALE_MAX = (math.log(s) for s in SIGMA_CLAMP)  # 0.1 m, 150 m
 
 
 def clamp_log_scale(log_scale: jax.Array) -> jax.Array:
