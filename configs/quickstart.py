@@ -23,6 +23,9 @@ Choices, each measured end to end (docs/results.md, "The quickstart"):
 - model.distance_level_factor 2: each pyramid level's distances are half the level's below
   (an object twice the size in pixels is half as far), so the heads, which share their
   weights across levels, learn only the rest (the paper's is 1).
+- model.distance_position row: the distance head also sees where each row lies in the image
+  (one camera over flat ground: an object's bottom row tells its distance); the paper's is
+  none.
 - 64-channel FPN and heads (a third fewer operations than 128) and one data worker process
   (loading overlaps the step): 4 epochs fit in about 10 minutes.
 """
@@ -45,7 +48,7 @@ def get_config() -> Config:
         model=ModelConfig(depth=18, norm="group", zero_init_residual=True,
                           distance_head="base", fpn_channels=64, head_channels=64,
                           head_convs=2, distance_bias_init=18.0, distance_output_scale=10.0,
-                          distance_level_factor=2.0),
+                          distance_level_factor=2.0, distance_position="row"),
         anchors=AnchorConfig(size_factor=3.0, allow_low_quality=True),
         loss=LossConfig(distance_loss="huber", huber_delta=0.5, distance_weight=1.0),
         data=DataConfig(dataset="synthetic", cache_dir="cache/synthetic_quickstart",

@@ -22,8 +22,7 @@ from distinajax.presets import PresetError, get_config_value, short_repr
 from distinajax.presets import known_presets as known_presets  # where it always was
 from distinajax.runtime import FORMER_CONFIG_FIELDS, moved_field_message, note_former_fields
 
-KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram",
-                 "Misc")
+KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc")
 
 DEPTHS = (18, 34, 50, 101, 152)
 NORMS = ("frozen", "batch", "group")
@@ -31,9 +30,9 @@ NORMS = ("frozen", "batch", "group")
 CONV_IMPLS = ("xla", "matmul_wgrad", "matmul", "auto", "rule")
 DISTANCE_HEADS = ("base", "deep", "bottleneck", "cbam", "dynamicbranching")
 VARIANTS = ("distinanet", "bboxext", "retinanet")
-# model.distance_uncertainty: the distribution whose log-scale the distance head also predicts
-# (distinajax.losses.DISTANCE_NLLS); "none" is the paper's model.
+# the distribution whose log-scale the distance head also predicts (losses.DISTANCE_NLLS)
 DISTANCE_UNCERTAINTIES = ("none", "laplace", "gaussian")
+DISTANCE_POSITIONS = ("none", "row")
 # sigma (metres) is clamped to this range in the loss and the decode (losses.LOG_SCALE_*)
 SIGMA_CLAMP = (0.1, 150.0)
 DTYPES = ("float32", "bfloat16")
@@ -100,6 +99,10 @@ class ModelConfig:
     # initial distance and sigma of level l are distance_bias_init and distance_sigma_init
     # times the same factor.
     distance_level_factor: float = 1.0
+    # none (the paper) | row: the distance head's input gets a learned function of each
+    # row's place (models/distinanet.py RowEmbedding, zero at the start): with one camera
+    # over flat ground the bottom row tells distance. Assumes a fixed horizon row.
+    distance_position: str = "none"
     # "imagenet" (torchvision's published weights for `depth`, fetched and cached), a
     # weights file, an http(s)/file URL or a run folder (docs/interop.md); "" for none.
     backbone_weights: str = ""
@@ -140,6 +143,12 @@ class ModelConfig:
         check_choice("model", "remat", self.remat, REMATS)
         check_choice("model", "distance_uncertainty", self.distance_uncertainty,
                       DISTANCE_UNCERTAINTIES)
+        check_choice("model", "distance_position", self.distance_position, DISTANCE_POSITIONS)
+        if self.distance_position != "none" and self.variant != "distinanet":
+            raise ConfigError(
+                f"model.distance_position={self.distance_position!r} feeds the separate "
+                f"distance head, which model.variant={self.variant} has not; set "
+                "model.variant=distinanet or model.distance_position=none")
         if self.camera_aware and self.variant == "retinanet":
             raise ConfigError(
                 "model.camera_aware=true needs a distance head, which model.variant=retinanet "
@@ -193,11 +202,15 @@ class AnchorConfig:
     fg_iou: float = 0.5
     bg_iou: float = 0.4
     allow_low_quality: bool = False
+    # A non-positive anchor whose own area is this much inside a DontCare (or other
+    # ignore) region is ignored, as the evaluator does; 0: such anchors are background.
+    ignore_iof: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.ratios or not self.scales:
             raise ConfigError("anchors.ratios and anchors.scales need at least one value each")
-        check_range("anchors", self, {"ratios": ">0", "scales": ">0", "size_factor": ">0"})
+        check_range("anchors", self, {"ratios": ">0", "scales": ">0", "size_factor": ">0",
+                                      "ignore_iof": "[0,1]"})
         if not 0.0 < self.bg_iou <= self.fg_iou <= 1.0:
             raise ConfigError(
                 f"anchors: need 0 < bg_iou <= fg_iou <= 1, got {self.bg_iou}, {self.fg_iou}"

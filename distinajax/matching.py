@@ -23,11 +23,11 @@ class Matcher:
 
     DontCare (and every other ignore region, e.g. objects beyond `data.max_boxes`): an
     anchor that is not positive and whose intersection with some ignore region covers at
-    least `ignore_iof` of the *anchor's own area* is ignored, never a negative. That is the
-    evaluator's rule for detections (`evaluation.voc_matching`, criterion "iof", threshold
-    `DONTCARE_IOF_THRESHOLD`), so what evaluation would not count as a false positive is
-    not trained as background either: a small anchor inside a large DontCare region has a
-    tiny IoU with it but an intersection-over-own-area of 1.
+    least `ignore_iof` of the *anchor's own area* is ignored, never a negative (0: never).
+    That is the evaluator's rule for detections (`evaluation.voc_matching`, criterion
+    "iof", threshold `DONTCARE_IOF_THRESHOLD`), so what evaluation would not count as a
+    false positive is not trained as background either: a small anchor inside a large
+    DontCare region has a tiny IoU with it but an intersection-over-own-area of 1.
     `allow_low_quality`: each ground truth also claims the anchors of its highest IoU
     (torchvision's rule; off by default, as in the reference).
     """
@@ -37,14 +37,15 @@ class Matcher:
                  ignore_iof: float = DONTCARE_IOF_THRESHOLD):
         if not 0 < bg_iou <= fg_iou <= 1:
             raise ValueError(f"need 0 < bg_iou <= fg_iou <= 1, got {bg_iou}, {fg_iou}")
-        if not 0 < ignore_iof <= 1:
-            raise ValueError(f"need 0 < ignore_iof <= 1, got {ignore_iof}")
+        if not 0 <= ignore_iof <= 1:
+            raise ValueError(f"need 0 <= ignore_iof <= 1 (0: no ignore rule), got {ignore_iof}")
         self.fg_iou, self.bg_iou, self.allow_low_quality = fg_iou, bg_iou, allow_low_quality
         self.ignore_iof = ignore_iof
 
     @classmethod
     def from_config(cls, anchor_cfg) -> Matcher:
-        return cls(anchor_cfg.fg_iou, anchor_cfg.bg_iou, anchor_cfg.allow_low_quality)
+        return cls(anchor_cfg.fg_iou, anchor_cfg.bg_iou, anchor_cfg.allow_low_quality,
+                   anchor_cfg.ignore_iof)
 
     def __call__(
         self,
@@ -69,7 +70,7 @@ class Matcher:
             per_gt_best = jnp.max(iou, axis=0)  # [M]
             is_best = (iou == per_gt_best[None, :]) & (per_gt_best[None, :] > 0) & gt_valid[None]
             matches = jnp.where(jnp.any(is_best, axis=1), idx, matches)
-        if ignore_boxes is not None and ignore_boxes.shape[0]:
+        if ignore_boxes is not None and ignore_boxes.shape[0] and self.ignore_iof > 0:
             dc = pairwise_ioa(anchors, ignore_boxes)  # [A, D] over the anchor's area
             if ignore_valid is not None:
                 dc = jnp.where(ignore_valid[None, :], dc, 0.0)

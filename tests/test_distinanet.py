@@ -22,6 +22,7 @@ from model_helpers import CANVAS, CHANNELS, KEY, TINY, flat, shapes
 from distinajax.anchors import AnchorGenerator, grid_size
 from distinajax.config import DEPTHS, DISTANCE_HEADS, REMATS, ConfigError, ModelConfig
 from distinajax.models import build_model, init_variables
+from distinajax.models.distinanet import RowEmbedding
 from distinajax.models.heads import make_distance_head
 from distinajax.models.resnet import ResNet
 
@@ -244,6 +245,35 @@ def test_distance_level_factor_scales_each_level_and_nothing_else(variant: str) 
     with pytest.raises(ConfigError, match="0.037-3 m, outside the loss' 0.1-150 m"):
         ModelConfig(distance_uncertainty="laplace", distance_level_factor=3.0)
     ModelConfig(distance_uncertainty="laplace", distance_level_factor=3.0, levels=(3, 4, 5))
+
+
+def test_distance_position_row_starts_as_the_paper_model_and_varies_by_row_only() -> None:
+    """model.distance_position=row: one zero-initialised row embedding per level in front of
+    the distance head, so the outputs at init equal the paper model's bit for bit; once
+    its kernel is non-zero the distance changes with the row, never with the column."""
+    out1, v1 = heads_at_init(ModelConfig(**TINY), CANVAS)
+    out2, v2 = heads_at_init(ModelConfig(**TINY, distance_position="row"), CANVAS)
+    extra = sorted(set(v2["params"]) - set(v1["params"]))
+    assert extra == [f"distance_position_P{lv}" for lv in (3, 4, 5, 6, 7)]
+    for key in ("cls_logits", "box_deltas"):
+        np.testing.assert_array_equal(out1[key], out2[key])
+    # x + 0 is x, but the compiler may fuse the head's first conv differently: round-off
+    np.testing.assert_allclose(out1["distance"], out2["distance"], rtol=1e-6, atol=1e-6)
+    # The embedding alone: rows at the level's stride, r = 2 * centre / height - 1.
+    emb = RowEmbedding(channels=3, stride=8)
+    x = jnp.ones((2, 8, 5, 3))
+    ev = emb.init(KEY, x, 64)
+    ev = jax.tree_util.tree_map(lambda a: a + 0.3, ev)  # a non-zero kernel
+    y = np.asarray(emb.apply(ev, x, 64))
+    np.testing.assert_array_equal(y, np.broadcast_to(y[:1, :, :1], y.shape))  # rows only
+    r = (np.arange(8) + 0.5) * 8 / 64 * 2 - 1
+    k = np.pi * np.arange(1, 5)
+    feats = np.concatenate([r[:, None], np.sin(r[:, None] * k), np.cos(r[:, None] * k)], -1)
+    np.testing.assert_allclose(y[0, :, 0], 1 + feats @ np.full((9, 3), 0.3) + 0.3, rtol=1e-5)
+    with pytest.raises(ConfigError, match="distance_position"):
+        ModelConfig(variant="bboxext", distance_position="row")
+    with pytest.raises(ConfigError, match="distance_position"):
+        ModelConfig(distance_position="column")
 
 
 def test_retinanet_has_no_distance_head_and_no_distance_output() -> None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from distinajax.boxes import BoxCoder
+from distinajax.config import AnchorConfig, ConfigError
 from distinajax.matching import BACKGROUND, IGNORE, Matcher, assign_targets
 
 GT = [0.0, 0.0, 10.0, 10.0]
@@ -126,8 +127,16 @@ def test_small_anchor_inside_large_dontcare_is_ignored_as_the_evaluator_would() 
         match(anchors, gt, ignore=[region], ignore_iof=0.3),
         [IGNORE, IGNORE, IGNORE, BACKGROUND, 0, BACKGROUND],
     )
+    # 0 turns the rule off (anchors.ignore_iof=0): every non-positive anchor is background.
+    np.testing.assert_array_equal(
+        match(anchors, gt, ignore=[region], ignore_iof=0.0),
+        [BACKGROUND, BACKGROUND, BACKGROUND, BACKGROUND, 0, BACKGROUND],
+    )
+    assert Matcher.from_config(AnchorConfig(ignore_iof=0.0)).ignore_iof == 0.0
     with pytest.raises(ValueError, match="ignore_iof"):
-        Matcher(ignore_iof=0.0)
+        Matcher(ignore_iof=1.5)
+    with pytest.raises(ConfigError, match="anchors.ignore_iof"):
+        AnchorConfig(ignore_iof=-0.1)
 
 
 def test_allow_low_quality_claims_best_anchors() -> None:

@@ -754,7 +754,8 @@ def test_against_torch_modules(tmp_path):
 
 def test_a_reference_detector_gets_the_papers_distance_output_whatever_the_preset(narrow):
     """The PyTorch reference's distance outputs are plain metres at every level: importing
-    it with a preset that rescales them (quickstart) sets both fields back to 1 and says so;
+    it with a preset that rescales them (quickstart) sets those fields back to the paper's
+    (and the row embedding off, which the reference has not) and says so;
     a --set still decides, and a backbone-only file leaves them to the preset."""
     from distinajax.commands import convert
 
@@ -764,8 +765,10 @@ def test_a_reference_detector_gets_the_papers_distance_output_whatever_the_prese
     cfg = convert.resolve_import_config(
         parse(["x.pth", "--out", "o", "--config", "quickstart", "--norm", "frozen"]), sd,
         log=logs.append)
-    assert (cfg.model.distance_output_scale, cfg.model.distance_level_factor) == (1.0, 1.0)
-    assert "distance_output_scale=1.0, distance_level_factor=1.0" in logs[0]
+    assert (cfg.model.distance_output_scale, cfg.model.distance_level_factor,
+            cfg.model.distance_position) == (1.0, 1.0, "none")
+    assert ("distance_output_scale=1.0, distance_level_factor=1.0, distance_position=none"
+            in logs[0])
     cfg = convert.resolve_import_config(
         parse(["x.pth", "--out", "o", "--config", "quickstart", "--norm", "frozen",
                "--set", "model.distance_level_factor=2"]), sd, log=logs.append)

@@ -104,9 +104,9 @@ def resolve_import_config(args: argparse.Namespace, state_dict: dict,
         if args.backbone_only or is_backbone_only(state_dict):
             inferred = {k: v for k, v in inferred.items() if k in ("depth", "backbone_width")}
         else:  # a reference detector's distances are plain metres at every level
-            for k in ("distance_output_scale", "distance_level_factor"):
-                if getattr(cfg.model, k) != 1.0:
-                    inferred[k] = 1.0
+            paper = {"distance_output_scale": 1.0, "distance_level_factor": 1.0,
+                     "distance_position": "none"}
+            inferred.update({k: v for k, v in paper.items() if getattr(cfg.model, k) != v})
         if inferred:
             log("from the checkpoint: " + ", ".join(f"{k}={v}" for k, v in inferred.items()))
         model.update(inferred)

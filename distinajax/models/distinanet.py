@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -16,6 +17,32 @@ from distinajax.models.heads import ClassificationHead, RegressionHead, make_dis
 from distinajax.models.resnet import ResNet
 
 COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+class RowEmbedding(nn.Module):
+    """features [B, H, W, C] of one level -> the same plus e(row) [H, C], a learned function
+    of each row's centre in the image (`model.distance_position=row`).
+
+    The row's centre r in [-1, 1] (top to bottom of the input, at the level's stride) goes
+    through `frequencies` sines and cosines and a dense layer whose kernel starts at zero,
+    so the head starts as without it. One per level: with `distance_level_factor` the head
+    predicts distance in each level's own unit, so the same row means another output.
+    """
+
+    channels: int
+    stride: int
+    frequencies: int = 4
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, image_height: int) -> jax.Array:
+        rows = (jnp.arange(x.shape[1], dtype=jnp.float32) + 0.5) * self.stride
+        r = 2.0 * rows / image_height - 1.0  # [H]
+        k = jnp.pi * jnp.arange(1, self.frequencies + 1, dtype=jnp.float32)
+        feats = jnp.concatenate(
+            [r[:, None], jnp.sin(r[:, None] * k), jnp.cos(r[:, None] * k)], axis=-1)
+        e = nn.Dense(self.channels, kernel_init=nn.initializers.zeros, name="dense")(feats)
+        return x + e.astype(x.dtype)[None, :, None, :]
 
 
 class DistinaNet(nn.Module):
@@ -92,6 +119,9 @@ class DistinaNet(nn.Module):
                 d = reg[..., 4]
                 s = reg[..., 5] if uncertain else None
             elif dist_head is not None:
+                if cfg.distance_position == "row":
+                    p = RowEmbedding(p.shape[-1], 2 ** int(key[1:]), dtype=dtype,
+                                     name=f"distance_position_{key}")(p, images.shape[1])
                 d = dist_head(p, train)
                 if uncertain:
                     d, s = d

@@ -34,7 +34,8 @@ from distinajax.runtime import FORMER_CONFIG_FIELDS, RuntimeOptions
 # Config fields added after sweep tables were written, with the value every earlier row had:
 # left out of a row's key at that value, so earlier rows keep their keys.
 LATER_FIELDS = {"data.synthetic_mix": "kitti", "model.distance_output_scale": 1.0,
-                "model.distance_level_factor": 1.0, "model.backbone_width": 64}
+                "model.distance_level_factor": 1.0, "model.backbone_width": 64,
+                "model.distance_position": "none", "anchors.ignore_iof": 0.5}
 
 COLUMNS = ("mAP", "MAE", "MRE", "RMSE", "RMSLE")
 
