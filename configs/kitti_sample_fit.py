@@ -30,7 +30,11 @@ def get_config() -> Config:
         name="kitti_sample_fit",
         model=ModelConfig(depth=18, norm="group", zero_init_residual=True,
                           distance_head="base", fpn_channels=64, head_channels=64,
-                          head_convs=2, distance_bias_init=20.0, conv_impl="auto"),
+                          head_convs=2, distance_bias_init=20.0, conv_impl="auto",
+                          # the quickstart's distance output (configs/quickstart.py; each
+                          # measured on these frames in docs/results.md)
+                          distance_output_scale=10.0, distance_level_factor=2.0,
+                          distance_position="row"),
         # `python -m distinajax.data anchors ../shared/data/kitti_sample --config
         # kitti_sample_fit`: size_factor 2.0 gives 97.9 % of the objects an anchor at IoU
         # 0.5 on this canvas, against 82.1 % at the reference's 4.0.
@@ -41,7 +45,7 @@ def get_config() -> Config:
                         workers=0, allow_split_overlap=True),  # train = val = test
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=30,
                           clip_norm=0.1),
-        train=TrainConfig(seed=16, batch_size=2, epochs=40, eval_every_epochs=10,
+        train=TrainConfig(seed=16, batch_size=2, epochs=70, eval_every_epochs=10,
                           patience=0, log_every=15),
         eval=EvalConfig(batch_size=2),
     )
