@@ -9,9 +9,9 @@ evaluates that checkpoint on the test split with the paper's protocol, beside th
 prior f * H_class / h_box on the same detections, and prints a summary with the next steps.
 
 Command:  python train.py            (the same as: python train.py --config quickstart)
-Expected: about 10 minutes on a 2-core CPU, everything included; on its 120 test scenes
-mAP about 0.45 and a distance MAE about 0.7x the pinhole prior's (README.md: the numbers,
-the machine and the spread).
+Expected: about 9 minutes on a 2-core CPU, everything included; on its 120 test scenes
+mAP about 0.49 (0.44-0.49 over seeds 16-18) and a distance MAE about 0.67x the pinhole
+prior's (0.66-0.70x; README.md: the numbers, the machine and the spread).
 
 Choices, each measured end to end (docs/results.md, "The quickstart"):
 - anchors.allow_low_quality: every object gets its best anchor even below IoU 0.5 (as
