@@ -112,7 +112,9 @@ def test_small_anchor_inside_large_dontcare_is_ignored_as_the_evaluator_would() 
         [0, 0, 400, 400],      # a huge anchor over the region: iof 0.125 -> background
     ]
     m = Matcher()
-    assert m.ignore_iof == DONTCARE_IOF_THRESHOLD
+    # the trainer's default is the evaluator's threshold (config.py imports no jax, so the
+    # value is written in both places)
+    assert m.ignore_iof == AnchorConfig().ignore_iof == DONTCARE_IOF_THRESHOLD
     want = [IGNORE, IGNORE, BACKGROUND, BACKGROUND, 0, BACKGROUND]
     np.testing.assert_array_equal(match(anchors, gt, ignore=[region, [300, 0, 310, 10]]), want)
     np.testing.assert_array_equal(match(anchors, gt, ignore=[region]), want)
