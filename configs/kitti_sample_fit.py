@@ -12,7 +12,8 @@ Command (the three split files list all 30 frames, so train = val = test):
       --set data.split_dir=runs/fit30_splits --workdir runs/fit30
 Expected: 1050 steps in at most 66 minutes on a 2-core CPU (measured beside another job);
 on the 30 frames mAP about 0.98 and a distance MAE about 1.2 m, 0.6 m without the one Tram
-at 91 m that is not learned (docs/results.md, "Learning shown on real KITTI": the numbers, per class and distance).
+at 91 m that is not learned (docs/results.md, "Learning shown on real KITTI": the numbers,
+per class and distance).
 """
 
 from distinajax.config import (
