@@ -9,9 +9,9 @@ evaluates that checkpoint on the test split with the paper's protocol, beside th
 prior f * H_class / h_box on the same detections, and prints a summary with the next steps.
 
 Command:  python train.py            (the same as: python train.py --config quickstart)
-Expected: about 9 minutes on a 2-core CPU, everything included; on its 120 test scenes
-mAP about 0.49 (0.44-0.49 over seeds 16-18) and a distance MAE about 0.67x the pinhole
-prior's (0.66-0.70x; README.md: the numbers, the machine and the spread).
+Expected: about 10 minutes on a 2-core CPU, everything included; on its 120 test scenes
+mAP about 0.52 (0.49-0.52 over seeds 16-18) and a distance MAE about 0.65x the pinhole
+prior's (0.62-0.65x; README.md: the numbers, the machine and the spread).
 
 Choices, each measured end to end (docs/results.md, "The quickstart"):
 - anchors.allow_low_quality: every object gets its best anchor even below IoU 0.5 (as
@@ -27,7 +27,8 @@ Choices, each measured end to end (docs/results.md, "The quickstart"):
   (one camera over flat ground: an object's bottom row tells its distance); the paper's is
   none.
 - 64-channel FPN and heads (a third fewer operations than 128) and one data worker process
-  (loading overlaps the step): 4 epochs fit in about 10 minutes.
+  (loading overlaps the step): 5 epochs (525 steps) fit in about 10 minutes; 4 gave mAP
+  0.490 and 0.67x, and every run so far kept its last step, so it is not yet converged.
 """
 
 from distinajax.config import (
@@ -57,6 +58,6 @@ def get_config() -> Config:
                         hflip_prob=0.5, workers=1),
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=50,
                           clip_norm=0.1),
-        train=TrainConfig(seed=16, batch_size=4, epochs=4, patience=4, log_every=10),
+        train=TrainConfig(seed=16, batch_size=4, epochs=5, patience=4, log_every=10),
         eval=EvalConfig(batch_size=4),
     )
