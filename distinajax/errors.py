@@ -3,14 +3,17 @@
 An expected failure (bad config, missing or damaged data, a run folder in the way, a
 damaged checkpoint or weight file, a full or read-only disk) ends in one line that names
 the file and what to do, with exit code 2 (usage and config) or 1 (data, files, disk).
-Anything else is a bug and keeps its traceback. Ctrl-C ends with one line and code 130.
+Anything else is a bug and keeps its traceback. Ctrl-C ends with one line and code 130;
+SIGTERM (`kill`, a job scheduler) is handled as Ctrl-C is, and ends with code 143.
 """
 
 from __future__ import annotations
 
 import errno
 import functools
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
@@ -44,7 +47,7 @@ def describe(exc: BaseException) -> tuple[str, int] | None:
     if isinstance(exc, UserError):
         return str(exc), getattr(exc, "exit_code", 1)
     if isinstance(exc, KeyboardInterrupt):
-        return (str(exc) or "interrupted"), 130
+        return (str(exc) or "interrupted"), getattr(exc, "exit_code", 130)
     if isinstance(exc, OSError) and exc.errno is None and isinstance(
             exc, FileNotFoundError | FileExistsError | PermissionError | NotADirectoryError
             | IsADirectoryError):
@@ -57,6 +60,17 @@ def describe(exc: BaseException) -> tuple[str, int] | None:
     return None
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM turned into an interrupt, so a command keeps what Ctrl-C keeps (the complete
+    predictions so far, a training's checkpoint at its step) instead of dying mid-write."""
+
+    exit_code = 128 + signal.SIGTERM
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated("terminated (SIGTERM)")
+
+
 F = TypeVar("F", bound=Callable[..., int])
 
 
@@ -67,6 +81,9 @@ def cli_entry(prog: str) -> Callable[[F], F]:
     def wrap(main: F) -> F:
         @functools.wraps(main)
         def run(argv: Sequence[str] | None = None) -> int:
+            old = None
+            if threading.current_thread() is threading.main_thread():
+                old = signal.signal(signal.SIGTERM, _raise_terminated)
             try:
                 return main(argv)
             except BaseException as e:  # noqa: BLE001 - SystemExit passes through below
@@ -76,9 +93,12 @@ def cli_entry(prog: str) -> Callable[[F], F]:
                 if known is None:
                     raise
                 message, code = known
-                label = "stopped" if code == 130 else "error"
+                label = "stopped" if isinstance(e, KeyboardInterrupt) else "error"
                 print(f"{prog}: {label}: {message}", file=sys.stderr)
                 return code
+            finally:
+                if old is not None:
+                    signal.signal(signal.SIGTERM, old)
 
         return run  # type: ignore[return-value]
 

@@ -336,6 +336,27 @@ def test_sigint_then_sigkill_then_resume_matches_uninterrupted(reference_run, tm
     assert steps == sorted(set(steps))  # each logged step once, across both interruptions
 
 
+def test_sigterm_stops_after_the_step_with_a_checkpoint(reference_run, tmp_path):
+    """SIGTERM (kill, a scheduler's preemption) is a Ctrl-C: the step ends, a checkpoint is
+    saved there, one line names the signal and the resume command, and the exit code is
+    143 (128 + SIGTERM), not a run lost since its last checkpoint."""
+    cfg, _, _ = reference_run
+    run = tmp_path / "run"
+    ckpts = run / "checkpoints"
+    args = ["--config", str(_preset_for(cfg, tmp_path)), "--workdir", str(run), "--no-eval"]
+    proc = _train_until(args, lambda: 2 in _steps(ckpts), "checkpoint 2")
+    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signal.SIGCONT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, (out[-2000:], err[-2000:])
+    assert "Traceback" not in err and "Traceback" not in out
+    line = [ln for ln in err.splitlines() if "interrupted (SIGTERM)" in ln]
+    assert len(line) == 1 and "--resume" in line[0], err[-2000:]
+    assert line[0].startswith("train.py: stopped:"), line[0]
+    stopped = int(line[0].split("step ")[1].split()[0])
+    assert 2 <= stopped < 8 and _steps(ckpts)[-1] == stopped
+
+
 def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, monkeypatch):
     """Copies of the run folder taken every few ms while validated checkpoints are written
     stand for a SIGKILL at that instant: in each, the best checkpoint is the one known

@@ -4,9 +4,12 @@ expansion (inference/media.py); the drawing: test_inference_draw.py."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -154,7 +157,8 @@ def test_predict_again_into_the_same_folder_overwrites_nothing(predicted, capsys
 
 def test_predictions_file_is_whole_after_a_failure_or_ctrl_c(predicted, monkeypatch, capsys):
     """predictions.jsonl is written to a temporary file and renamed: a failure mid-run
-    leaves no cut file (and no temporary one); Ctrl-C keeps the complete records so far."""
+    leaves no cut file (and no temporary one); Ctrl-C or SIGTERM keeps the complete records
+    so far."""
     import distinajax.commands.predict as predict_mod
 
     images, _, out, _, records = predicted
@@ -181,6 +185,20 @@ def test_predictions_file_is_whole_after_a_failure_or_ctrl_c(predicted, monkeypa
     assert [p.name for p in files] == ["predictions.jsonl"]
     assert [json.loads(x) for x in files[0].read_text().splitlines()] == [
         {"source": str(images[0])}]
+
+    def one_then_sigterm(predictor, paths, jsonl, names, **kw):  # kill PID, a scheduler
+        jsonl.write(json.dumps({"source": str(paths[0])}) + "\n")
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(30)  # the handler raises here
+        raise AssertionError("SIGTERM was not turned into an interrupt")
+
+    monkeypatch.setattr(predict_mod, "predict_images", one_then_sigterm)
+    before = signal.getsignal(signal.SIGTERM)
+    assert main(argv) == 128 + signal.SIGTERM
+    assert "predictions made so far" in capsys.readouterr().err
+    assert [json.loads(x) for x in (target / "predictions.jsonl").read_text().splitlines()] \
+        == [{"source": str(images[0])}]
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is put back
 
 
 def test_predict_with_a_damaged_or_missing_run_is_one_line(tmp_path, capsys):

@@ -111,9 +111,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     n_frames = n_det = 0
     errors: list[str] = []
-    interrupted = False
+    interrupted: KeyboardInterrupt | None = None
     # Written to a temporary file and renamed when done: a kill never leaves a cut line.
-    # Ctrl-C keeps the complete records written so far (then exits 130).
+    # Ctrl-C (or SIGTERM) keeps the complete records written so far (exit 130 / 143).
     with atomic_write(jsonl_path) as jsonl:
         try:
             if images:
@@ -130,10 +130,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     warn(f"warning: {e}; skipped")
                     continue
                 n_frames, n_det = n_frames + done, n_det + det
-        except KeyboardInterrupt:
-            interrupted = True
-    if interrupted:
-        raise KeyboardInterrupt(f"interrupted: the predictions made so far are in {jsonl_path}")
+        except KeyboardInterrupt as e:
+            interrupted = e
+    if interrupted is not None:
+        err = KeyboardInterrupt(f"interrupted: the predictions made so far are in {jsonl_path}")
+        err.exit_code = getattr(interrupted, "exit_code", 130)  # 143 after a SIGTERM
+        raise err
     dt = time.perf_counter() - t0
     print(f"{predictor.config.name} @ step {predictor.step}: {n_frames} frames "
           f"({len(images)} images, {len(videos)} videos), {n_det} detections with score > "

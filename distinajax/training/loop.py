@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import signal
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -58,46 +57,13 @@ from distinajax.runs.run_folder import SUMMARY as SUMMARY_NAME
 from distinajax.runs.state import TrainState, create_train_state
 from distinajax.runtime import RuntimeOptions
 from distinajax.training.logs import MetricsLogger, plot_training_curves
+from distinajax.training.signals import StopSignals, TrainingInterrupted
 from distinajax.training.train_step import LOSS_TERMS, make_train_step
 from distinajax.training.workdir import prepare_workdir, truncate_metrics
 
 
 class NonFiniteLossError(UserError, FloatingPointError):
     """A loss term or the gradient norm went NaN/inf; names the step and the term."""
-
-
-class TrainingInterrupted(KeyboardInterrupt):
-    """SIGINT: the loop stopped after a step, saved a checkpoint there and ends cleanly."""
-
-    def __init__(self, step: int, workdir: Path, saved: bool):
-        self.step, self.workdir, self.saved = step, workdir, saved
-        where = f"checkpoint saved at step {step}" if saved else f"stopped at step {step}"
-        super().__init__(f"interrupted: {where} in {workdir}; continue with: "
-                         f"python train.py --workdir {workdir} --resume")
-
-
-class _SigintFlag:
-    """First Ctrl-C asks the loop to stop after the current step (and save); a second one
-    interrupts at once. Only in the main thread, where Python delivers signals."""
-
-    def __init__(self, log: Callable[[str], None]):
-        self.set, self._log, self._old = False, log, None
-
-    def __enter__(self) -> _SigintFlag:
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        if self.set:
-            raise KeyboardInterrupt
-        self.set = True
-        self._log("\ninterrupt: stopping after this step and saving a checkpoint "
-                  "(Ctrl-C again to stop at once)")
-
-    def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
 
 
 class EarlyStopping:
@@ -188,7 +154,7 @@ def train_and_evaluate(
     config.loss.distance_loss with any callable `(pred, target) -> elementwise loss`.
     stop_after_steps: end the process-local loop early (tests simulate an interruption).
     runtime: how the steps compile (default: the environment's, `RuntimeOptions.from_env`).
-    SIGINT stops after the current step with a checkpoint (TrainingInterrupted).
+    SIGINT or SIGTERM stops after the current step with a checkpoint (TrainingInterrupted).
     """
     maybe_initialize_distributed()  # before process_index() below touches a device
     folder = RunFolder(workdir)
@@ -524,12 +490,12 @@ def _is_validation_step(step: int, run: Run) -> bool:
 def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
               ) -> LoopResult:
     """Trains from `start_step` to the end, early stopping or an interruption: validates
-    and checkpoints on schedule; Ctrl-C stops after the current step with a checkpoint
-    there (TrainingInterrupted)."""
+    and checkpoints on schedule; Ctrl-C or SIGTERM stops after the current step with a
+    checkpoint there (TrainingInterrupted)."""
     tc = run.config.train
     tlog = _TrainLog(run, start_step)
     step, last_val, stopped_early, compile_seconds = start_step, {}, False, None
-    sigint = _SigintFlag(run.log)
+    sigint = StopSignals(run.log)
     try:
         sigint.__enter__()
         while step < run.total_steps:
@@ -567,11 +533,12 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
                 run.save(step)
             if stop_after_steps is not None and step >= stop_after_steps:
                 break
-            if any_process(sigint.set):  # a Ctrl-C that reached one process stops all
+            if any_process(sigint.set):  # a signal that reached one process stops all
                 tlog.flush(step)
                 if step not in run.ckpt.steps():  # not already saved at this step just above
                     run.save(step)
-                raise TrainingInterrupted(step, run.workdir, True)
+                raise TrainingInterrupted(step, run.workdir, True,
+                                          sigint.signum or signal.SIGINT)
         tlog.flush(step)
     finally:
         sigint.__exit__()
