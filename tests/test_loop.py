@@ -297,6 +297,28 @@ def _steps(ckpt_dir: Path) -> list[int]:
     return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
 
 
+def _signal_after_checkpoint_2(cfg, folder: Path, sig: int) -> int:
+    """Trains `cfg` into folder/run, sends `sig` once checkpoint 2 exists and checks the
+    clean stop: exit 128 + sig, no traceback, one `train.py: stopped: interrupted (NAME)`
+    line with the resume command, and a checkpoint at the step it names (returned)."""
+    ckpts = folder / "run" / "checkpoints"
+    args = ["--config", str(_preset_for(cfg, folder)), "--workdir", str(folder / "run"),
+            "--no-eval"]
+    proc = _train_until(args, lambda: 2 in _steps(ckpts), "checkpoint 2")
+    proc.send_signal(sig)
+    proc.send_signal(signal.SIGCONT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, (out[-2000:], err[-2000:])
+    assert "Traceback" not in err and "Traceback" not in out
+    line = [ln for ln in err.splitlines() if "interrupted" in ln]
+    assert len(line) == 1 and "--resume" in line[0], err[-2000:]
+    assert line[0].startswith(f"train.py: stopped: interrupted ({signal.Signals(sig).name})")
+    stopped = int(line[0].split("step ")[1].split()[0])
+    assert 2 <= stopped < 8
+    assert _steps(ckpts)[-1] == stopped  # the step it stopped at is saved
+    return stopped
+
+
 def test_sigint_then_sigkill_then_resume_matches_uninterrupted(reference_run, tmp_path):
     """Ctrl-C stops after the current step with a checkpoint there, one line and exit 130;
     a resumed run killed with SIGKILL loses only the steps since its last checkpoint; the
@@ -304,19 +326,7 @@ def test_sigint_then_sigkill_then_resume_matches_uninterrupted(reference_run, tm
     cfg, ref_dir, _ = reference_run
     run = tmp_path / "run"
     ckpts = run / "checkpoints"
-    args = ["--config", str(_preset_for(cfg, tmp_path)), "--workdir", str(run), "--no-eval"]
-
-    proc = _train_until(args, lambda: 2 in _steps(ckpts), "checkpoint 2")
-    proc.send_signal(signal.SIGINT)
-    proc.send_signal(signal.SIGCONT)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, (out[-2000:], err[-2000:])
-    assert "Traceback" not in err and "Traceback" not in out
-    line = [ln for ln in err.splitlines() if "interrupted" in ln]
-    assert len(line) == 1 and "--resume" in line[0], err[-2000:]
-    stopped = int(line[0].split("step ")[1].split()[0])
-    assert 2 <= stopped < 8
-    assert _steps(ckpts)[-1] == stopped  # the step it stopped at is saved
+    stopped = _signal_after_checkpoint_2(cfg, tmp_path, signal.SIGINT)
 
     proc = _train_until(["--workdir", str(run), "--resume", "--no-eval"],
                         lambda: any(s > stopped for s in _steps(ckpts)),
@@ -340,21 +350,7 @@ def test_sigterm_stops_after_the_step_with_a_checkpoint(reference_run, tmp_path)
     """SIGTERM (kill, a scheduler's preemption) is a Ctrl-C: the step ends, a checkpoint is
     saved there, one line names the signal and the resume command, and the exit code is
     143 (128 + SIGTERM), not a run lost since its last checkpoint."""
-    cfg, _, _ = reference_run
-    run = tmp_path / "run"
-    ckpts = run / "checkpoints"
-    args = ["--config", str(_preset_for(cfg, tmp_path)), "--workdir", str(run), "--no-eval"]
-    proc = _train_until(args, lambda: 2 in _steps(ckpts), "checkpoint 2")
-    proc.send_signal(signal.SIGTERM)
-    proc.send_signal(signal.SIGCONT)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, (out[-2000:], err[-2000:])
-    assert "Traceback" not in err and "Traceback" not in out
-    line = [ln for ln in err.splitlines() if "interrupted (SIGTERM)" in ln]
-    assert len(line) == 1 and "--resume" in line[0], err[-2000:]
-    assert line[0].startswith("train.py: stopped:"), line[0]
-    stopped = int(line[0].split("step ")[1].split()[0])
-    assert 2 <= stopped < 8 and _steps(ckpts)[-1] == stopped
+    _signal_after_checkpoint_2(reference_run[0], tmp_path, signal.SIGTERM)
 
 
 def test_best_checkpoint_survives_a_kill_at_any_instant(tiny_config, tmp_path, monkeypatch):

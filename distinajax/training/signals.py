@@ -9,6 +9,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from distinajax.errors import Terminated
+
 
 class TrainingInterrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM: the loop stopped after a step, saved a checkpoint there and ends
@@ -38,8 +40,9 @@ class StopSignals:
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.set:
-            raise KeyboardInterrupt
+        if self.set:  # the second one: at once, with the signal's exit code (130 / 143)
+            raise Terminated("terminated (SIGTERM)") if signum == signal.SIGTERM \
+                else KeyboardInterrupt
         self.set, self.signum = True, signum
         again = "Ctrl-C" if signum == signal.SIGINT else "the signal"
         self._log(f"\n{signal.Signals(signum).name}: stopping after this step and saving a "
