@@ -1,9 +1,9 @@
 """The embedded default: ResNet-18 DistinaNet on generated KITTI-format scenes, on a CPU.
 
 Generates 600 scenes into cache/synthetic_quickstart (once; 420 train / 60 val / 120 test,
-seed 16) with the quickstart's objects: KITTI's three benchmark classes (Car, Pedestrian,
-Cyclist) in even shares at 4-32 m, 3-8 a frame (KITTI: 8 classes, 70 % cars, 3-85 m, 0-22 a
-frame; `data.synthetic_mix=kitti` gives those). Trains from scratch at a 160x512 canvas with
+seed 16) with the quickstart's objects: KITTI's three benchmark classes, 60 % cars and 20 %
+each pedestrians and cyclists, at 4-32 m, 3-8 a frame (KITTI: 8 classes, 70 % cars, 3-85 m,
+0-22 a frame; `data.synthetic_mix=kitti` gives those). Trains from scratch at a 160x512 canvas with
 64-channel FPN and heads, validates every epoch (the best validation mAP is kept), then
 evaluates that checkpoint on the test split with the paper's protocol, beside the pinhole
 prior f * H_class / h_box on the same detections, and prints a summary with the next steps.

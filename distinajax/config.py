@@ -247,7 +247,7 @@ class DataConfig:
     cache_dir: str = "cache/synthetic"  # where generated scenes are written once
     synthetic_frames: int = 600
     # the objects of generated scenes: "kitti" (KITTI's classes, distances and counts) or
-    # "quickstart" (Car, Pedestrian and Cyclist in even shares at 4-32 m)
+    # "quickstart" (60 % cars, 20 % each pedestrians and cyclists, at 4-32 m)
     synthetic_mix: str = "kitti"
     classes: tuple[str, ...] = KITTI_CLASSES
     # (source_name, target) pairs; target is a class name, "ignore" or "drop".

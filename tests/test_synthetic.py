@@ -293,7 +293,9 @@ def test_quickstart_mix_holds_its_classes_distances_and_counts_and_kitti_s_is_un
     z = np.array([o.z for objs in layouts for o in objs])
     classes = collections.Counter(o.cls for objs in layouts for o in objs)
     assert set(classes) == {"Car", "Pedestrian", "Cyclist"}, classes
-    assert min(classes.values()) / sum(classes.values()) > 0.2  # even shares, not KITTI's
+    share = {c: n / sum(classes.values()) for c, n in classes.items()}
+    # 60 / 20 / 20 % drawn (KITTI: 82 / 13 / 5 % of these three classes)
+    assert 0.5 < share["Car"] < 0.7 and min(share.values()) > 0.12, share
     assert z.min() >= 4.0 and z.max() <= 32.0 and counts.max() <= 8
     assert counts.mean() > 4.0  # 3-8 drawn; a crowded road may leave one out
     # The scenes (road, look) are those of KITTI's mix: only the objects differ.
@@ -307,6 +309,23 @@ def test_quickstart_mix_holds_its_classes_distances_and_counts_and_kitti_s_is_un
     assert syn.read_manifest(tmp_path / "q")["key"]["mix"] == "quickstart"
     assert "mix" not in syn.read_manifest(tmp_path / "k")["key"]
     assert not syn.is_complete(tmp_path / "q", frames=2, seed=SEED)
+    assert syn.is_complete(tmp_path / "q", frames=2, seed=SEED, mix="quickstart")
+    # The key holds what the mix draws, not only its name: a set made before the mix's
+    # shares changed is not complete for it (generate() makes it again).
+    manifest_path = tmp_path / "q" / syn.MANIFEST
+    manifest = json.loads(manifest_path.read_text())
+    assert manifest["key"]["mix_spec"] == syn.QUICKSTART_MIX.spec()
+    manifest["key"]["mix_spec"]["class_counts"] = {"Car": 4.0, "Pedestrian": 3.0, "Cyclist": 3.0}
+    manifest_path.write_text(json.dumps(manifest))
+    assert not syn.is_complete(tmp_path / "q", frames=2, seed=SEED, mix="quickstart")
+    # Evaluation refuses to replace it and says why; training makes it again.
+    from distinajax.config import DataConfig
+    from distinajax.data.datasets import ensure_synthetic
+    from distinajax.data.records import DatasetError
+    cfg = DataConfig(cache_dir=str(tmp_path / "q"), synthetic_frames=2, synthetic_mix="quickstart")
+    with pytest.raises(DatasetError, match="the quickstart mix's shares or distances as they"):
+        ensure_synthetic(cfg, SEED, log=lambda s: None, replace=False)
+    ensure_synthetic(cfg, SEED, log=lambda s: None)
     assert syn.is_complete(tmp_path / "q", frames=2, seed=SEED, mix="quickstart")
     with pytest.raises(ValueError, match="unknown object mix 'nope'"):
         syn.generate(tmp_path / "x", frames=2, seed=SEED, mix="nope")

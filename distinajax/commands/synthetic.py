@@ -35,7 +35,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="KITTI label CSV: render its layouts (class, size, location, yaw)")
     ap.add_argument("--mix", default="kitti", choices=sorted(MIXES),
                     help="the objects: kitti (KITTI's classes, distances and counts; default) "
-                         "or quickstart (Car, Pedestrian, Cyclist in even shares at 4-32 m)")
+                         "or quickstart (60 %% cars, 20 %% each pedestrians and cyclists, "
+                         "at 4-32 m)")
     ap.add_argument("--workers", type=int, default=0, help="processes (0: this one)")
     ap.add_argument("--overwrite", action="store_true",
                     help="regenerate even when a complete set with these settings exists "

@@ -60,6 +60,8 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
                              for k in ("generator_version", "frames", "seed", "mix",
                                        "camera", "layouts_csv")
                              if key.get(k) or k == "mix")  # fmt: skip
+        if key.get("mix") == mix and key.get("mix_spec") != synthetic.object_mix(mix).spec():
+            settings += f" (the {mix} mix's shares or distances as they were then)"
         raise DatasetError(
             f"{field}={root} holds a complete generated set made with other settings "
             f"({settings}) than this run's (generator_version={synthetic.GENERATOR_VERSION}, "

@@ -81,8 +81,11 @@ def _manifest_key(frames: int, seed: int, layouts_csv: str | Path | None,
         key["camera"] = {"focal": camera.focal, "cx": camera.cx, "cy": camera.cy,
                          "height": camera.height, "width": camera.width}
     if mix != "kitti":  # KITTI's mix keeps the key of sets made before mixes
-        object_mix(mix)  # an unknown name fails here, before anything is compared or written
+        spec = object_mix(mix).spec()  # an unknown name fails here, before any comparison
         key["mix"] = mix
+        # What the mix draws, not only its name: a set made before a mix's shares changed
+        # is not that mix's any more, and is made again.
+        key["mix_spec"] = spec
     return key
 
 

@@ -13,6 +13,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -72,15 +73,22 @@ class ObjectMix:
     z_quantiles: tuple[tuple[float, float], ...]
     count_hist: tuple[float, ...]
 
+    def spec(self) -> dict[str, Any]:
+        """What the mix draws, as JSON values (a generated set's manifest records it)."""
+        return {"class_counts": dict(self.class_counts),
+                "z_quantiles": [list(q) for q in self.z_quantiles],
+                "count_hist": list(self.count_hist)}
+
 
 # KITTI's statistics: the default, and the mix of every set made before mixes existed.
 KITTI_MIX = ObjectMix("kitti", CLASS_COUNTS, Z_QUANTILES, COUNT_HIST)
-# The quickstart's scenes: KITTI's three benchmark classes in even shares, at 4-32 m (at a
-# 160x512 canvas a pedestrian there is 16-130 px tall), 3-8 objects a frame. A detector
-# trained from scratch for minutes on a CPU learns these; KITTI's long tail of rare classes
-# and 12-px far objects needs ImageNet weights and hours.
+# The quickstart's scenes: KITTI's three benchmark classes, 60 % cars and 20 % each
+# pedestrians and cyclists (KITTI: 82 / 13 / 5 % of these three), at 4-32 m (at a 160x512
+# canvas a pedestrian there is 16-130 px tall), 3-8 objects a frame. A detector trained from
+# scratch for minutes on a CPU learns these; KITTI's long tail of rare classes and 12-px far
+# objects needs ImageNet weights and hours.
 QUICKSTART_MIX = ObjectMix(
-    "quickstart", {"Car": 4.0, "Pedestrian": 3.0, "Cyclist": 3.0}, ((0, 4.0), (100, 32.0)),
+    "quickstart", {"Car": 6.0, "Pedestrian": 2.0, "Cyclist": 2.0}, ((0, 4.0), (100, 32.0)),
     (0, 0, 0, 1, 1, 1, 1, 1, 1),
 )  # fmt: skip
 MIXES = {m.name: m for m in (KITTI_MIX, QUICKSTART_MIX)}
