@@ -10,12 +10,16 @@ prior f * H_class / h_box on the same detections, and prints a summary with the 
 
 Command:  python train.py            (the same as: python train.py --config quickstart)
 Expected: about 10 minutes on a 2-core CPU, everything included; on its 120 test scenes
-mAP about 0.52 (0.49-0.52 over seeds 16-18) and a distance MAE about 0.65x the pinhole
-prior's (0.62-0.65x; README.md: the numbers, the machine and the spread).
+mAP about 0.50 (0.44-0.50 over seeds 16-18) and a distance MAE about 0.56x the pinhole
+prior's (0.55-0.59x; README.md: the numbers, the machine and the spread).
 
 Choices, each measured end to end (docs/results.md, "The quickstart"):
+- the class shares (data.synthetic_mix quickstart): 60 % cars, nearer KITTI's 82 % of
+  these three classes than the even shares before (ratio 0.56 against 0.65, mAP 0.497
+  against 0.524 on seed 16); cars' distances beat the prior's by 56 %, pedestrians' and
+  cyclists' about match it.
 - anchors.allow_low_quality: every object gets its best anchor even below IoU 0.5 (as
-  torchvision's RetinaNet); 36 % of these objects have no anchor at 0.5.
+  torchvision's RetinaNet); 27 % of these objects have no anchor at 0.5.
 - anchors.size_factor 3.0, not the 2.0 that covers more objects: 2.0 gives fewer positive
   anchors per object (5.8 against 10.9) and trained worse (mAP 0.381 against 0.431).
 - model.distance_output_scale 10: the distance conv's unit is 10 m, so Adam's steps move
