@@ -9,7 +9,7 @@ evaluates that checkpoint on the test split with the paper's protocol, beside th
 prior f * H_class / h_box on the same detections, and prints a summary with the next steps.
 
 Command:  python train.py            (the same as: python train.py --config quickstart)
-Expected: about 10 minutes on a 2-core CPU, everything included; on its 120 test scenes
+Expected: about 11 minutes on a 2-core CPU, everything included; on its 120 test scenes
 mAP about 0.50 (0.44-0.50 over seeds 16-18) and a distance MAE about 0.56x the pinhole
 prior's (0.55-0.59x; README.md: the numbers, the machine and the spread).
 
@@ -21,7 +21,8 @@ Choices, each measured end to end (docs/results.md, "The quickstart"):
 - anchors.allow_low_quality: every object gets its best anchor even below IoU 0.5 (as
   torchvision's RetinaNet); 27 % of these objects have no anchor at 0.5.
 - anchors.size_factor 3.0, not the 2.0 that covers more objects: 2.0 gives fewer positive
-  anchors per object (5.8 against 10.9) and trained worse (mAP 0.381 against 0.431).
+  anchors per object (5.8 against 10.9) and trained worse (mAP 0.381 against 0.431, on
+  the even shares).
 - model.distance_output_scale 10: the distance conv's unit is 10 m, so Adam's steps move
   the output ten times as far (the paper's is 1).
 - model.distance_level_factor 2: each pyramid level's distances are half the level's below
@@ -31,8 +32,9 @@ Choices, each measured end to end (docs/results.md, "The quickstart"):
   (one camera over flat ground: an object's bottom row tells its distance); the paper's is
   none.
 - 64-channel FPN and heads (a third fewer operations than 128) and one data worker process
-  (loading overlaps the step): 5 epochs (525 steps) fit in about 10 minutes; 4 gave mAP
-  0.490 and 0.67x, and every run so far kept its last step, so it is not yet converged.
+  (loading overlaps the step): 5 epochs (525 steps) fit in 10-11 minutes; 4 gave mAP
+  0.490 and 0.67x (even shares), and the runs measured keep their last step, so it is not
+  yet converged.
 """
 
 from distinajax.config import (

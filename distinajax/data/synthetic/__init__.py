@@ -38,7 +38,8 @@ Modules, each using only those above it:
 Python API:
     generate(out_dir, frames, seed=16, layouts_csv=None, workers=0, camera=KITTI_CAMERA,
              mix="kitti") -> stats dict    # mix: MIXES, "quickstart" for the quickstart
-    is_complete(out_dir, frames, seed=16, layouts_csv=None, camera=KITTI_CAMERA) -> bool
+    is_complete(out_dir, frames, seed=16, layouts_csv=None, camera=KITTI_CAMERA, mix="kitti")
+        -> bool
     check_output_folder(out_dir) -> files it wrote earlier; ForeignFolderError otherwise
     render_frame(seed, index, layout=None, camera=KITTI_CAMERA)
         -> (image [H, W, 3] BGR ([375, 1242, 3] for KITTI's camera), labels, objects)
