@@ -174,7 +174,8 @@ def test_synthetic_preset_regenerates_its_own_folder(tmp_path):
     ensure_synthetic(cfg, seed=16, log=messages.append)
     cfg = DataConfig(dataset="synthetic", cache_dir=str(cache), synthetic_frames=11)
     frames, _ = load_splits(cfg, log=messages.append)  # other size: regenerated in place
-    assert sum(len(v) for v in frames.values()) == 11 and len(messages) == 4
+    assert sum(len(v) for v in frames.values()) == 11 and len(messages) == 5
+    assert "frames=10" in messages[2] and "they are replaced" in messages[2]  # said why
 
 
 # ---------------------------------------------------------------------------------------------

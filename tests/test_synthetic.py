@@ -325,8 +325,10 @@ def test_quickstart_mix_holds_its_classes_distances_and_counts_and_kitti_s_is_un
     cfg = DataConfig(cache_dir=str(tmp_path / "q"), synthetic_frames=2, synthetic_mix="quickstart")
     with pytest.raises(DatasetError, match="the quickstart mix's shares or distances as they"):
         ensure_synthetic(cfg, SEED, log=lambda s: None, replace=False)
-    ensure_synthetic(cfg, SEED, log=lambda s: None)
+    logs: list[str] = []
+    ensure_synthetic(cfg, SEED, log=logs.append)
     assert syn.is_complete(tmp_path / "q", frames=2, seed=SEED, mix="quickstart")
+    assert any("made with other settings" in ln and "they are replaced" in ln for ln in logs)
     with pytest.raises(ValueError, match="unknown object mix 'nope'"):
         syn.generate(tmp_path / "x", frames=2, seed=SEED, mix="nope")
 

@@ -54,14 +54,9 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
     if synthetic.is_complete(root, frames=frames, seed=seed, mix=mix):
         return root
     manifest = synthetic.read_manifest(root)
-    if not replace and manifest is not None and manifest.get("complete", True) is True:
-        key = manifest.get("key", {})
-        settings = ", ".join(f"{k}={key.get(k, 'kitti' if k == 'mix' else None)}"
-                             for k in ("generator_version", "frames", "seed", "mix",
-                                       "camera", "layouts_csv")
-                             if key.get(k) or k == "mix")  # fmt: skip
-        if key.get("mix") == mix and key.get("mix_spec") != synthetic.object_mix(mix).spec():
-            settings += f" (the {mix} mix's shares or distances as they were then)"
+    other = manifest is not None and manifest.get("complete", True) is True
+    settings = _set_settings(manifest.get("key", {}), mix) if other else ""
+    if not replace and other:
         raise DatasetError(
             f"{field}={root} holds a complete generated set made with other settings "
             f"({settings}) than this run's (generator_version={synthetic.GENERATOR_VERSION}, "
@@ -86,6 +81,9 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
     # Two processes where the set is large enough to repay starting them; the frames do not
     # depend on the worker count.
     workers = 2 if frames >= 100 and (os.cpu_count() or 1) >= 2 else 0  # 0: this process
+    if other:  # the generator's own files, made again: said, as the run's data changes
+        log(f"{root} holds generated scenes made with other settings ({settings}); "
+            "they are replaced")
     log(f"generating {frames} synthetic KITTI-format frames ({mix} objects) into {root} "
         f"(seed {seed}, {max(workers, 1)} process{'es' if workers else ''}; done once, then "
         "reused)")
@@ -94,6 +92,19 @@ def ensure_synthetic(data_cfg: DataConfig, seed: int, log: Callable[[str], None]
     if fps:
         log(f"generated at {fps:.1f} frames/s")
     return root
+
+
+def _set_settings(key: dict, mix: str) -> str:
+    """The settings a generated set's manifest key names, for a message."""
+    from distinajax.data import synthetic
+
+    settings = ", ".join(f"{k}={key.get(k, 'kitti' if k == 'mix' else None)}"
+                         for k in ("generator_version", "frames", "seed", "mix", "camera",
+                                   "layouts_csv")
+                         if key.get(k) or k == "mix")  # fmt: skip
+    if key.get("mix") == mix and key.get("mix_spec") != synthetic.object_mix(mix).spec():
+        settings += f" (the {mix} mix's shares or distances as they were then)"
+    return settings
 
 
 def _has_split(folder: Path | None) -> bool:
