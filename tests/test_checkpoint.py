@@ -70,6 +70,41 @@ def test_a_checkpoint_save_on_a_full_disk_is_one_line_and_leaves_no_partial_step
         ckpt.close()
 
 
+QUIET_SCRIPT = """
+import errno, warnings
+from distinajax.runs.checkpoint import Checkpointer, _QuietDiskFull
+import jax.numpy as jnp
+from distinajax.runs.state import TrainState
+state = TrainState(step=jnp.zeros((), jnp.int32), params={"w": jnp.ones(3)}, batch_stats={},
+                   opt_state={})
+ckpt = Checkpointer(r"DIR", metric="val/mAP", mode="max")
+ckpt.save(2, state, {"step": 2})  # no metrics: a step between validations
+ckpt.close()
+try:
+    with _QuietDiskFull():
+        raise OSError(errno.ENOSPC, "No space left on device")
+except OSError:
+    pass
+async def write_fragment():
+    pass
+pending = write_fragment()
+del pending  # collected unawaited, as orbax's failed writes are at exit
+warnings.warn("another warning still shows", RuntimeWarning)
+"""
+
+
+def test_saves_between_validations_and_a_full_disk_print_no_library_noise(tmp_path):
+    """orbax's 'did not provide metrics' warning on each save between validations, and the
+    'coroutine ... was never awaited' warnings after a full disk, are dropped; an unrelated
+    warning is not."""
+    proc = subprocess.run([sys.executable, "-c", QUIET_SCRIPT.replace("DIR", str(tmp_path / "c"))],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "tracked_metric" not in proc.stderr, proc.stderr
+    assert "never awaited" not in proc.stderr and "tracemalloc" not in proc.stderr, proc.stderr
+    assert "another warning still shows" in proc.stderr, proc.stderr
+
+
 def test_disk_full_during_training_on_a_small_tmpfs(tmp_path, tiny_config):
     """The user's report, on a real 3 MB file system (root may mount one; skipped where
     mounting is not allowed): one error line naming the path, no temporary step left."""
@@ -90,8 +125,8 @@ def test_disk_full_during_training_on_a_small_tmpfs(tmp_path, tiny_config):
         err = [line for line in proc.stderr.splitlines() if "error:" in line]
         assert proc.returncode == 1 and len(err) == 1, proc.stderr[-3000:]
         assert str(mnt / "run") in err[0] and "no space left" in err[0].lower(), err[0]
-        assert "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) <= 3, \
-            proc.stderr[-3000:]
+        # nothing but that line: no traceback, no orbax warning, no unawaited coroutine
+        assert proc.stderr.splitlines() == err, proc.stderr[-3000:]
         assert not list((mnt / "run").rglob("*.orbax-checkpoint-tmp*"))
     finally:
         for _ in range(10):

@@ -89,9 +89,12 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             return 0
     v = summary.get("last_validation", {})
     best = summary["best"]
-    print(f"done: {summary['steps']} steps; last validation mAP {v.get('val/mAP')}, "
-          f"MAE {v.get('val/protocol_mae')} m (matched detections); best "
-          f"{best.get('best')} at step {best.get('best_step')}")
+    def num(x):
+        return "n/a" if x is None else f"{x:.3f}"
+
+    print(f"done: {summary['steps']} steps; last validation mAP {num(v.get('val/mAP'))}, "
+          f"MAE {num(v.get('val/protocol_mae'))} m (matched detections); best "
+          f"{num(best.get('best'))} at step {best.get('best_step')}")
     results = None
     if not args.no_eval and jax.process_count() > 1:
         # evaluate.py is a one-process tool; the test split is small next to training.

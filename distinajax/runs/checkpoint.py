@@ -34,6 +34,7 @@ import logging
 import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +99,7 @@ class Checkpointer:
             enable_async_checkpointing=async_save,
             create=True,
         )
+        _drop_untracked_metric_warning()
         # "state": the earlier layout's one item, read only
         self.manager = ocp.CheckpointManager(
             self.directory, options=options, item_names=(*ITEMS, "state"))
@@ -288,6 +290,22 @@ class Checkpointer:
         self.manager.close()
 
 
+_UNTRACKED_METRIC = "Requested `tracked_metric`; did not provide metrics."
+
+
+def _untracked_metric_filter(record: logging.LogRecord) -> bool:
+    return record.getMessage() != _UNTRACKED_METRIC
+
+
+def _drop_untracked_metric_warning() -> None:
+    """orbax warns on every save without metrics once a best metric is tracked; steps saved
+    between validations have none by design (the preservation policy keeps the latest),
+    so the warning would be noise on each of them."""
+    absl_log = logging.getLogger("absl")
+    if _untracked_metric_filter not in absl_log.filters:
+        absl_log.addFilter(_untracked_metric_filter)
+
+
 _DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded")
 # orbax logs through absl; a failed write's task, never awaited, is logged by asyncio at exit
 _NOISY_LOGGERS = ("absl", "asyncio")
@@ -296,11 +314,11 @@ _NOISY_LOGGERS = ("absl", "asyncio")
 class _QuietDiskFull:
     """While a save runs: orbax's and tensorstore's threads report a full disk in dozens of
     logged tracebacks (absl ERROR records with the exception, asyncio's "Task exception was
-    never retrieved" at exit, and 'Event loop is closed' from callbacks that outlive their
-    loop). Those are dropped, since the save raises one
-    CheckpointError naming the path; every other record and exception passes. After a
-    save that failed on a full disk the filter stays (orbax's threads are still winding
-    down, and the process ends with that error)."""
+    never retrieved" at exit, 'Event loop is closed' from callbacks that outlive their loop,
+    "coroutine ... was never awaited" warnings at exit). Those are dropped, since the save
+    raises one CheckpointError naming the path; every other record and exception passes.
+    After a save that failed on a full disk the filter stays (orbax's threads are still
+    winding down, and the process ends with that error)."""
 
     def __init__(self):
         self._hook = None
@@ -328,6 +346,10 @@ class _QuietDiskFull:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc is not None and _is_disk_full(exc):
+            # the failed write's coroutines are collected at exit, never awaited: Python
+            # warns of each (with a tracemalloc hint) after the one error line
+            warnings.filterwarnings("ignore", message="coroutine .* was never awaited",
+                                    category=RuntimeWarning)
             return
         sys.unraisablehook = self._hook
         for name in _NOISY_LOGGERS:

@@ -524,7 +524,7 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
                 if should_stop:
                     s = run.stopper
                     run.log(f"early stopping at step {step}: {tc.early_stop_metric} did not "
-                            f"improve for {s.patience} validations (best {s.best} at step "
+                            f"improve for {s.patience} validations (best {_num(s.best)} at step "
                             f"{s.best_step})")
                     stopped_early = True
                     break
@@ -599,10 +599,14 @@ class _NoLogger:
         pass
 
 
+def _num(x: float | None, fmt: str = ".3f") -> str:
+    """A logged number, rounded; n/a for a metric not computed."""
+    return "n/a" if x is None else format(x, fmt)
+
+
 def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
     def f(k, fmt=".3f"):
-        x = v.get(k)
-        return "n/a" if x is None else format(x, fmt)
+        return _num(v.get(k), fmt)
 
     extra = f" mAP {f('val/mAP')}" if "val/mAP" in v else ""
     return (f"[val] step {step} epoch {epoch:.2f}: loss {f('val/loss')} (cls {f('val/cls')}, "
@@ -610,7 +614,7 @@ def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
             f"{f('val/mae')} m, protocol MAE {f('val/protocol_mae')} m "
             f"({f('val/protocol_tp', '.0f')} TPs), "
             f"RMSE {f('val/rmse')}, MRE {f('val/mre')}, anchor recall "
-            f"{f('val/anchor_recall', '.2f')} | best {stopper.best} @ {stopper.best_step}, "
+            f"{f('val/anchor_recall', '.2f')} | best {_num(stopper.best)} @ {stopper.best_step}, "
             f"patience {stopper.bad}/{stopper.patience}")
 
 
