@@ -89,7 +89,8 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             return 0
     v = summary.get("last_validation", {})
     best = summary["best"]
-    def num(x):
+
+    def num(x: float | None) -> str:
         return "n/a" if x is None else f"{x:.3f}"
 
     print(f"done: {summary['steps']} steps; last validation mAP {num(v.get('val/mAP'))}, "
