@@ -75,6 +75,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     runtime.enable_compile_cache()
     if runtime.changed():  # config.json does not record them
         print("runtime choices: " + ", ".join(f"{k} {v}" for k, v in runtime.changed().items()))
+    from distinajax.training.logs import fmt_number
     from distinajax.training.loop import train_and_evaluate
 
     summary = train_and_evaluate(cfg, workdir, resume=args.resume, overwrite=args.overwrite,
@@ -89,13 +90,9 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             return 0
     v = summary.get("last_validation", {})
     best = summary["best"]
-
-    def num(x: float | None) -> str:
-        return "n/a" if x is None else f"{x:.3f}"
-
-    print(f"done: {summary['steps']} steps; last validation mAP {num(v.get('val/mAP'))}, "
-          f"MAE {num(v.get('val/protocol_mae'))} m (matched detections); best "
-          f"{num(best.get('best'))} at step {best.get('best_step')}")
+    print(f"done: {summary['steps']} steps; last validation mAP {fmt_number(v.get('val/mAP'))}, "
+          f"MAE {fmt_number(v.get('val/protocol_mae'))} m (matched detections); best "
+          f"{fmt_number(best.get('best'))} at step {best.get('best_step')}")
     results = None
     if not args.no_eval and jax.process_count() > 1:
         # evaluate.py is a one-process tool; the test split is small next to training.

@@ -14,6 +14,7 @@ from typing import Any
 
 from distinajax.config import Config
 from distinajax.data.splits import split_path
+from distinajax.training.logs import fmt_number
 
 RULE = "-" * 78
 
@@ -51,10 +52,6 @@ def _what_model(config: Config) -> str:
     return f"ResNet-{mc.depth} DistinaNet ({variant}), {start}"
 
 
-def _fmt(value: Any, spec: str = ".3f") -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
 def closing_summary(config: Config, workdir: str | Path, summary: dict[str, Any],
                     results: dict[str, Any] | None, seconds: float | None = None,
                     *, commands: Sequence[str] | None = None) -> str:  # fmt: skip
@@ -71,11 +68,11 @@ def closing_summary(config: Config, workdir: str | Path, summary: dict[str, Any]
     took = f" in {_minutes(seconds)}" if seconds is not None else ""
     lines = [RULE, f"Trained {_what_model(config)}", f"  on {_what_data(config, n_train)}: "
              f"{summary.get('steps')} steps{took}; kept step {best.get('best_step')} "
-             f"(best validation mAP {_fmt(best.get('best'))})."]  # fmt: skip
+             f"(best validation mAP {fmt_number(best.get('best'))})."]  # fmt: skip
     if results is not None:
         info = results.get("run", {})
         per = results.get("per_class", {})
-        aps = ", ".join(f"{name} {_fmt(p['AP'], '.2f')}" for name, p in per.items()
+        aps = ", ".join(f"{name} {fmt_number(p['AP'], '.2f')}" for name, p in per.items()
                         if p.get("has_gt"))  # fmt: skip
         pooled = results.get("distance", {}).get("pooled", {})
         prior = (results.get("pinhole_baseline") or {}).get("distance", {}).get("pooled", {})
@@ -85,10 +82,10 @@ def closing_summary(config: Config, workdir: str | Path, summary: dict[str, Any]
                 if results.get("split_overlap") else "frames not used in training")
         lines += [
             f"Test ({info.get('frames', '?')} {seen}): mAP "
-            f"{_fmt(results.get('mAP'))} at IoU 0.5 ({aps})",
-            f"  distance MAE {_fmt(pooled.get('MAE'), '.2f')} m on {pooled.get('count', 0)} "
+            f"{fmt_number(results.get('mAP'))} at IoU 0.5 ({aps})",
+            f"  distance MAE {fmt_number(pooled.get('MAE'), '.2f')} m on {pooled.get('count', 0)} "
             f"matched detections; the pinhole prior f*H_class/h_box on the same detections: "
-            f"{_fmt(prior.get('MAE'), '.2f')} m",
+            f"{fmt_number(prior.get('MAE'), '.2f')} m",
         ]
         out = Path(info.get("out_dir") or run / "eval_test")
         examples = info.get("examples") or []

@@ -12,6 +12,11 @@ from distinajax.files import atomic_write
 from distinajax.runs.run_folder import RunFolder
 
 
+def fmt_number(x: float | None, spec: str = ".3f") -> str:
+    """A number for a log line or summary, rounded; n/a for a metric not computed."""
+    return "n/a" if x is None else format(x, spec)
+
+
 def _clean(v: Any) -> Any:
     try:
         f = float(v)

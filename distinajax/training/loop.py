@@ -56,7 +56,7 @@ from distinajax.runs.run_folder import SPLIT_FILES, RunFolder
 from distinajax.runs.run_folder import SUMMARY as SUMMARY_NAME
 from distinajax.runs.state import TrainState, create_train_state
 from distinajax.runtime import RuntimeOptions
-from distinajax.training.logs import MetricsLogger, plot_training_curves
+from distinajax.training.logs import MetricsLogger, fmt_number, plot_training_curves
 from distinajax.training.signals import StopSignals, TrainingInterrupted
 from distinajax.training.train_step import LOSS_TERMS, make_train_step
 from distinajax.training.workdir import prepare_workdir, truncate_metrics
@@ -524,8 +524,8 @@ def run_steps(run: Run, start_step: int, *, stop_after_steps: int | None = None
                 if should_stop:
                     s = run.stopper
                     run.log(f"early stopping at step {step}: {tc.early_stop_metric} did not "
-                            f"improve for {s.patience} validations (best {_num(s.best)} at step "
-                            f"{s.best_step})")
+                            f"improve for {s.patience} validations (best "
+                            f"{fmt_number(s.best)} at step {s.best_step})")
                     stopped_early = True
                     break
             elif tc.checkpoint_every_steps > 0 and step % tc.checkpoint_every_steps == 0:
@@ -599,14 +599,9 @@ class _NoLogger:
         pass
 
 
-def _num(x: float | None, fmt: str = ".3f") -> str:
-    """A logged number, rounded; n/a for a metric not computed."""
-    return "n/a" if x is None else format(x, fmt)
-
-
 def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
     def f(k, fmt=".3f"):
-        return _num(v.get(k), fmt)
+        return fmt_number(v.get(k), fmt)
 
     extra = f" mAP {f('val/mAP')}" if "val/mAP" in v else ""
     return (f"[val] step {step} epoch {epoch:.2f}: loss {f('val/loss')} (cls {f('val/cls')}, "
@@ -614,7 +609,7 @@ def _val_line(step: int, epoch: float, v: dict, stopper: EarlyStopping) -> str:
             f"{f('val/mae')} m, protocol MAE {f('val/protocol_mae')} m "
             f"({f('val/protocol_tp', '.0f')} TPs), "
             f"RMSE {f('val/rmse')}, MRE {f('val/mre')}, anchor recall "
-            f"{f('val/anchor_recall', '.2f')} | best {_num(stopper.best)} @ {stopper.best_step}, "
-            f"patience {stopper.bad}/{stopper.patience}")
+            f"{f('val/anchor_recall', '.2f')} | best {fmt_number(stopper.best)} @ "
+            f"{stopper.best_step}, patience {stopper.bad}/{stopper.patience}")
 
 
