@@ -224,7 +224,7 @@ class Setup:
         self.rec["xla_ynnpack"] = runtime.xla_ynnpack
         # Inference compiles as predict.py's forward does (its scheduler and kernel library),
         # plus any --xla-option.
-        infer_opts = runtime.compiler_options("inference")
+        infer_opts = runtime.compiler_options("inference", dtype=cfg.model.dtype)
         self.infer_options = {**(infer_opts or {}), **(self.compiler_options or {})} or None
         t0 = time.perf_counter()
         self.step = step.lower(state, batch).compile(compiler_options=self.compiler_options)
@@ -437,7 +437,7 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
     shapes = collect_conv_shapes(cfg, bsz)
     extra = parse_options(args.xla_option)
     runtime = common.runtime_options(args)
-    copts = {prog: {**(runtime.compiler_options(prog) or {}), **extra} or None
+    copts = {prog: {**(runtime.compiler_options(prog, dtype=dtype) or {}), **extra} or None
              for prog in xla_options.PROGRAMS}
     # Operands in the compute dtype, as nn.Conv's promote_dtype passes them.
     cdt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -476,6 +476,9 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
             fns["dw", form] = (jax.jit(lambda x, g, f=form, st=st, p=p, kk=(k, k):
                                        conv_matmul.weight_grad(x, g, kk, st, p, DIL, None, f)
                                        .astype(cdt)), (x, g))
+        fns["dw", "ctaps"] = (jax.jit(lambda x, g, st=st, p=p, kk=(k, k): conv_matmul
+                                      .weight_grad(x, g, kk, st, p, DIL, None, "ctaps")
+                                      .astype(cdt)), (x, g))
         if st != (1, 1):  # lax's weight gradient at stride 1 after space-to-depth
             fns["dw", "s2d"] = (jax.jit(lambda x, w, g, st=st, p=p: conv_impl.weight_grad_s2d(
                 x, g, w.shape[:2], st, p)), (x, w, g))
@@ -510,7 +513,7 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
                                              for f in conv_impl.PASS_FORMS)
                       for part in ("fwd", "dx", "dw", "infer"))
             + "  ms (xla/im2col/taps)"
-            + "".join(f", dw {f} {rec[f'dw_{f}_ms']:.1f}" for f in ("s2d", "gcol")
+            + "".join(f", dw {f} {rec[f'dw_{f}_ms']:.1f}" for f in ("ctaps", "s2d", "gcol")
                       if f"dw_{f}_ms" in rec)
             + f"; measured plan {rec['measured_plan']}")
     tot["best_per_pass"] = best

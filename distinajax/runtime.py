@@ -106,11 +106,11 @@ class RuntimeOptions:
         """The environment's choices (what a library call without options runs with)."""
         return cls.resolve(environ)
 
-    def compiler_options(self, program: str, backend: str | None = None
-                         ) -> dict[str, Any] | None:
-        """The XLA compiler options of `program` ("train" | "inference") under these
-        choices (`distinajax.xla_options.compiler_options`)."""
-        return compiler_options(self.xla_scheduler, self.xla_ynnpack, program, backend)
+    def compiler_options(self, program: str, backend: str | None = None,
+                         dtype: str = "float32") -> dict[str, Any] | None:
+        """The XLA compiler options of `program` ("train" | "inference") of a model
+        computing in `dtype` under these choices (`distinajax.xla_options.compiler_options`)."""
+        return compiler_options(self.xla_scheduler, self.xla_ynnpack, program, backend, dtype)
 
     def cache_folder(self) -> Path | None:
         """Where compiled programs are cached; None when the cache is off."""

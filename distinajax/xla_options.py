@@ -5,7 +5,7 @@ jaxlib's CPU backend hands convolutions, dot products and reductions to YNNPACK 
 (`xla_cpu_experimental_ynn_fusion_type` lists what goes there). With that option empty the
 same HLO runs on XLA's own thunks (Eigen); "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"
 keeps products and reductions on YNNPACK and sends only the convolutions to XLA's own.
-Measured on the 2-core AVX2 EPYC of docs/performance.md, one process, the programs compiled
+Measured on the 2-core AVX2 EPYC of docs/machines.md, one process, the programs compiled
 side by side and timed alternately (sections "YNNPACK or XLA's own kernels" and "The stem's
 weight gradient"):
 
@@ -22,6 +22,14 @@ programs that take no gradient (the evaluation step, predict's forward, the load
 exported models) without YNNPACK, and the train step with its convolutions on XLA's own
 kernels. "on" (XLA's default for every program) and "off" (no YNNPACK anywhere) force one
 choice.
+
+bfloat16 products run as bfloat16 x bfloat16 -> float32 only as YNNPACK's individual dots
+("LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"): in a "DOT" fusion, or off YNNPACK, XLA converts both
+operands to float32 first. On a CPU with bfloat16 dot products (AVX512-BF16, AMX-BF16) that
+halves a product's time: an AMD Zen 5 (family 26, AVX512-BF16) ran a 4096^3 product at 650
+GFLOP/s in bfloat16 against 326 in float32 as individual dots, and at 94 in bfloat16 under
+"DOT,REDUCE" (2026-12-24). So a bfloat16 model's programs on such a CPU keep their products
+as individual dots (BF16_AUTO); float32 programs, and other CPUs, compile as above.
 
 The option is experimental in XLA and may be renamed. Whether this jaxlib accepts each value
 is probed once per process: "auto" falls back to XLA's default where it does not (logged),
@@ -44,6 +52,11 @@ PROGRAMS = ("train", "inference")
 NONE = ""
 CONVOLUTIONS_OFF = "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"
 AUTO = {"inference": NONE, "train": CONVOLUTIONS_OFF}
+# The same for a bfloat16 model on a CPU with bfloat16 dot products: its products as
+# individual dots (the only form that keeps them in bfloat16), the convolutions off YNNPACK.
+INDIVIDUAL_DOTS = "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+BF16_AUTO = {"inference": INDIVIDUAL_DOTS,
+             "train": f"{INDIVIDUAL_DOTS},LIBRARY_FUSION_TYPE_REDUCE"}
 
 log = logging.getLogger(__name__)
 
@@ -65,12 +78,38 @@ def ynn_option_supported(value: str = NONE) -> bool:
     return True
 
 
-def ynnpack_options(choice: str, program: str, backend: str | None = None
-                    ) -> dict[str, Any] | None:
-    """Compiler options that keep `program` ("train" | "inference") off YNNPACK where
-    `choice` (YNNPACK_CHOICES) says so: "off" none of it, "auto" AUTO[program]. None where
-    XLA's default stands (choice "on", a backend other than CPU, or a jaxlib without the
-    option under "auto"). backend: jax.default_backend() when not given."""
+def auto_value(program: str, dtype: str = "float32", bf16_dot: bool | None = None) -> str:
+    """`--xla-ynnpack auto`'s value for `program` of a model computing in `dtype`: BF16_AUTO
+    for bfloat16 on a CPU with bfloat16 dot products (bf16_dot: `cpu_identity()`'s when not
+    given), AUTO otherwise."""
+    if dtype == "bfloat16":
+        if bf16_dot is None:
+            from distinajax.hardware import cpu_identity
+            bf16_dot = cpu_identity()["bf16_dot"]
+        if bf16_dot:
+            return BF16_AUTO[program]
+    return AUTO[program]
+
+
+def model_dtype(model: Any) -> str:
+    """The compute dtype a model's programs are compiled for: `model.config.dtype` of the
+    project's models, else a `dtype` field (a Flax module's), else "float32"."""
+    dtype = getattr(getattr(model, "config", None), "dtype", None)
+    if dtype is None:
+        dtype = getattr(model, "dtype", None)
+    if dtype is None:
+        return "float32"
+    import numpy as np
+    return np.dtype(dtype).name if not isinstance(dtype, str) else dtype
+
+
+def ynnpack_options(choice: str, program: str, backend: str | None = None,
+                    dtype: str = "float32") -> dict[str, Any] | None:
+    """Compiler options that keep `program` ("train" | "inference") of a model computing in
+    `dtype` off YNNPACK where `choice` (YNNPACK_CHOICES) says so: "off" none of it, "auto"
+    `auto_value(program, dtype)`. None where XLA's default stands (choice "on", a backend
+    other than CPU, or a jaxlib without the option under "auto"). backend:
+    jax.default_backend() when not given."""
     if choice not in YNNPACK_CHOICES:
         raise ValueError(f"xla_ynnpack={choice!r}; valid: {list(YNNPACK_CHOICES)}")
     if program not in PROGRAMS:
@@ -81,7 +120,7 @@ def ynnpack_options(choice: str, program: str, backend: str | None = None
         backend = jax.default_backend()
     if backend != "cpu" or choice == "on":
         return None
-    value = NONE if choice == "off" else AUTO[program]
+    value = NONE if choice == "off" else auto_value(program, dtype)
     if not ynn_option_supported(value):
         if choice == "off":
             import jax
@@ -94,11 +133,13 @@ def ynnpack_options(choice: str, program: str, backend: str | None = None
 
 
 def compiler_options(scheduler: str = "auto", ynnpack: str = "auto", program: str = "train",
-                     backend: str | None = None) -> dict[str, Any] | None:
-    """Every XLA compiler option of one program (for `jax.jit(compiler_options=...)`):
-    the scheduler `--xla-scheduler` names and the library choice of `--xla-ynnpack`
+                     backend: str | None = None, dtype: str = "float32"
+                     ) -> dict[str, Any] | None:
+    """Every XLA compiler option of one program (for `jax.jit(compiler_options=...)`) of a
+    model computing in `dtype` ("float32" | "bfloat16", `model.dtype`): the scheduler
+    `--xla-scheduler` names and the library choice of `--xla-ynnpack`
     (`distinajax.runtime.RuntimeOptions.compiler_options` passes a process's choices).
     None when there is nothing to set."""
     out = {**(xla_scheduler_options(scheduler, backend) or {}),
-           **(ynnpack_options(ynnpack, program, backend) or {})}
+           **(ynnpack_options(ynnpack, program, backend, dtype) or {})}
     return out or None

@@ -206,3 +206,20 @@ def test_layers_table_joins_shapes_and_sorts_by_gap(tmp_path):
     assert "**1910** | **–** |" in lines[next(i for i, r in enumerate(lines)
                                               if r.startswith("| **total**"))]
     assert rep.render_layers(tmp_path / "nothing") == []
+
+
+def test_bench_dtypes_alternates_both_dtypes_of_one_model():
+    """bench_dtypes.py: both train steps of a tiny model timed in turns, and the ratio."""
+    import types
+
+    sys.path.insert(0, str(HERE.parent / "benchmarks"))
+    try:
+        mod = _module("bench_dtypes")
+        rec = mod.bench_depth(18, (64, 128), 1, "xla", 2,
+                              types.SimpleNamespace(preset="tiny", set=[]))
+    finally:
+        sys.path.remove(str(HERE.parent / "benchmarks"))
+    assert set(rec["train_s"]) == {"float32", "bfloat16"}
+    assert all(len(t) == 2 and min(t) > 0 for t in rec["train_s"].values())
+    m = rec["median_s"]
+    assert rec["bf16_over_f32"] == m["bfloat16"] / m["float32"]

@@ -246,6 +246,38 @@ def test_gcol_weight_gradient_matches_lax(case):
             x, w, (2, 2), "SAME", dimension_numbers=DIMS)
 
 
+@pytest.mark.parametrize("case", [(3, 1, ((1, 1), (1, 1)), 1, 8, 9),
+                                  (3, 2, ((1, 1), (1, 1)), 1, 5, 4),
+                                  (3, 1, ((2, 2), (2, 2)), 2, 4, 3),
+                                  (1, 2, ((0, 0), (0, 0)), 1, 6, 5),
+                                  (5, 3, ((2, 1), (0, 3)), 1, 3, 2)],
+                         ids=["3x3", "stride2", "dilated", "1x1-stride2", "5x5-stride3-asym"])
+def test_ctaps_weight_gradient_matches_lax(case):
+    """dw="ctaps" (the taps of a channel-major copy of the input) equals lax's weight
+    gradient to float32 round-off: strides 1-3, kernel dilation, 1x1 to 5x5, asymmetric
+    padding, batch 2, even and odd sizes; and within bfloat16 rounding from bf16 operands."""
+    k, s, pads, dil, cin, cout = case
+    plan = conv_impl.Plan("xla", "xla", "ctaps")
+    fn = functools.partial(conv_impl.conv_general_dilated_planned, window_strides=(s, s),
+                           padding=pads, rhs_dilation=(dil, dil), dimension_numbers=DIMS,
+                           planner=lambda g: plan)
+
+    def ref(x, w):
+        return lax.conv_general_dilated(x, w, (s, s), pads, rhs_dilation=(dil, dil),
+                                        dimension_numbers=DIMS)
+
+    for size in ((17, 22), (16, 16)):
+        x, w = _data(13, 2, *size, k, cin, cout)
+        probe = jnp.asarray(np.random.default_rng(6).normal(size=ref(x, w).shape),
+                            jnp.float32)
+        got, want = _grads(fn, x, w, probe), _grads(ref, x, w, probe)
+        for a, b in zip(got, want, strict=True):
+            _close(a, b)
+    bf = _grads(fn, x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), probe)
+    assert bf[2].dtype == jnp.bfloat16
+    _close(bf[2], want[2], rel=1e-2)
+
+
 def test_measured_rule():
     """auto's CPU rule on the cases it was measured on (docs/performance.md)."""
     G, P = conv_impl.Geometry, conv_impl.Plan

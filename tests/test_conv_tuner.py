@@ -20,7 +20,8 @@ G2 = Geometry(2, (16, 24), (3, 3), 8, 16, (2, 2), "float32")
 # fastest weight gradient
 FAKE_MS = {"fwd": {"xla": 3.0, "im2col": 2.0, "taps": 1.0},
            "dx": {"xla": 3.0, "im2col": 1.0, "taps": 2.0},
-           "dw": {"xla": 5.0, "im2col": 4.0, "taps": 3.0, "gcol": 1.0, "s2d": 1.0}}
+           "dw": {"xla": 5.0, "im2col": 4.0, "taps": 3.0, "ctaps": 2.0, "gcol": 1.0,
+                  "s2d": 1.0}}
 
 
 class FakeTimer:
@@ -42,7 +43,8 @@ def test_each_pass_gets_its_fastest_form_and_the_next_process_reads_the_cache(tm
     tuner = conv_tuner.Tuner(cache_dir=tmp_path, timer=timer)
     assert tuner.plan(G) == Plan("taps", "im2col", "gcol")
     assert tuner.plan(G2) == Plan("taps", "im2col", "s2d")  # gcol is for stride 1 only
-    assert {(p, f) for p, f, _ in timer.calls} >= {("dw", "gcol"), ("dw", "s2d")}
+    assert {(p, f) for p, f, _ in timer.calls} >= {("dw", "gcol"), ("dw", "s2d"),
+                                                    ("dw", "ctaps")}
     assert not any(f == "s2d" for p, f, k in timer.calls if k == conv_tuner.geometry_key(G))
     n = len(timer.calls)
     assert tuner.plan(G) == Plan("taps", "im2col", "gcol") and len(timer.calls) == n
@@ -110,7 +112,7 @@ def test_real_timings_and_the_tuned_convolution_equals_lax(tmp_path):
     """The timer on a real small geometry, then the tuned callable (whatever it chose)
     against lax's convolution: value and both gradients to float32 round-off."""
     forms = conv_tuner.candidates(G2)
-    assert forms["dw"] == ("xla", "im2col", "taps", "s2d")
+    assert forms["dw"] == ("xla", "im2col", "taps", "ctaps", "s2d")
     assert conv_tuner.time_pass("dw", "s2d", G2) > 0
     tuner = conv_tuner.Tuner(cache_dir=tmp_path, budget_s=60.0)
     rng = np.random.default_rng(16)
@@ -160,3 +162,28 @@ def test_a_run_records_its_forms_and_resume_and_evaluate_reuse_them(tiny_config,
             setup_run(None, tmp_path / "run", resume=True, overwrite=False,
                       distance_loss=None, log=lambda s: None).close()
         assert {k: list(v) for k, v in fresh.recorded.items()} == recorded, how
+
+
+def test_forms_are_timed_with_their_dtypes_compiler_options_and_cached_under_them(
+        monkeypatch):
+    """A bfloat16 geometry is timed as a bfloat16 train step compiles (its products as
+    individual dots where the CPU has bfloat16 dot products), and the cache key holds those
+    options and the forms there are: a change of either times again."""
+    before = conv_tuner.machine_key()
+    seen = []
+    real = conv_tuner.compiler_options
+
+    def spy(**kw):
+        seen.append(kw.get("dtype"))
+        return real(**kw)
+
+    monkeypatch.setattr(conv_tuner, "compiler_options", spy)
+    tiny = Geometry(1, (4, 4), (3, 3), 2, 2, (1, 1), "bfloat16")
+    assert conv_tuner.time_pass("dw", "ctaps", tiny, reps=1) > 0
+    assert seen == ["bfloat16"]
+    monkeypatch.setattr(conv_tuner, "compiler_options",
+                        lambda **kw: {"xla_cpu_experimental_ynn_fusion_type": kw["dtype"]})
+    assert conv_tuner.machine_key() != before
+    monkeypatch.setattr(conv_tuner, "compiler_options", real)
+    monkeypatch.setattr(conv_tuner, "DW_FORMS", (*conv_tuner.DW_FORMS, "new"))
+    assert conv_tuner.machine_key() != before

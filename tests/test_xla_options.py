@@ -42,6 +42,77 @@ def test_compiler_options_merge_scheduler_and_library(supported):
     assert compiler_options("auto", "off", "inference", "gpu") is None
 
 
+IDOT_TRAIN = {YNN_OPTION: "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"}
+IDOT = {YNN_OPTION: "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
+
+@pytest.mark.parametrize("bf16_dot", [True, False])
+def test_a_bfloat16_model_keeps_its_products_in_bfloat16_where_the_cpu_has_them(
+        supported, monkeypatch, bf16_dot):
+    """auto: a bfloat16 model's programs on a CPU with bfloat16 dot products keep their
+    products as YNNPACK's individual dots (else XLA converts them to float32); float32 models
+    and CPUs without them compile as before; on and off are not changed by the dtype."""
+    import distinajax.hardware as hardware
+
+    real = hardware.cpu_identity()
+    monkeypatch.setattr(hardware, "cpu_identity", lambda: {**real, "bf16_dot": bf16_dot})
+    bf16 = {"train": IDOT_TRAIN, "inference": IDOT} if bf16_dot else \
+        {"train": CONVS_OFF, "inference": OFF}
+    for program in xla_options.PROGRAMS:
+        assert compiler_options("auto", "auto", program, "cpu", dtype="bfloat16") == \
+            {**MEMORY, **bf16[program]}
+        assert compiler_options("auto", "auto", program, "cpu", dtype="float32") == \
+            compiler_options("auto", "auto", program, "cpu")
+        assert ynnpack_options("off", program, "cpu", dtype="bfloat16") == OFF
+        assert ynnpack_options("on", program, "cpu", dtype="bfloat16") is None
+        assert ynnpack_options("auto", program, "gpu", dtype="bfloat16") is None
+
+
+def test_model_dtype_reads_the_config_or_the_module():
+    import jax.numpy as jnp
+
+    from distinajax import config as config_lib
+    from distinajax.models.distinanet import DistinaNet
+
+    cfg = config_lib.load_preset("tiny")
+    assert xla_options.model_dtype(DistinaNet(cfg.model)) == "float32"
+    bf = config_lib.replace(cfg, model={"dtype": "bfloat16"})
+    assert xla_options.model_dtype(DistinaNet(bf.model)) == "bfloat16"
+
+    class Module:
+        dtype = jnp.bfloat16
+
+    assert xla_options.model_dtype(Module()) == "bfloat16"
+    assert xla_options.model_dtype(object()) == "float32"
+
+
+def test_bfloat16_products_stay_bfloat16_as_individual_dots():
+    """The compiled product itself: under the float32 train step's value XLA converts
+    bfloat16 operands to float32 before the product; under the bfloat16 value it does not.
+    Checked where it is measured: a CPU with bfloat16 dot products."""
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    from distinajax.hardware import cpu_identity
+
+    if jax.default_backend() != "cpu" or not xla_options.ynn_option_supported(
+            xla_options.BF16_AUTO["train"]):
+        pytest.skip("a CPU compiler option this jaxlib lacks")
+    if not cpu_identity()["bf16_dot"]:
+        pytest.skip("this CPU has no bfloat16 dot products (avx512_bf16 / amx_bf16): XLA "
+                    "may convert bfloat16 products whatever the option")
+    a = jnp.zeros((256, 256), jnp.bfloat16)
+    fn = jax.jit(lambda x, y: lax.dot(x, y, preferred_element_type=jnp.float32))
+
+    def converts(value: str) -> int:
+        return fn.lower(a, a).compile(compiler_options={YNN_OPTION: value}).as_text().count(
+            "convert(")
+
+    assert converts(xla_options.CONVOLUTIONS_OFF) > 0
+    assert converts(xla_options.BF16_AUTO["train"]) == 0
+
+
 def test_a_jaxlib_without_the_option(monkeypatch):
     """auto falls back to XLA's default; an explicit off says what to set instead."""
     monkeypatch.setattr(xla_options, "ynn_option_supported", lambda value="": False)
@@ -155,3 +226,36 @@ def test_the_choice_reaches_every_compiled_program(tiny_config):
     eval_on, _ = make_evaluation_steps(config_lib.replace(cfg, eval={"nms": "host"}), model,
                                        runtime=RuntimeOptions(xla_ynnpack="on"))
     assert _ynn_fusions(eval_on.lower(state.variables(), batch).compile()) > 0
+
+
+def test_train_eval_and_predict_programs_compile_for_the_models_dtype(monkeypatch, tiny_config):
+    """make_train_step, make_eval_step and make_predict_fn ask for the options of the
+    model's own dtype (a bfloat16 model: its products as individual dots where they pay)."""
+    import numpy as np
+    import optax
+
+    from distinajax import config as config_lib
+    from distinajax.evaluation import eval_step
+    from distinajax.inference import program
+    from distinajax.matching import Matcher
+    from distinajax.models.distinanet import DistinaNet
+    from distinajax.training import train_step
+
+    seen = []
+
+    def spy(*args, **kw):
+        seen.append((args[2], kw.get("dtype")))
+        return None
+
+    for mod in (train_step, eval_step, program):
+        monkeypatch.setattr(mod, "compiler_options", spy)
+    cfg = config_lib.replace(tiny_config, model={"dtype": "bfloat16"})
+    model = DistinaNet(cfg.model)
+    matcher = Matcher.from_config(cfg.anchors)
+    anchors = np.zeros((1, 4), np.float32)
+    train_step.make_train_step(model, optax.sgd(0.1), optax.constant_schedule(0.1),
+                               lambda *a: None, anchors, matcher)
+    eval_step.make_eval_step(model, lambda *a: None, anchors, matcher)
+    program.make_predict_fn(model)
+    assert seen == [("train", "bfloat16"), ("inference", "bfloat16"),
+                    ("inference", "bfloat16")]

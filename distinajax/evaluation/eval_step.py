@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from distinajax.boxes import BoxCoder
 from distinajax.evaluation.nms_free import distance_stats
 from distinajax.matching import Matcher, assign_targets
-from distinajax.xla_options import compiler_options
+from distinajax.xla_options import compiler_options, model_dtype
 
 
 def make_eval_step(
@@ -55,5 +55,5 @@ def make_eval_step(
             return sums, stats
         return sums, stats, decode_fn(outputs)
 
-    return jax.jit(step, compiler_options=compiler_options(xla_scheduler, xla_ynnpack,
-                                                           "inference"))
+    return jax.jit(step, compiler_options=compiler_options(
+        xla_scheduler, xla_ynnpack, "inference", dtype=model_dtype(model)))

@@ -24,7 +24,7 @@ from distinajax.config import Config
 from distinajax.data.focal_sources import reference_focal
 from distinajax.decode import make_decode_fn
 from distinajax.nms import apply_nms, resolve_nms, with_device_nms
-from distinajax.xla_options import compiler_options
+from distinajax.xla_options import compiler_options, model_dtype
 
 Decode = Callable[[dict], dict]
 
@@ -34,7 +34,8 @@ def make_predict_fn(model, xla_scheduler: str = "auto", xla_ynnpack: str = "auto
     """Jitted forward pass in inference mode: (variables, images) -> outputs (compiled with
     the CPU scheduler and kernel library these name: `xla_options.compiler_options`)."""
     return jax.jit(lambda variables, images: model.apply(variables, images, train=False),
-                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "inference"))
+                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "inference",
+                                                     dtype=model_dtype(model)))
 
 
 def camera_to_metres(config: Config) -> Callable | None:

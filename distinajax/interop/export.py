@@ -153,10 +153,12 @@ class ExportedInference:
                                "platforms)")
         self.variables = jax.device_put(variables)  # once: every call reuses them
         self.camera_aware = bool(meta.get("camera_aware", False))
-        # Compiled as predict's forward is (memory scheduler, XLA's own CPU kernels:
-        # distinajax.xla_options), whatever the exporting run's settings were.
+        # Compiled as predict's forward is (memory scheduler, XLA's own CPU kernels or, for
+        # a bfloat16 model, individual dots: distinajax.xla_options), whatever the exporting
+        # run's settings were.
+        dtype = meta.get("config", {}).get("model", {}).get("dtype", "float32")
         self._call = jax.jit(exported.call, compiler_options=xla_options.compiler_options(
-            "auto", "auto", "inference"))
+            "auto", "auto", "inference", dtype=dtype))
 
     @property
     def config(self) -> Config:

@@ -73,7 +73,7 @@ DIMS = ("NHWC", "HWIO", "NHWC")
 # Below this many input channels the weight gradient is one im2col matmul, not k*k thin ones.
 IM2COL_MAX_CIN = 16
 # wgrad="auto": the matmul weight gradient where it was measured faster than XLA's on the
-# 2-core AVX-512 Xeon (docs/performance.md): every 1x1 convolution (one matmul, no slicing),
+# 2-core AVX-512 Xeon (docs/machines.md): every 1x1 convolution (one matmul, no slicing),
 # and k x k ones with at least this many input or output channels. Below it (the 7x7 stem on
 # RGB, ResNet layer1's 64 -> 64 3x3, CBAM's 2 -> 1 7x7) the k*k long-K matmuls over
 # B*Ho*Wo rows lose to XLA's own weight-gradient convolution.
@@ -228,10 +228,11 @@ class Plan(NamedTuple):
 
 XLA_PLAN = Plan("xla", "xla", "xla")
 PASS_FORMS = ("xla", *conv_matmul.FORMS)
-# Weight-gradient forms: also "s2d", lax's at stride 1 after space-to-depth (strided
-# convolutions without dilation only; weight_grad_s2d), and "gcol", one product over the
-# shifts of the output gradient (stride 1 only; weight_grad_gcol).
-DW_FORMS = (*PASS_FORMS, "s2d", "gcol")
+# Weight-gradient forms: also "ctaps", the taps of a channel-major copy of the input
+# (conv_matmul), "s2d", lax's at stride 1 after space-to-depth (strided convolutions without
+# dilation only; weight_grad_s2d), and "gcol", one product over the shifts of the output
+# gradient (stride 1 only; weight_grad_gcol).
+DW_FORMS = (*PASS_FORMS, "ctaps", "s2d", "gcol")
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
@@ -473,7 +474,7 @@ def conv_general_dilated_for(impl: str) -> ConvGeneralDilated:
 def _measured_rule(g: Geometry) -> Plan:
     """Per pass, the form that measured fastest for geometries like this one (float32,
     `bench_model.py --layers`, every shape of ResNet-18/50 DistinaNet at 320x1024 batch 1 and
-    160x512 batch 8, on the 2-core AVX2 EPYC of docs/performance.md). XLA's 1x1 convolution
+    160x512 batch 8, on the 2-core AVX2 EPYC of docs/machines.md). XLA's 1x1 convolution
     and its weight-gradient convolution are slow there; its k x k forward and input gradient
     are fast except for many channels on few rows and for strided ones."""
     if g.kernel_hw == (1, 1):  # one plain product in every pass: 1.1-3.7x fwd/dx, 2.5-16x dw

@@ -19,6 +19,13 @@ Forms (which one is fastest depends on the geometry and the CPU; models/conv_imp
             with K = k*k*Cin (N = B*Ho*Wo). Memory: k*k copies of the input at once.
   "taps"    one product per tap, accumulated (a `lax.scan` over taps, so XLA holds one tap
             copy at a time, not k*k).
+  "ctaps"   (weight gradient only) the taps of a channel-major copy of the input
+            [Cin, B, Hp, Wp]: each X_ij^T [Cin, N] is read from it in rows, so dW_ij is a
+            plain [Cin, N] @ [N, Cout] product. XLA folds a transpose into the product's
+            dimensions, and a bfloat16 product that contracts the rows of both operands (the
+            "taps" form's X_ij^T @ G) is converted to float32 first: on a CPU with bfloat16
+            dot products this form keeps them (40x128, 256 -> 256: 15.5 against 28.9 ms on
+            an AMD Zen 5, 2026-12-24).
 
 The input gradient of a stride-1 convolution is itself a forward convolution: of g, padded by
 (eff_k - 1 - pad), with the kernel flipped in space and its channels swapped; it runs in the
@@ -36,6 +43,7 @@ from jax import lax
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
 FORMS = ("im2col", "taps")
+WEIGHT_GRAD_FORMS = (*FORMS, "ctaps")
 
 
 def out_hw(in_hw: Sequence[int], kernel_hw: Sequence[int], strides: Sequence[int], pads: Pads,
@@ -138,10 +146,11 @@ def input_grad(g, w, in_shape, strides, pads, dilation, precision=None,
 def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None,
                 form: str = "taps") -> jax.Array:
     """dL/dW [kh, kw, Cin, Cout] (float32) from the input x [B, H, W, Cin] and the output
-    gradient g [B, Ho, Wo, Cout]: X_ij^T @ G per tap ("taps", a scan) or one
-    [k*k*Cin, N] @ [N, Cout] product over the patch matrix ("im2col")."""
-    if form not in FORMS:
-        raise ValueError(f"form={form!r}; valid: {list(FORMS)}")
+    gradient g [B, Ho, Wo, Cout]: X_ij^T @ G per tap ("taps", a scan), the same from a
+    channel-major copy of the input ("ctaps") or one [k*k*Cin, N] @ [N, Cout] product over
+    the patch matrix ("im2col")."""
+    if form not in WEIGHT_GRAD_FORMS:
+        raise ValueError(f"form={form!r}; valid: {list(WEIGHT_GRAD_FORMS)}")
     kh, kw = kernel_hw
     b, _, _, cin = x.shape
     _, ho, wo, cout = g.shape
@@ -155,6 +164,9 @@ def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None,
         return lax.dot_general(a, g2, tn, precision=precision,
                                preferred_element_type=jnp.float32)
 
+    if form == "ctaps":
+        return _weight_grad_ctaps(x, g2, (kh, kw), (ho, wo), strides, pads, dilation,
+                                  precision)
     if (kh, kw) == (1, 1) and tuple(strides) == (1, 1) and pads == ((0, 0), (0, 0)):
         return mm(x.reshape(n, cin)).reshape(1, 1, cin, cout)
     tap = _tap_fn(_pad(x, pads), ho, wo, strides, dilation)
@@ -172,3 +184,22 @@ def weight_grad(x, g, kernel_hw, strides, pads, dilation, precision=None,
 
     _, out = lax.scan(body, None, jnp.arange(kh * kw))
     return out.reshape(kh, kw, cin, cout)
+
+
+def _weight_grad_ctaps(x, g2, kernel_hw, out_hw, strides, pads, dilation, precision):
+    """The "ctaps" weight gradient: x [B, H, W, Cin], g2 [N, Cout] -> [kh, kw, Cin, Cout]."""
+    (kh, kw), (ho, wo) = kernel_hw, out_hw
+    sh, sw = strides
+    dh, dw = dilation
+    b, cin, n = x.shape[0], x.shape[-1], g2.shape[0]
+    xt = jnp.transpose(_pad(x, pads), (3, 0, 1, 2))  # [Cin, B, Hp, Wp]
+    win = (cin, b, (ho - 1) * sh + 1, (wo - 1) * sw + 1)
+
+    def body(carry, t):
+        tap = lax.dynamic_slice(xt, (0, 0, (t // kw) * dh, (t % kw) * dw), win)
+        tap = tap[:, :, ::sh, ::sw].reshape(cin, n)
+        return carry, lax.dot_general(tap, g2, (((1,), (0,)), ((), ())), precision=precision,
+                                      preferred_element_type=jnp.float32)
+
+    _, out = lax.scan(body, None, jnp.arange(kh * kw))
+    return out.reshape(kh, kw, cin, g2.shape[1])

@@ -60,10 +60,12 @@ def geometry_key(g: Geometry) -> str:
 
 
 def machine_key() -> str:
-    """What a cached timing depends on: the CPU and the jax version (16 hex digits)."""
+    """What a cached timing depends on: the CPU, the jax version, the compiler options the
+    forms are timed with and the forms there are (16 hex digits): a new form times again."""
     c = cpu_identity()
+    timed_with = [compiler_options(dtype=d) for d in ("float32", "bfloat16")]
     text = json.dumps([c["model"], c["vendor"], c["family"], c["model_id"], c["flags"],
-                       jax.__version__], sort_keys=True)
+                       jax.__version__, timed_with, PASS_FORMS, DW_FORMS], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -101,7 +103,7 @@ def _pass_fn(pass_: str, form: str, g: Geometry, pads) -> Callable:
 
 def time_pass(pass_: str, form: str, g: Geometry, reps: int = REPS) -> float:
     """Seconds of one pass of geometry `g` in `form`: best of `reps` runs after a warm-up,
-    compiled alone with the train step's compiler options."""
+    compiled alone with the compiler options of a train step in `g.dtype`."""
     dtype = jnp.dtype(g.dtype)
     pads = conv_impl.normalize_padding("SAME", g.in_hw, g.kernel_hw, g.strides, (1, 1))
     rng = np.random.default_rng(16)
@@ -111,7 +113,8 @@ def time_pass(pass_: str, form: str, g: Geometry, reps: int = REPS) -> float:
         x = jnp.asarray(rng.standard_normal((g.batch, *g.in_hw, g.cin), np.float32), dtype)
         w = jnp.asarray(rng.standard_normal((*g.kernel_hw, g.cin, g.cout), np.float32), dtype)
         gy = jnp.asarray(rng.standard_normal((g.batch, *g.out_hw, g.cout), np.float32), dtype)
-        fn = jax.jit(_pass_fn(pass_, form, g, pads), compiler_options=compiler_options())
+        fn = jax.jit(_pass_fn(pass_, form, g, pads),
+                     compiler_options=compiler_options(dtype=g.dtype))
         compiled = fn.lower(x, w, gy).compile()
         jax.block_until_ready(compiled(x, w, gy))
         best = float("inf")

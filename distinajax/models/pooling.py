@@ -67,6 +67,9 @@ def _bwd(window, strides, pads, res, g):
     xp = jnp.pad(x, ((0, 0), *pads, (0, 0)), constant_values=-jnp.inf)
     ho, wo = y.shape[1:3]
     (sh, sw), hp, wp = strides, xp.shape[1], xp.shape[2]
+    # The scatter-back sums in float32 whatever g's dtype: XLA's CPU code for this fusion in
+    # bfloat16 took 106 ms against 12.5 ms in float32 at the stem (AMD Zen 5, 2026-12-24).
+    out_dtype, g = g.dtype, g.astype(jnp.promote_types(g.dtype, jnp.float32))
     zero = jnp.zeros((), g.dtype)
     taken = jnp.zeros(y.shape, bool)  # outputs whose gradient has gone to an offset already
     dxp = jnp.zeros(xp.shape, g.dtype)
@@ -78,7 +81,7 @@ def _bwd(window, strides, pads, res, g):
             (0, 0, 0), (i, hp - i - sh * (ho - 1) - 1, sh - 1),
             (j, wp - j - sw * (wo - 1) - 1, sw - 1), (0, 0, 0)))
     (pt, _), (pl, _) = pads
-    return (dxp[:, pt:pt + x.shape[1], pl:pl + x.shape[2], :],)
+    return (dxp[:, pt:pt + x.shape[1], pl:pl + x.shape[2], :].astype(out_dtype),)
 
 
 _max_pool.defvjp(_fwd, _bwd)

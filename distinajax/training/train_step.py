@@ -15,7 +15,7 @@ import optax
 from distinajax.boxes import BoxCoder
 from distinajax.matching import Matcher, assign_targets
 from distinajax.runs.state import TrainState
-from distinajax.xla_options import compiler_options
+from distinajax.xla_options import compiler_options, model_dtype
 
 LOSS_TERMS = ("cls", "box", "distance")
 
@@ -104,4 +104,5 @@ def make_train_step(
         return new_state, metrics
 
     return jax.jit(step, donate_argnums=(0,) if donate else (),
-                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "train"))
+                   compiler_options=compiler_options(xla_scheduler, xla_ynnpack, "train",
+                                                     dtype=model_dtype(model)))

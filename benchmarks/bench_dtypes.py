@@ -1,0 +1,87 @@
+"""float32 against bfloat16 train steps of one model, alternating in one process.
+
+`bench_model.py --dtype float32 bfloat16` measures the dtypes one after the other, so a
+load change between them moves the ratio; here both steps are compiled first and then run
+in turns (float32, bfloat16, bfloat16, float32, ...), the ratio being the one to read
+(`model.dtype=bfloat16` pays where it is below 1). Same model, batch and compiler choices
+as bench_model.py (its `Setup`); `model.conv_impl` applies to both.
+
+    .venv/bin/python benchmarks/bench_dtypes.py --depths 18 50 --canvas 320x1024 \
+        --rounds 10 --out /tmp/bench_dtypes.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import bench_model as bm
+import jax
+
+from distinajax import config as config_lib
+from distinajax.hardware import cpu_identity, describe_cpu
+
+DTYPES = ("float32", "bfloat16")
+
+
+def bench_depth(depth: int, canvas: tuple[int, int], batch: int, impl: str, rounds: int,
+                args: argparse.Namespace) -> dict:
+    setups = {}
+    for dtype in DTYPES:
+        cfg = config_lib.replace(bm.base_config(args), model={"depth": depth, "dtype": dtype},
+                                 data={"canvas": canvas}, train={"batch_size": batch})
+        setups[dtype] = bm.Setup(cfg, impl, jax.device_put(bm.synthetic_batch(cfg, batch)),
+                                 False, 300)
+    for s in setups.values():  # warm-up: two steps each
+        for _ in range(2):
+            jax.block_until_ready(s.train_once())
+    times: dict[str, list[float]] = {d: [] for d in DTYPES}
+    load0 = bm.loadavg()
+    for r in range(rounds):
+        for dtype in DTYPES if r % 2 == 0 else DTYPES[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(setups[dtype].train_once())
+            times[dtype].append(time.perf_counter() - t0)
+    med = {d: statistics.median(t) for d, t in times.items()}
+    return {"depth": depth, "canvas": list(canvas), "batch": batch, "conv_impl": impl,
+            "train_s": times, "median_s": med, "bf16_over_f32": med["bfloat16"] / med["float32"],
+            "load": [load0, bm.loadavg()]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--depths", type=int, nargs="+", default=[18])
+    p.add_argument("--canvas", default="320x1024", help="HxW")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--conv-impl", default="auto")
+    p.add_argument("--rounds", type=int, default=10, help="timed steps per dtype")
+    p.add_argument("--preset", default="", help="config preset or file (default: DistinaNet)")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--out", default="", help="JSON file for all records")
+    args = p.parse_args()
+    canvas = tuple(int(v) for v in args.canvas.lower().split("x"))
+    meta = {"date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "cpu": describe_cpu(), "cpu_identity": cpu_identity(), "jax": jax.__version__,
+            "platform": platform.platform(), "argv": sys.argv}
+    print(f"{meta['cpu']}, jax {meta['jax']}")
+    records = []
+    for depth in args.depths:
+        rec = bench_depth(depth, canvas, args.batch, args.conv_impl, args.rounds, args)
+        records.append(rec)
+        m = rec["median_s"]
+        print(f"ResNet-{depth} {args.canvas} batch {args.batch} {args.conv_impl}: train step "
+              f"float32 {m['float32']:.3f} s, bfloat16 {m['bfloat16']:.3f} s "
+              f"(bfloat16 / float32 {rec['bf16_over_f32']:.2f}; medians of {args.rounds}, "
+              f"load {rec['load'][0][0]:.2f} -> {rec['load'][1][0]:.2f})", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"meta": meta, "records": records}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
