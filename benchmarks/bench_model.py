@@ -473,12 +473,10 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
             fns["dx", form] = (jax.jit(lambda g, w, f=form, st=st, p=p, xs=x.shape:
                                        conv_matmul.input_grad(g, w, xs, st, p, DIL, None, f)),
                                (g, w))
+        for form in conv_matmul.WEIGHT_GRAD_FORMS:
             fns["dw", form] = (jax.jit(lambda x, g, f=form, st=st, p=p, kk=(k, k):
                                        conv_matmul.weight_grad(x, g, kk, st, p, DIL, None, f)
                                        .astype(cdt)), (x, g))
-        fns["dw", "ctaps"] = (jax.jit(lambda x, g, st=st, p=p, kk=(k, k): conv_matmul
-                                      .weight_grad(x, g, kk, st, p, DIL, None, "ctaps")
-                                      .astype(cdt)), (x, g))
         if st != (1, 1):  # lax's weight gradient at stride 1 after space-to-depth
             fns["dw", "s2d"] = (jax.jit(lambda x, w, g, st=st, p=p: conv_impl.weight_grad_s2d(
                 x, g, w.shape[:2], st, p)), (x, w, g))

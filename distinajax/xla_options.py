@@ -26,9 +26,10 @@ choice.
 bfloat16 products run as bfloat16 x bfloat16 -> float32 only as YNNPACK's individual dots
 ("LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"): in a "DOT" fusion, or off YNNPACK, XLA converts both
 operands to float32 first. On a CPU with bfloat16 dot products (AVX512-BF16, AMX-BF16) that
-halves a product's time: an AMD Zen 5 (family 26, AVX512-BF16) ran a 4096^3 product at 650
-GFLOP/s in bfloat16 against 326 in float32 as individual dots, and at 94 in bfloat16 under
-"DOT,REDUCE" (2026-12-24). So a bfloat16 model's programs on such a CPU keep their products
+costs 1.6-2x: on an AMD Zen 5 (family 26, AVX512-BF16) a 4096^3 product ran at 376 GFLOP/s
+in bfloat16 under "INDIVIDUAL_DOT,REDUCE", 232 in float32 and 64 in bfloat16 under
+"DOT,REDUCE" (one process, 2026-12-24; 650 against 326 under XLA's default options in a
+faster hour of that VM). So a bfloat16 model's programs on such a CPU keep their products
 as individual dots (BF16_AUTO); float32 programs, and other CPUs, compile as above.
 
 The option is experimental in XLA and may be renamed. Whether this jaxlib accepts each value
