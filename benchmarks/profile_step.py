@@ -132,7 +132,6 @@ def main() -> None:
     import bench_model
 
     from distinajax import config as config_lib
-    from distinajax import xla_options
 
     h, w = (int(v) for v in args.canvas.lower().split("x"))
     cfg = config_lib.replace(bench_model.base_config(args), model={"depth": args.depth},
@@ -171,7 +170,7 @@ def main() -> None:
     total = sum(r["ms"] for r in rows)
     print(f"ResNet-{args.depth} {args.canvas} batch {args.batch} conv_impl={args.conv_impl}: "
           f"step {wall * 1e3:.0f} ms (traced), thunk time {total:.0f} ms per step")
-    if xla_options.ynnpack_options(runtime.xla_ynnpack, "train") is not None:
+    if runtime.xla_ynnpack == "off":
         print("note: --xla-ynnpack off: XLA's own convolution thunks run asynchronously "
               "and their time is missing below (see this script's docstring)")
     kinds: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0])

@@ -11,7 +11,7 @@ import pytest
 from model_helpers import KEY, TINY, shapes
 
 from distinajax.config import ModelConfig
-from distinajax.models.layers import FrozenBatchNorm, conv, norm
+from distinajax.models.layers import FrozenBatchNorm, conv, materialize, norm
 
 # ------------------------------------------------------------------ symmetric padding
 
@@ -218,3 +218,42 @@ def test_group_norm_has_no_batch_stats() -> None:
     _, model_vars = shapes(ModelConfig(**TINY, norm="group"), batch=1)
     assert "batch_stats" not in model_vars
     assert "scale" in model_vars["params"]["distance"]["bn1"]
+
+
+# ------------------------------------------------------------------ materialize
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_materialize_is_the_identity_and_so_is_its_gradient(dtype) -> None:
+    x = jnp.asarray(np.r_[np.random.default_rng(16).standard_normal(61) * 1e3,
+                          0.0, -0.0, 1e-30], dtype)
+    y = jax.jit(materialize)(x)
+    assert y.dtype == x.dtype
+    np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(x, np.float32))
+    assert np.signbit(np.asarray(y, np.float32)[62])  # -0.0 stays -0.0
+    c = jnp.arange(x.size, dtype=jnp.float32)
+    g = jax.grad(lambda v: jnp.sum(materialize(v).astype(jnp.float32) * c))(x)
+    want = np.asarray(c.astype(dtype), np.float32)
+    np.testing.assert_array_equal(np.asarray(g, np.float32), want)
+
+
+def _fusions_computing(hlo: str, op: str) -> int:
+    """How many fused computations of an optimised HLO text contain `op` instructions."""
+    comps = hlo.split("\n\n")
+    return sum(1 for c in comps if c.lstrip().startswith("%fused") and f" {op}(" in c)
+
+
+def test_materialize_computes_a_residual_chain_once() -> None:
+    """Without it XLA's CPU compiler computes relu(a + relu(b + relu(c))) inside every
+    consumer (here: a sum and a transposing copy); with it, in one fusion that both read."""
+    def f(a, b, c, barrier):
+        x = jax.nn.relu(a + jax.nn.relu(b + jax.nn.relu(c)))
+        x = materialize(x) if barrier else x
+        return x.sum(axis=1), jnp.transpose(x) * 2.0
+
+    args = [jnp.ones((64, 128)) * v for v in (1.0, -2.0, 3.0)]
+    hlo = jax.jit(f, static_argnums=3).lower(*args, True).compile().as_text()
+    assert _fusions_computing(hlo, "maximum") == 1, hlo
+    for got, want in zip(jax.jit(f, static_argnums=3)(*args, True), f(*args, False),
+                         strict=True):
+        np.testing.assert_array_equal(got, want)

@@ -192,9 +192,10 @@ def _weight_grad_ctaps(x, g2, kernel_hw, out_hw, strides, pads, dilation, precis
     sh, sw = strides
     dh, dw = dilation
     b, cin, n = x.shape[0], x.shape[-1], g2.shape[0]
-    # The barrier keeps x's producer (a norm and activation, say) out of the transposing
-    # copy: fused into it, its reads run across the layout.
-    xt = jnp.transpose(_pad(lax.optimization_barrier(x), pads), (3, 0, 1, 2))  # [Cin, B, Hp, Wp]
+    # XLA's CPU compiler fuses x's producer (a norm and activation) into this transposing
+    # copy, its reads across the layout; the model computes block outputs once
+    # (layers.materialize) so that a residual chain is not among them.
+    xt = jnp.transpose(_pad(x, pads), (3, 0, 1, 2))  # [Cin, B, Hp, Wp]
     win = (cin, b, (ho - 1) * sh + 1, (wo - 1) * sw + 1)
 
     def body(carry, t):

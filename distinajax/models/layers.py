@@ -128,3 +128,28 @@ def norm(
             name=name,
         )
     raise ValueError(f"unknown norm {kind!r}; valid: ['frozen', 'batch', 'group']")
+
+
+@jax.custom_jvp
+def materialize(x: jax.Array) -> jax.Array:
+    """x, computed once into memory on CPU: an identity (its derivative too) that XLA's CPU
+    compiler does not recompute inside each consumer.
+
+    That compiler drops `lax.optimization_barrier` before fusion and copies a cheap
+    elementwise producer into every consumer. Across a ResNet stage the block outputs
+    relu(bn(y) + shortcut) chain, so each consumer of a block output recomputes the
+    stage's earlier blocks from their convolution outputs, and one that reads it transposed
+    (the channel-major copy of a weight gradient, XLA's own weight-gradient convolution)
+    does so with strided reads: on a 2-core AMD Zen 5, 576 ms of ResNet-50's 3 s float32
+    train step at 320x1024 were such copies (docs/machines.md). A division is never
+    copied into consumers, and x / (x * 0 + 1) is x for every finite x (an infinite one
+    becomes NaN). Other backends get x unchanged.
+    """
+    if jax.default_backend() != "cpu":
+        return x
+    return x / (x * 0 + 1)
+
+
+@materialize.defjvp
+def _materialize_jvp(primals, tangents):
+    return materialize(primals[0]), tangents[0]

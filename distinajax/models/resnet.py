@@ -13,7 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from distinajax.models.layers import conv, norm
+from distinajax.models.layers import conv, materialize, norm
 from distinajax.models.pooling import max_pool
 
 # depth -> (block kind, blocks per stage)
@@ -60,7 +60,8 @@ class BasicBlock(nn.Module):
                 self.norm_kind, train, name="downsample_1",
                 channels=self.planes * self.expansion, **kw,
             )(shortcut)
-        return nn.relu(out + shortcut)
+        # Computed once: the next blocks read it (layers.materialize).
+        return materialize(nn.relu(out + shortcut))
 
 
 class Bottleneck(nn.Module):
@@ -101,7 +102,8 @@ class Bottleneck(nn.Module):
             shortcut = norm(
                 self.norm_kind, train, name="downsample_1", channels=out_ch, **kw
             )(shortcut)
-        return nn.relu(out + shortcut)
+        # Computed once: the next blocks read it (layers.materialize).
+        return materialize(nn.relu(out + shortcut))
 
 
 class ResNet(nn.Module):
