@@ -264,12 +264,14 @@ def test_evaluation_results_match_for_device_and_host_nms(tiny_run, tiny_synthet
     def plain(r: dict) -> str:
         return json.dumps(r, sort_keys=True, default=lambda x: np.asarray(x).tolist())
 
-    # The validation losses come from the same outputs but are summed in two different
-    # programs (the device NMS's and the host's), whose float32 round-off may differ.
-    dev_losses, host_losses = dev.pop("losses"), host.pop("losses")
-    assert set(dev_losses) == set(host_losses)
-    for key, value in dev_losses.items():
-        assert value == pytest.approx(host_losses[key], rel=1e-6), key
+    # The validation losses and the NMS-free distance sums come from the same outputs but
+    # are summed in two different programs (the device NMS's and the host's), whose
+    # float32 round-off may differ (1e-7 relative in the NMS-free MAE seen).
+    for part in ("losses", "nms_free"):
+        dev_part, host_part = dev.pop(part), host.pop(part)
+        assert set(dev_part) == set(host_part)
+        for key, value in dev_part.items():
+            assert value == pytest.approx(host_part[key], rel=1e-6), (part, key)
     assert plain(dev) == plain(host)  # every detection metric, bit for bit
 
 
