@@ -108,6 +108,25 @@ def test_the_run_folders_record_wins_over_the_cache_and_timing(tmp_path):
     assert conv_tuner.Tuner().load_recorded(tmp_path / "no_run") == 0
 
 
+def test_each_run_in_a_process_gets_its_own_budget_and_its_own_record(tmp_path):
+    """A sweep trains its rows in one process: a row's choices must not stand in for the
+    next row's record, and each row times within its own budget."""
+    run_b = tmp_path / "b"
+    run_b.mkdir()
+    (run_b / conv_tuner.RECORD_FILE).write_text(json.dumps({"plans": {
+        conv_tuner.geometry_key(G): {"plan": ["xla", "taps", "im2col"]}}}))
+    tuner = conv_tuner.Tuner(cache_dir=tmp_path / "cache", budget_s=0.0, timer=FakeTimer())
+    assert tuner.start_run() == 0
+    assert tuner.plan(G) == conv_impl.measured_plan(G)  # budget 0: the rule, for row a
+    tuner.spent_s = 1.0
+    assert tuner.start_run(run_b) == 1  # row b, resumed
+    assert tuner.spent_s == 0.0
+    assert tuner.plan(G) == Plan("xla", "taps", "im2col")
+    assert tuner.chosen[conv_tuner.geometry_key(G)]["source"] == "recorded"
+    tuner.budget_s = 60.0
+    assert tuner.start_run() == 0 and tuner.plan(G) == Plan("taps", "im2col", "gcol")
+
+
 def test_real_timings_and_the_tuned_convolution_equals_lax(tmp_path):
     """The timer on a real small geometry, then the tuned callable (whatever it chose)
     against lax's convolution: value and both gradients to float32 round-off."""

@@ -6,7 +6,7 @@ with the vector units (AVX2, AVX-512, AMX) and the jax version. So on CPU, `auto
 strides, dtype): the plan recorded in the run folder if there is one, else the on-disk
 cache of this machine, else a short timing of every candidate form of each pass (forward,
 input gradient, weight gradient: `PASS_FORMS` / `DW_FORMS`, each compiled on its own with
-the train step's compiler options, best of `REPS` runs), within a time budget per process;
+the train step's compiler options, best of `REPS` runs), within a time budget per run;
 a geometry beyond the budget gets the rule (and is timed by a later run), and so does every
 geometry of a run of several processes (they must compile one program). All forms give the
 same numbers to float32 round-off (tests/test_conv_impl.py).
@@ -202,6 +202,14 @@ class Tuner:
                 indent=1, sort_keys=True) + "\n")
         except OSError:
             pass  # a read-only home: the timing holds for this process only
+
+    def start_run(self, workdir: str | Path | None = None) -> int:
+        """A new run in this process (a sweep trains its rows in one): its own tuning
+        budget and choices, then the plans of `workdir`'s record where given (resume,
+        evaluate, export), so that an earlier run's choices never stand in for this run's
+        record. Plans timed before stay in the cache. -> how many recorded plans were read."""
+        self.recorded, self.chosen, self.spent_s = {}, {}, 0.0
+        return 0 if workdir is None else self.load_recorded(workdir)
 
     def load_recorded(self, path: str | Path) -> int:
         """Plans of a run folder's record (RUN/conv_plans.json, or the folder): they take

@@ -48,7 +48,7 @@ def restore_run(workdir: str | Path, checkpoint: str | int = "best",
         raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
     config = config or config_lib.load(cfg_path)
     if config.model.conv_impl == "auto":  # compile the forms the run trained with
-        conv_tuner.TUNER.load_recorded(workdir)
+        conv_tuner.TUNER.start_run(workdir)
     model = build_model(config.model, config.anchors.num_anchors)
     dummy = jax.ShapeDtypeStruct((1, *config.data.canvas, 3), jnp.float32)
     # shapes only: no init compute

@@ -291,8 +291,9 @@ def _setup_run(config: Config | None, workdir: str | Path, *, resume: bool, over
             config = config_lib.replace(
                 config, loss={"distance_loss": distance_loss_path(distance_loss)})
     tc = config.train
-    if resume and config.model.conv_impl == "auto":  # the forms the run trained with
-        conv_tuner.TUNER.load_recorded(workdir)
+    # this run's tuning budget and choices; on resume, the forms the run trained with
+    conv_tuner.TUNER.start_run(
+        workdir if resume and config.model.conv_impl == "auto" else None)
     loss_fn = make_detection_loss(config.loss, distance_loss,
                                   uncertainty=config.model.distance_uncertainty)
     mesh = make_mesh()
