@@ -8,10 +8,11 @@ metadata) it belongs to. Printed: the totals per kind (forward convolutions and 
 backward ones, products inside scans, everything else) and the --top slowest thunks.
 
 Thunks can run two at a time on two cores, so the per-thunk times add up to more than the
-step; compare kinds with each other, not with the wall time. With `--xla-ynnpack off`
-the convolutions run on XLA's own (Eigen) thunks, which return before
-their work is done: the trace then shows them at a few ms each (ResNet-18 320x1024: 47 ms of
-convolutions in a 4.3 s step), so the table does not say where the time goes.
+step; compare kinds with each other, not with the wall time. Under `--xla-ynnpack auto`
+(the train step's convolutions off YNNPACK) and `off`, the convolutions lax runs are XLA's
+own (Eigen) thunks, which return before their work is done: the trace shows them at a few
+ms each (ResNet-18 320x1024, `off`: 47 ms of convolutions in a 4.3 s step), so for those
+the table does not say where the time goes; the product forms are timed in full.
 
     .venv/bin/python benchmarks/profile_step.py --depth 18 --canvas 320x1024 --conv-impl auto
 """
@@ -132,6 +133,7 @@ def main() -> None:
     import bench_model
 
     from distinajax import config as config_lib
+    from distinajax import xla_options
 
     h, w = (int(v) for v in args.canvas.lower().split("x"))
     cfg = config_lib.replace(bench_model.base_config(args), model={"depth": args.depth},
@@ -170,9 +172,10 @@ def main() -> None:
     total = sum(r["ms"] for r in rows)
     print(f"ResNet-{args.depth} {args.canvas} batch {args.batch} conv_impl={args.conv_impl}: "
           f"step {wall * 1e3:.0f} ms (traced), thunk time {total:.0f} ms per step")
-    if runtime.xla_ynnpack == "off":
-        print("note: --xla-ynnpack off: XLA's own convolution thunks run asynchronously "
-              "and their time is missing below (see this script's docstring)")
+    if xla_options.ynnpack_options(runtime.xla_ynnpack, "train") is not None:
+        print(f"note: --xla-ynnpack {runtime.xla_ynnpack}: the convolutions lax runs (form "
+              "`xla`) are XLA's own thunks, which return before their work is done: their "
+              "time is missing below (see this script's docstring)")
     kinds: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0])
     for r in rows:
         kinds[r["kind"]][0] += r["ms"]

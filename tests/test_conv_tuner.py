@@ -109,8 +109,8 @@ def test_the_run_folders_record_wins_over_the_cache_and_timing(tmp_path):
 
 
 def test_each_run_in_a_process_gets_its_own_budget_and_its_own_record(tmp_path):
-    """A sweep trains its rows in one process: a row's choices must not stand in for the
-    next row's record, and each row times within its own budget."""
+    """A sweep trains its rows in one process: each row times within its own budget, and a
+    run's record wins over whatever the process chose for that shape before."""
     run_b = tmp_path / "b"
     run_b.mkdir()
     (run_b / conv_tuner.RECORD_FILE).write_text(json.dumps({"plans": {
@@ -118,13 +118,35 @@ def test_each_run_in_a_process_gets_its_own_budget_and_its_own_record(tmp_path):
     tuner = conv_tuner.Tuner(cache_dir=tmp_path / "cache", budget_s=0.0, timer=FakeTimer())
     assert tuner.start_run() == 0
     assert tuner.plan(G) == conv_impl.measured_plan(G)  # budget 0: the rule, for row a
-    tuner.spent_s = 1.0
-    assert tuner.start_run(run_b) == 1  # row b, resumed
-    assert tuner.spent_s == 0.0
+    assert tuner.load_recorded(run_b) == 1  # evaluating run b in the same process
     assert tuner.plan(G) == Plan("xla", "taps", "im2col")
     assert tuner.chosen[conv_tuner.geometry_key(G)]["source"] == "recorded"
-    tuner.budget_s = 60.0
-    assert tuner.start_run() == 0 and tuner.plan(G) == Plan("taps", "im2col", "gcol")
+    tuner.spent_s, tuner.budget_s = 1.0, 60.0
+    assert tuner.start_run() == 0 and tuner.spent_s == 0.0 and not tuner.recorded
+    assert tuner.plan(G) == Plan("taps", "im2col", "gcol")  # row c: timed
+    assert tuner.start_run(run_b) == 1  # run b resumed
+    assert tuner.plan(G) == Plan("xla", "taps", "im2col")
+
+
+def test_weights_from_another_run_do_not_bring_its_convolution_forms(tiny_config, tmp_path,
+                                                                     monkeypatch):
+    """load_converted (a run's weights for a new run) reads no record: the new run keeps
+    this machine's forms."""
+    from distinajax import config as config_lib
+    from distinajax.runs.folder import load_converted
+    from distinajax.training.loop import train_and_evaluate
+
+    monkeypatch.setenv(conv_tuner.TUNING_ENV, "off")
+    monkeypatch.setattr(conv_tuner, "TUNER", conv_tuner.Tuner(cache_dir=tmp_path / "c"))
+    cfg = config_lib.replace(tiny_config, model={"conv_impl": "auto"},
+                             train={"max_steps": 2, "checkpoint_every_steps": 1,
+                                    "progress": False})
+    train_and_evaluate(cfg, tmp_path / "run", log=lambda s: None, stop_after_steps=1)
+    assert (tmp_path / "run" / conv_tuner.RECORD_FILE).exists()
+    fresh = conv_tuner.Tuner(cache_dir=tmp_path / "c")
+    monkeypatch.setattr(conv_tuner, "TUNER", fresh)
+    assert load_converted(tmp_path / "run", "latest")["params"]
+    assert fresh.recorded == {}
 
 
 def test_real_timings_and_the_tuned_convolution_equals_lax(tmp_path):

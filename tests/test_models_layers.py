@@ -235,6 +235,8 @@ def test_materialize_is_the_identity_and_so_is_its_gradient(dtype) -> None:
     g = jax.grad(lambda v: jnp.sum(materialize(v).astype(jnp.float32) * c))(x)
     want = np.asarray(c.astype(dtype), np.float32)
     np.testing.assert_array_equal(np.asarray(g, np.float32), want)
+    # the derivative is the identity's, not the division's (NaN at inf)
+    assert float(jax.grad(lambda v: materialize(v))(jnp.asarray(np.inf, dtype))) == 1.0
 
 
 def _fusions_computing(hlo: str, op: str) -> int:
@@ -246,14 +248,20 @@ def _fusions_computing(hlo: str, op: str) -> int:
 def test_materialize_computes_a_residual_chain_once() -> None:
     """Without it XLA's CPU compiler computes relu(a + relu(b + relu(c))) inside every
     consumer (here: a sum and a transposing copy); with it, in one fusion that both read."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("materialize acts on the CPU backend only")
+
     def f(a, b, c, barrier):
         x = jax.nn.relu(a + jax.nn.relu(b + jax.nn.relu(c)))
         x = materialize(x) if barrier else x
         return x.sum(axis=1), jnp.transpose(x) * 2.0
 
     args = [jnp.ones((64, 128)) * v for v in (1.0, -2.0, 3.0)]
-    hlo = jax.jit(f, static_argnums=3).lower(*args, True).compile().as_text()
-    assert _fusions_computing(hlo, "maximum") == 1, hlo
+    hlo = {b: jax.jit(f, static_argnums=3).lower(*args, b).compile().as_text()
+           for b in (False, True)}
+    assert _fusions_computing(hlo[False], "maximum") >= 2, (
+        "XLA no longer copies the chain into each consumer: materialize may be dropped")
+    assert _fusions_computing(hlo[True], "maximum") == 1, hlo[True]
     for got, want in zip(jax.jit(f, static_argnums=3)(*args, True), f(*args, False),
                          strict=True):
         np.testing.assert_array_equal(got, want)

@@ -266,12 +266,16 @@ def test_evaluation_results_match_for_device_and_host_nms(tiny_run, tiny_synthet
 
     # The validation losses and the NMS-free distance sums come from the same outputs but
     # are summed in two different programs (the device NMS's and the host's), whose
-    # float32 round-off may differ (1e-7 relative in the NMS-free MAE seen).
+    # float32 round-off may differ; their counts may not.
     for part in ("losses", "nms_free"):
         dev_part, host_part = dev.pop(part), host.pop(part)
-        assert set(dev_part) == set(host_part)
+        assert dev_part is not None and host_part is not None, part
+        assert set(dev_part) == set(host_part), part
         for key, value in dev_part.items():
-            assert value == pytest.approx(host_part[key], rel=1e-6), (part, key)
+            if key in ("count", "missed"):
+                assert value == host_part[key], (part, key)
+            else:
+                assert value == pytest.approx(host_part[key], rel=1e-6), (part, key)
     assert plain(dev) == plain(host)  # every detection metric, bit for bit
 
 

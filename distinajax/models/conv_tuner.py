@@ -204,10 +204,10 @@ class Tuner:
             pass  # a read-only home: the timing holds for this process only
 
     def start_run(self, workdir: str | Path | None = None) -> int:
-        """A new run in this process (a sweep trains its rows in one): its own tuning
-        budget and choices, then the plans of `workdir`'s record where given (resume,
-        evaluate, export), so that an earlier run's choices never stand in for this run's
-        record. Plans timed before stay in the cache. -> how many recorded plans were read."""
+        """A new training run in this process (a sweep trains its rows in one): its own
+        tuning budget, no choices or records of earlier runs, then the plans of `workdir`'s
+        record where given (a resume). Plans timed before stay in the cache. -> how many
+        recorded plans were read."""
         self.recorded, self.chosen, self.spent_s = {}, {}, 0.0
         return 0 if workdir is None else self.load_recorded(workdir)
 
@@ -219,6 +219,8 @@ class Tuner:
             path = path / RECORD_FILE
         plans = _read_plans(path)
         self.recorded.update({k: Plan(*v["plan"]) for k, v in plans.items()})
+        for k in plans:  # the record wins over what this process chose before
+            self.chosen.pop(k, None)
         return len(plans)
 
     def record(self, path: str | Path) -> Path | None:
@@ -236,7 +238,7 @@ class Tuner:
             indent=1, sort_keys=True) + "\n")
 
     def summary(self) -> str:
-        """One line: how the plans of this process were chosen, and the tuning time."""
+        """One line: how the plans of this run were chosen, and the tuning time."""
         counts: dict[str, int] = {}
         for v in self.chosen.values():
             counts[v["source"]] = counts.get(v["source"], 0) + 1
@@ -262,7 +264,7 @@ def _read_plans(path: Path) -> dict[str, dict]:
     return ok
 
 
-TUNER = Tuner()  # the process's: every `auto` model on CPU asks it
+TUNER = Tuner()  # every `auto` model on CPU asks it; each training run starts it afresh
 
 
 def tuned_plan(g: Geometry) -> Plan:

@@ -12,6 +12,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from distinajax.models.conv_tuner import conv_general_dilated_for
 
@@ -140,16 +141,18 @@ def materialize(x: jax.Array) -> jax.Array:
     relu(bn(y) + shortcut) chain, so each consumer of a block output recomputes the
     stage's earlier blocks from their convolution outputs, and one that reads it transposed
     (the channel-major copy of a weight gradient, XLA's own weight-gradient convolution)
-    does so with strided reads: on a 2-core AMD Zen 5, 576 ms of ResNet-50's 3 s float32
-    train step at 320x1024 were such copies (docs/machines.md). A division is never
-    copied into consumers, and x / (x * 0 + 1) is x for every finite x (an infinite one
-    becomes NaN). Other backends get x unchanged.
+    does so with strided reads: on a 2-core AMD Zen 5, 658 ms of thunk time in ResNet-50's
+    float32 train step at 320x1024 went to such copies (docs/machines.md). XLA's fusion
+    does not copy an expensive op such as a division into several consumers, and
+    x / (x * 0 + 1) is x for every finite x (an infinite one becomes NaN). Other
+    platforms, and integer arrays, get x unchanged.
     """
-    if jax.default_backend() != "cpu":
+    if not jnp.issubdtype(x.dtype, jnp.floating):
         return x
-    return x / (x * 0 + 1)
+    return lax.platform_dependent(x, cpu=lambda v: v / (v * 0 + 1), default=lambda v: v)
 
 
 @materialize.defjvp
-def _materialize_jvp(primals, tangents):
+def _materialize_jvp(primals: tuple[jax.Array], tangents: tuple[jax.Array]
+                     ) -> tuple[jax.Array, jax.Array]:
     return materialize(primals[0]), tangents[0]

@@ -39,16 +39,19 @@ from distinajax.runs.state import TrainState, create_train_state
 
 
 def restore_run(workdir: str | Path, checkpoint: str | int = "best",
-                config: Config | None = None) -> tuple[Config, Any, dict, int]:
+                config: Config | None = None, use_record: bool = True,
+                ) -> tuple[Config, Any, dict, int]:
     """-> (config, model, variables {'params', 'batch_stats'}, step) of a train.py run (or
-    converted) folder, for inference: the optimiser state is never read."""
+    converted) folder, for inference: the optimiser state is never read. use_record: the
+    model will compile the convolution forms the run recorded (`conv_impl=auto`); False
+    where only the variables are wanted (weights for another run)."""
     workdir = Path(workdir)
     cfg_path = RunFolder(workdir).config
     if not cfg_path.exists():
         raise FileNotFoundError(f"{cfg_path} not found: is {workdir} a train.py run directory?")
     config = config or config_lib.load(cfg_path)
-    if config.model.conv_impl == "auto":  # compile the forms the run trained with
-        conv_tuner.TUNER.start_run(workdir)
+    if use_record and config.model.conv_impl == "auto":  # the forms the run trained with
+        conv_tuner.TUNER.load_recorded(workdir)
     model = build_model(config.model, config.anchors.num_anchors)
     dummy = jax.ShapeDtypeStruct((1, *config.data.canvas, 3), jnp.float32)
     # shapes only: no init compute
@@ -128,11 +131,12 @@ def load_converted(directory: str | Path, checkpoint: str | int = "best") -> dic
         raise FileNotFoundError(f"{directory} is not a converted/run folder (needs config.json "
                                 "and checkpoints/)")
     try:
-        _, _, variables, _ = restore_run(directory, checkpoint)
+        _, _, variables, _ = restore_run(directory, checkpoint, use_record=False)
     except FileNotFoundError:
         if checkpoint != "best":
             raise
-        _, _, variables, _ = restore_run(directory, "latest")  # a run that never validated
+        # a run that never validated
+        _, _, variables, _ = restore_run(directory, "latest", use_record=False)
     return variables
 
 
