@@ -203,6 +203,17 @@ def test_a_run_records_its_forms_and_resume_and_evaluate_reuse_them(tiny_config,
             setup_run(None, tmp_path / "run", resume=True, overwrite=False,
                       distance_loss=None, log=lambda s: None).close()
         assert {k: list(v) for k, v in fresh.recorded.items()} == recorded, how
+    # predict: compiled when built, with the record, so a training run started later in
+    # the process (which starts the tuner afresh) cannot change its forms
+    from distinajax.inference.predictor import Predictor
+
+    fresh = conv_tuner.Tuner(cache_dir=tmp_path / "c")
+    monkeypatch.setattr(conv_tuner, "TUNER", fresh)
+    predictor = Predictor(tmp_path / "run", "latest", batch_size=1)
+    assert fresh.chosen and all(v["source"] == "recorded" for v in fresh.chosen.values())
+    fresh.start_run()
+    predictor.predict_batch([np.zeros((40, 120, 3), np.uint8)])
+    assert fresh.chosen == {}  # nothing traced at predict time
 
 
 def test_forms_are_timed_with_their_dtypes_compiler_options_and_cached_under_them(

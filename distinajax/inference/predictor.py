@@ -57,7 +57,12 @@ class Predictor:
         self.camera_aware = bool(self.config.model.camera_aware)
         self._to_metres = camera_to_metres(self.config)  # None for a plain run
         runtime = runtime or RuntimeOptions.from_env()
-        self._forward = make_predict_fn(model, runtime.xla_scheduler, runtime.xla_ynnpack)
+        # Compiled now, while the run's recorded convolution forms are the tuner's
+        # (conv_impl=auto): a later run in this process starts the tuner afresh. One shape:
+        # predict_batch pads every batch to batch_size.
+        canvas = jax.ShapeDtypeStruct((self.batch_size, *self.canvas, 3), jnp.float32)
+        self._forward = make_predict_fn(model, runtime.xla_scheduler, runtime.xla_ynnpack
+                                        ).lower(variables, canvas).compile()
         # nms: 'auto' | 'device' | 'host', default the run's eval.nms (distinajax.nms).
         self.nms = resolve_nms(nms or self.config.eval.nms)
         self._decode = make_decode(self.config, nms=self.nms,

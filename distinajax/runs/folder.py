@@ -54,9 +54,12 @@ def restore_run(workdir: str | Path, checkpoint: str | int = "best",
         conv_tuner.TUNER.load_recorded(workdir)
     model = build_model(config.model, config.anchors.num_anchors)
     dummy = jax.ShapeDtypeStruct((1, *config.data.canvas, 3), jnp.float32)
-    # shapes only: no init compute
-    abstract = jax.eval_shape(lambda k, x: model.init(k, x, train=False), jax.random.key(0),
-                              dummy)
+    # Shapes only, no init compute, and with lax's convolutions: every conv_impl has the
+    # same parameters, and `auto` would plan (even time) batch-1 shapes nothing runs.
+    shaped = build_model(config_lib.replace(config, model={"conv_impl": "xla"}).model,
+                         config.anchors.num_anchors)
+    abstract = jax.eval_shape(lambda k, x: shaped.init(k, x, train=False),
+                              jax.random.key(0), dummy)
     ckpt = Checkpointer(RunFolder(workdir).checkpoints, metric=config.train.early_stop_metric,
                         mode=config.train.early_stop_mode)
     try:
