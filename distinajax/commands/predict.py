@@ -86,6 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     checkpoint: str | int = int(args.checkpoint) if args.checkpoint.isdigit() else args.checkpoint
     runtime.enable_compile_cache()
+    t0 = time.perf_counter()  # the rate below counts loading and compiling the run too
     try:
         predictor = Predictor(args.workdir, checkpoint, score_threshold=args.score,
                               nms_iou=args.nms_iou, max_detections=args.max_detections,
@@ -108,7 +109,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     jsonl_path = predictions_file(out_dir, names, args.jsonl, log=warn)
     images = [p for p in paths if is_image(p)]
     videos = [p for p in paths if is_video(p)]
-    t0 = time.perf_counter()
     n_frames = n_det = 0
     errors: list[str] = []
     interrupted: KeyboardInterrupt | None = None
@@ -139,8 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     dt = time.perf_counter() - t0
     print(f"{predictor.config.name} @ step {predictor.step}: {n_frames} frames "
           f"({len(images)} images, {len(videos)} videos), {n_det} detections with score > "
-          f"{args.score}, {dt:.1f} s ({n_frames / max(dt, 1e-9):.1f} frames/s incl. compile "
-          f"and I/O); wrote {jsonl_path}")
+          f"{args.score}, {dt:.1f} s ({n_frames / max(dt, 1e-9):.1f} frames/s incl. loading, "
+          f"compile and I/O); wrote {jsonl_path}")
     if errors:
         print(f"{len(errors)} input(s) failed:\n  " + "\n  ".join(errors), file=sys.stderr)
         return 1
