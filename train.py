@@ -5,7 +5,10 @@
                     [--xla-scheduler ...] [--xla-ynnpack ...] [--compile-cache DIR|off]
 """
 
-from distinajax.commands.train import train_main
-
 if __name__ == "__main__":
+    from distinajax.memory import restart_with_hugepages
+
+    restart_with_hugepages()  # first: glibc reads its tunables at start-up
+    from distinajax.commands.train import train_main
+
     raise SystemExit(train_main())

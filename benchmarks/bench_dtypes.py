@@ -84,4 +84,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from distinajax.memory import restart_with_hugepages
+
+    restart_with_hugepages()  # as train.py runs: XLA's buffers on transparent huge pages
     main()

@@ -222,4 +222,7 @@ def main() -> None:
             json.dump(rec, f, indent=1)
 
 if __name__ == "__main__":
+    from distinajax.memory import restart_with_hugepages
+
+    restart_with_hugepages()  # as train.py runs: XLA's buffers on transparent huge pages
     main()

@@ -658,4 +658,7 @@ def _cpu_model() -> str:
 
 
 if __name__ == "__main__":
+    from distinajax.memory import restart_with_hugepages
+
+    restart_with_hugepages()  # as train.py runs: XLA's buffers on transparent huge pages
     main()

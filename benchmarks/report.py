@@ -162,7 +162,19 @@ def _options(copts: dict | None) -> str:
                                    or "none") for prog, o in copts.items())
 
 
-PLAN_KEY = {"auto": "measured"}  # conv_impl -> bench_model's plan name (on CPU)
+# conv_impl -> bench_model's plan name (on CPU); "auto" tunes on the machine: per pass the
+# form this very file measured fastest (_fastest_plan).
+PLAN_KEY = {"rule": "measured"}
+
+
+def _fastest_plan(e: dict) -> str:
+    """fwd/dx/dw/infer: per pass the form with the lowest time in one `--layers` row."""
+    def best(part: str) -> str:
+        times = {k[len(part) + 1:-3]: v for k, v in e.items()
+                 if k.startswith(part + "_") and k.endswith("_ms")}
+        # bench_model before 2026-12-20 timed no separate inference forward
+        return min(times, key=times.get) if times else best("fwd")
+    return "/".join(best(p) for p in ("fwd", "dx", "dw", "infer"))
 
 
 def _canvas(text: str) -> tuple[int, int]:
@@ -187,15 +199,17 @@ def render_layers(out: Path, impl: str = "auto") -> list[str]:
     plan_key = PLAN_KEY.get(impl, impl)
     lines = []
     for grp in jl["layers"]:
-        tgrp = next((g for g in tl["layers"] if (g["depth"], g["canvas"], g["batch"])
-                     == (grp["depth"], grp["canvas"], grp["batch"])), None)
+        key = ("depth", "canvas", "batch", "dtype")
+        tgrp = next((g for g in tl["layers"] if tuple(g.get(k, "float32") for k in key)
+                     == tuple(grp.get(k, "float32") for k in key)), None)
         trows = {(tuple(r["x"]), r["k"], r["cout"], r["s"], r["p"]): r
                  for r in (tgrp or {}).get("rows", [])}
         table = []
         tot = dict.fromkeys(("jt", "tt", "ji", "ti"), 0.0)
         have_torch = True
         for e in grp["layers"]:
-            fwd, dx, dw, inf = e[f"{plan_key}_plan"].split("/")
+            plan = _fastest_plan(e) if impl == "auto" else e[f"{plan_key}_plan"]
+            fwd, dx, dw, inf = plan.split("/")
             # the stem's input gradient (the image's) never runs in a step: left out
             dx_on = e.get("dx_needed", tuple(e["x"][1:3]) != _canvas(grp["canvas"]))
             j = (e[f"fwd_{fwd}_ms"], e[f"dx_{dx}_ms"] if dx_on else 0.0, e[f"dw_{dw}_ms"])
@@ -214,7 +228,7 @@ def render_layers(out: Path, impl: str = "auto") -> list[str]:
             gap = None if tt is None else (sum(j) - sum(tt)) * n
             table.append((gap if gap is not None else sum(j) * n, (
                 f"| {tuple(e['x'])} | {e['k']}x{e['k']} s{e['s']} | {e['cout']} | {n} | "
-                f"{e[f'{plan_key}_plan']} | " + _passes(j, dx_on) + " | "
+                f"{plan} | " + _passes(j, dx_on) + " | "
                 + ("–" if tt is None else _passes(tt, dx_on)) + " | "
                 f"{sum(j) * n:.1f} | {_f(tt and sum(tt) * n, '.1f')} | {_f(gap, '+.1f')} | "
                 f"{ji * n:.1f} | {_f(tt and tt[0] * n, '.1f')} | "
@@ -223,9 +237,11 @@ def render_layers(out: Path, impl: str = "auto") -> list[str]:
         tm = (tl.get("meta") or {})
         lines += [f"## Per convolution: where the time goes (ResNet-{grp['depth']}, "
                   f"{grp['canvas']}, batch {grp['batch']}, {grp['dtype']})", "",
-                  f"Each convolution shape of the model alone, medians in ms. JAX runs the "
-                  f"forms of `conv_impl={impl}`'s plan (fwd/dx/dw/inference forward: xla = "
-                  "lax's, im2col / taps = matrix products), fwd/dx/dw compiled as the train "
+                  "Each convolution shape of the model alone, medians in ms. JAX runs the "
+                  + ("fastest form measured per pass (what `conv_impl=auto` tunes to; "
+                     if impl == "auto" else f"forms of `conv_impl={impl}`'s plan (")
+                  + "fwd/dx/dw/inference forward: xla = lax's, im2col / taps / ctaps / gcol / "
+                  "s2d = products), fwd/dx/dw compiled as the train "
                   "step is, the inference forward as predict's forward is (compiler options: "
                   f"{_options(grp.get('compiler_options'))}). PyTorch: "
                   "`torch.nn.functional.conv2d` "
@@ -383,7 +399,11 @@ def main() -> None:
                    help="also one process per depth and implementation for peak memory")
     p.add_argument("--layers", action="store_true",
                    help="also each convolution shape alone, JAX (bench_model.py --layers) "
-                        "and PyTorch (torch_reference.py --layers-from): where the time goes")
+                        "and PyTorch (torch_reference.py --layers-from): where the time goes; "
+                        "in each --dtype (PyTorch: tensors of that dtype)")
+    p.add_argument("--layers-channels-last", action="store_true",
+                   help="PyTorch's side of --layers in channels_last (its fast path for "
+                        "bfloat16 on CPU; the bfloat16-cl variant's layout)")
     p.add_argument("--render-only", action="store_true")
     args = p.parse_args()
     out = Path(args.out_dir).resolve()
@@ -420,12 +440,13 @@ def main() -> None:
                   "--out", str(out / "torch.json")], out / "torch.log")
         if args.layers:
             _run([py, str(HERE / "bench_model.py"), "--layers", "--depths", *args.depths,
-                  "--canvas", *args.canvas, "--batch", *args.batch, "--dtype", "float32",
+                  "--canvas", *args.canvas, "--batch", *args.batch, "--dtype", *args.dtype,
                   "--out", str(out / "layers.json")], out / "layers.log")
             if args.torch_python:
                 _run([args.torch_python, str(HERE / "torch_reference.py"), "--layers-from",
                       str(out / "layers.json"), "--threads", args.threads,
                       "--omp-wait-policy", args.omp_wait_policy,
+                      *(["--channels-last"] if args.layers_channels_last else []),
                       "--out", str(out / "torch_layers.json")], out / "torch_layers.log")
         if "pipeline" not in args.skip:
             _run([py, str(HERE / "bench_pipeline.py"), "--workers", "0", "2",

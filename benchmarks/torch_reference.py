@@ -279,23 +279,26 @@ def timed(fn, runs, warmup, sync=lambda: None):
 
 def time_layers(spec: dict, runs: int, warmup: int, channels_last: bool, torch) -> list[dict]:
     """Every convolution shape of one `bench_model.py --layers` group, in PyTorch: forward,
-    input gradient and weight gradient (what autograd's convolution backward runs), float32,
+    input gradient and weight gradient (what autograd's convolution backward runs), in the
+    group's dtype (a bfloat16 group: bfloat16 tensors, what autocast hands a convolution),
     NCHW (or channels_last), ms medians. The shapes come from the JAX file, so the two sides
     time exactly the same convolutions."""
     fmt = torch.channels_last if channels_last else torch.contiguous_format
+    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[spec.get("dtype", "float32")]
     g_ = torch.Generator().manual_seed(0)
     rows = []
     with torch.no_grad():
         for e in spec["layers"]:
             b, h, w, cin = e["x"]
             k, s, pad, cout = e["k"], e["s"], e["p"], e["cout"]
-            x = torch.randn(b, cin, h, w, generator=g_).contiguous(memory_format=fmt)
-            wt = torch.randn(cout, cin, k, k, generator=g_).contiguous(memory_format=fmt)
+            x = torch.randn(b, cin, h, w, generator=g_).to(dtype).contiguous(memory_format=fmt)
+            wt = torch.randn(cout, cin, k, k, generator=g_).to(dtype).contiguous(
+                memory_format=fmt)
             y = torch.nn.functional.conv2d(x, wt, stride=s, padding=pad)
             if list(y.shape) != [e["y"][0], e["y"][3], e["y"][1], e["y"][2]]:
                 raise SystemExit(f"layer {e}: torch's output is {list(y.shape)} (NCHW), JAX's "
                                  f"{e['y']} (NHWC): the padding or stride differs")
-            gy = torch.randn(y.shape, generator=g_).contiguous(memory_format=fmt)
+            gy = torch.randn(y.shape, generator=g_).to(dtype).contiguous(memory_format=fmt)
             fns = {
                 "fwd": lambda x=x, wt=wt, s=s, pad=pad: torch.nn.functional.conv2d(
                     x, wt, stride=s, padding=pad),
@@ -328,13 +331,12 @@ def main_layers(args, torch, threads: int) -> None:
                     "load_start": [round(x, 2) for x in os.getloadavg()]},
            "layers": []}
     for grp in groups:
-        if grp.get("dtype", "float32") != "float32":
-            print(f"skipping the {grp['dtype']} group: only float32 layers are timed here",
-                  flush=True)
-            continue
-        print(f"torch ResNet-{grp['depth']} {grp['canvas']} batch {grp['batch']}", flush=True)
+        dtype = grp.get("dtype", "float32")
+        print(f"torch ResNet-{grp['depth']} {grp['canvas']} batch {grp['batch']} {dtype}",
+              flush=True)
         out["layers"].append({key: grp[key] for key in ("depth", "canvas", "batch")}
-                             | {"rows": time_layers(grp, args.runs, args.warmup,
+                             | {"dtype": dtype,
+                                "rows": time_layers(grp, args.runs, args.warmup,
                                                     args.channels_last, torch)})
     out["meta"]["load_end"] = [round(x, 2) for x in os.getloadavg()]
     if args.out:

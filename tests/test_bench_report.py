@@ -131,8 +131,11 @@ def test_profile_step_names_and_counts_each_thunk():
 
 def test_bench_model_runs_under_the_callers_allocator(monkeypatch):
     """bench_model.py no longer re-executes itself with MALLOC_MMAP_THRESHOLD_ (which made its
-    steps 31-51 % slower than train.py's): run as a script it keeps the environment it was
-    given, and its meta records the allocator variables that are set."""
+    steps 31-51 % slower than train.py's): run as a script it restarts only as train.py
+    does (memory.restart_with_hugepages), keeps the environment it was given otherwise, and
+    its meta records the allocator variables that are set."""
+    from distinajax import memory
+
     script = HERE.parent / "benchmarks/bench_model.py"
     for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX",
               "MALLOC_TOP_PAD_", "GLIBC_TUNABLES"):
@@ -141,12 +144,16 @@ def test_bench_model_runs_under_the_callers_allocator(monkeypatch):
     def no_exec(*a, **k):
         raise AssertionError(f"bench_model.py re-executed itself: {a}")
 
+    restarts = []
+    monkeypatch.setattr(memory, "restart_with_hugepages", lambda: restarts.append(1))
     monkeypatch.setattr(os, "execv", no_exec)
+    monkeypatch.setattr(os, "execve", no_exec)
     monkeypatch.setattr(sys, "argv", [str(script), "--help"])
     monkeypatch.syspath_prepend(str(script.parent))
     with pytest.raises(SystemExit) as exit_:
         runpy.run_path(str(script), run_name="__main__")
     assert exit_.value.code == 0
+    assert restarts == [1]  # train.py's restart, once, first
     assert "MALLOC_MMAP_THRESHOLD_" not in os.environ
     mod = runpy.run_path(str(script), run_name="bench_model_under_test")
     assert mod["malloc_env"]() == {}
@@ -206,6 +213,34 @@ def test_layers_table_joins_shapes_and_sorts_by_gap(tmp_path):
     assert "**1910** | **–** |" in lines[next(i for i, r in enumerate(lines)
                                               if r.startswith("| **total**"))]
     assert rep.render_layers(tmp_path / "nothing") == []
+
+
+def test_layers_table_auto_takes_each_pass_fastest_form_and_matches_dtype(tmp_path):
+    """report --layers under auto: per pass the form measured fastest in that row (what the
+    tuner picks), not the fitted rule's; a bfloat16 group is joined to PyTorch's bfloat16
+    rows, never to its float32 ones."""
+    rep = _report()
+    row = _layer([1, 40, 128, 256], 3, 256, 1, 1, 2, {"fwd": 60, "dx": 50, "dw": 60},
+                 plan="xla/xla/taps/xla", infer_ms=55.0)
+    row["dw_ctaps_ms"] = 20.0  # faster than the rule's taps
+    row["fwd_im2col_ms"] = 30.0  # faster than the rule's xla
+    groups = [{"depth": 18, "canvas": "320x1024", "batch": 1, "dtype": d, "layers": [row]}
+              for d in ("float32", "bfloat16")]
+    (tmp_path / "layers.json").write_text(json.dumps({"meta": META, "layers": groups}))
+    trow = {"x": [1, 40, 128, 256], "k": 3, "cout": 256, "s": 1, "p": 1, "count": 2,
+            "dx_ms": 45.0, "dw_ms": 65.0}
+    (tmp_path / "torch_layers.json").write_text(json.dumps({"meta": {"threads": 2}, "layers": [
+        {"depth": 18, "canvas": "320x1024", "batch": 1, "dtype": d,
+         "rows": [dict(trow, fwd_ms=f)]} for d, f in (("float32", 50.0), ("bfloat16", 10.0))]}))
+    lines = rep.render_layers(tmp_path)
+    rows = [r for r in lines if r.startswith("| (1, 40, 128, 256)")]
+    assert len(rows) == 2
+    for r, torch_fwd in zip(rows, ("50.0", "10.0"), strict=True):
+        assert "| im2col/xla/ctaps/xla | 30.0 / 50.0 / 20.0 |" in r
+        assert f"| {torch_fwd} / 45.0 / 65.0 |" in r
+    # the fitted rule's plan where asked for it
+    assert any("| xla/xla/taps/xla | 60.0 / 50.0 / 60.0 |" in r
+               for r in rep.render_layers(tmp_path, impl="rule"))
 
 
 def test_bench_dtypes_alternates_both_dtypes_of_one_model():

@@ -28,10 +28,12 @@ libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = [ctypes.c_void_p]
 release_freed_memory()
 base = rss()
-blocks = [libc.malloc(64 * 1024) for _ in range(4000)]  # 250 MiB of 64 KiB blocks
+blocks = [libc.malloc(64 * 1024) for _ in range(4001)]  # 250 MiB of 64 KiB blocks
 for b in blocks:
     ctypes.memset(b, 1, 64 * 1024)  # touch: resident
-keep = libc.malloc(16)  # a live block above them stops glibc's own top-of-heap trim
+# The last one stays live: above the others (a small block could land in an older hole
+# below them), it stops glibc's own top-of-heap trim.
+keep = blocks.pop()
 for b in blocks:
     libc.free(b)
 held = rss()
@@ -145,3 +147,86 @@ def test_memory_scheduler_same_step_fewer_temporaries(tiny_config):
     assert got[1]["num_pos"] > 0  # the step trained on real matches
     # 8.3 against 17.3 MiB when written; a scheduler that did nothing would tie
     assert temp_auto < 0.8 * temp_default, (temp_auto, temp_default)
+
+
+def test_hugepage_env_only_where_a_restart_changes_something():
+    """The restart's environment: the tunable added (after any the user set), and None where
+    glibc or the kernel would ignore it, where it is turned off, or where it is already set
+    (so a restarted process does not restart again)."""
+    from distinajax import memory
+
+    env = memory.hugepage_env({"A": "1"}, "madvise", (2, 36))
+    assert env == {"A": "1", "GLIBC_TUNABLES": memory.HUGEPAGE_TUNABLE}
+    mine = {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
+    assert memory.hugepage_env(mine, "madvise", (2, 35))["GLIBC_TUNABLES"] == (
+        f"glibc.malloc.arena_max=2:{memory.HUGEPAGE_TUNABLE}")
+    assert memory.hugepage_env(env, "madvise", (2, 36)) is None  # already restarted
+    assert memory.hugepage_env({memory.HUGEPAGES_ENV: "0"}, "madvise", (2, 36)) is None
+    assert memory.hugepage_env({}, "madvise", (2, 34)) is None  # no such tunable yet
+    assert memory.hugepage_env({}, "madvise", None) is None  # not glibc
+    for mode in ("always", "never", None):
+        assert memory.hugepage_env({}, mode, (2, 36)) is None
+
+
+def test_kernel_mode_and_glibc_version_are_read(tmp_path, monkeypatch):
+    from distinajax import memory
+
+    f = tmp_path / "enabled"
+    f.write_text("always [madvise] never\n")
+    assert memory.transparent_hugepage_mode(str(f)) == "madvise"
+    f.write_text("[never]\n")
+    assert memory.transparent_hugepage_mode(str(f)) == "never"
+    assert memory.transparent_hugepage_mode(str(tmp_path / "missing")) is None
+    for text, want in (("glibc 2.36", (2, 36)), ("glibc 2.39.1", (2, 39)), ("musl", None),
+                       ("", None)):
+        monkeypatch.setattr(memory.os, "confstr", lambda name, t=text: t)
+        assert memory.glibc_version() == want
+
+
+def test_restart_runs_the_same_command_line_with_the_tunable(monkeypatch):
+    from distinajax import memory
+
+    calls = []
+    monkeypatch.setattr(memory, "transparent_hugepage_mode", lambda: "madvise")
+    monkeypatch.setattr(memory, "glibc_version", lambda: (2, 36))
+    monkeypatch.setattr(memory.os, "execve", lambda *a: calls.append(a))
+    monkeypatch.setattr(memory.sys, "orig_argv", ["python3", "-u", "train.py", "--no-eval"])
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    monkeypatch.delenv(memory.HUGEPAGES_ENV, raising=False)
+    memory.restart_with_hugepages()
+    (exe, argv, env), = calls
+    assert exe == sys.executable and argv == [sys.executable, "-u", "train.py", "--no-eval"]
+    assert env["GLIBC_TUNABLES"] == memory.HUGEPAGE_TUNABLE
+    monkeypatch.setenv(memory.HUGEPAGES_ENV, "0")
+    memory.restart_with_hugepages()
+    assert len(calls) == 1
+
+
+def test_a_command_restarts_once_with_huge_pages(tmp_path):
+    """For real, where this machine's glibc and kernel take the tunable: a script that calls
+    the restart first runs its body once, with the tunable set, in the same process id."""
+    import os
+
+    from distinajax import memory
+
+    if memory.hugepage_env({}, memory.transparent_hugepage_mode(),
+                           memory.glibc_version()) is None:
+        pytest.skip(f"this machine's glibc ({memory.glibc_version()}) or kernel (transparent "
+                    f"huge pages: {memory.transparent_hugepage_mode()}) takes no restart")
+    script = tmp_path / "cmd.py"
+    script.write_text("import os, sys\n"
+                      "print('start', os.getpid(), flush=True)\n"
+                      "from distinajax.memory import restart_with_hugepages\n"
+                      "restart_with_hugepages()\n"
+                      "print('body', os.getpid(), os.environ['GLIBC_TUNABLES'], sys.argv[1:])\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("GLIBC_TUNABLES", memory.HUGEPAGES_ENV)}
+    out = subprocess.run([sys.executable, str(script), "--flag"], capture_output=True,
+                         text=True, env=env, timeout=120, check=True)
+    lines = out.stdout.split("\n")
+    starts = [ln for ln in lines if ln.startswith("start")]
+    bodies = [ln for ln in lines if ln.startswith("body")]
+    assert len(starts) == 2 and len(bodies) == 1, out.stdout
+    pid = starts[0].split()[1]
+    assert bodies[0] == f"body {pid} {memory.HUGEPAGE_TUNABLE} ['--flag']"
+    assert out.stderr == ""  # silent
