@@ -81,6 +81,19 @@ HUGEPAGES_ENV = "DISTINAJAX_HUGEPAGES"  # "0": no restart, glibc's defaults
 THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 
+def malloc_hugetlb(environ: Mapping[str, str] | None = None) -> str:
+    """The value of glibc's `glibc.malloc.hugetlb` tunable this process runs with ("0" when
+    not set): timings of large buffers depend on it (page faults), so the convolution
+    tuner's cache is keyed by it."""
+    tunables = (os.environ if environ is None else environ).get("GLIBC_TUNABLES", "")
+    value = "0"
+    for item in tunables.split(":"):
+        key, _, v = item.partition("=")
+        if key.strip() == "glibc.malloc.hugetlb":
+            value = v.strip()
+    return value
+
+
 def transparent_hugepage_mode(path: str = THP_MODE_FILE) -> str | None:
     """The kernel's transparent huge page mode, the bracketed word of `path`: "always",
     "madvise" or "never"; None where the file is missing (not Linux, no THP)."""

@@ -239,3 +239,20 @@ def test_forms_are_timed_with_their_dtypes_compiler_options_and_cached_under_the
     monkeypatch.setattr(conv_tuner, "compiler_options", real)
     monkeypatch.setattr(conv_tuner, "DW_FORMS", (*conv_tuner.DW_FORMS, "new"))
     assert conv_tuner.machine_key() != before
+
+
+def test_cache_key_follows_the_huge_page_tunable(monkeypatch):
+    """Timings taken with malloc on 4 KiB pages (a fault per page of every fresh buffer) do
+    not stand for a process on huge pages, and the other way round: the key holds the
+    glibc.malloc.hugetlb value, read among any other tunables."""
+    from distinajax import memory
+
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    plain = conv_tuner.machine_key()
+    assert memory.malloc_hugetlb() == "0"
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1")
+    assert memory.malloc_hugetlb() == "1"
+    huge = conv_tuner.machine_key()
+    assert huge != plain
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
+    assert conv_tuner.machine_key() == plain

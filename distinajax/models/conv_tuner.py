@@ -39,6 +39,7 @@ import numpy as np
 
 from distinajax.files import atomic_write_text
 from distinajax.hardware import cpu_identity
+from distinajax.memory import malloc_hugetlb
 from distinajax.models import conv_impl
 from distinajax.models.conv_impl import DW_FORMS, PASS_FORMS, Geometry, Plan
 from distinajax.xla_options import compiler_options
@@ -61,11 +62,15 @@ def geometry_key(g: Geometry) -> str:
 
 def machine_key() -> str:
     """What a cached timing depends on: the CPU, the jax version, the compiler options the
-    forms are timed with and the forms there are (16 hex digits): a new form times again."""
+    forms are timed with, the forms there are (a new form times again) and whether malloc
+    maps large buffers on huge pages (memory.malloc_hugetlb: without them a form with a
+    large patch matrix pays a page fault per 4 KiB of it on every call, 47-65 ms against
+    12-17 ms for P3's 3x3 one on the Zen 5) (16 hex digits)."""
     c = cpu_identity()
     timed_with = [compiler_options(dtype=d) for d in ("float32", "bfloat16")]
     text = json.dumps([c["model"], c["vendor"], c["family"], c["model_id"], c["flags"],
-                       jax.__version__, timed_with, PASS_FORMS, DW_FORMS], sort_keys=True)
+                       jax.__version__, timed_with, PASS_FORMS, DW_FORMS,
+                       malloc_hugetlb()], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
