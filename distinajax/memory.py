@@ -150,4 +150,7 @@ def restart_with_hugepages() -> None:
     # say that it happens and how to turn it off.
     sys.stdout.flush()
     sys.stderr.flush()
-    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+    try:
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+    except OSError:  # the interpreter cannot be run again: go on as started
+        return

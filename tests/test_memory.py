@@ -200,6 +200,13 @@ def test_restart_runs_the_same_command_line_with_the_tunable(monkeypatch):
     monkeypatch.setenv(memory.HUGEPAGES_ENV, "0")
     memory.restart_with_hugepages()
     assert len(calls) == 1
+    monkeypatch.delenv(memory.HUGEPAGES_ENV)
+
+    def cannot(*a):
+        raise PermissionError("not executable")
+
+    monkeypatch.setattr(memory.os, "execve", cannot)
+    memory.restart_with_hugepages()  # goes on as started
 
 
 def test_a_command_restarts_once_with_huge_pages(tmp_path):
