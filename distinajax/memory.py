@@ -81,17 +81,22 @@ HUGEPAGES_ENV = "DISTINAJAX_HUGEPAGES"  # "0": no restart, glibc's defaults
 THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 
-def malloc_hugetlb(environ: Mapping[str, str] | None = None) -> str:
-    """The value of glibc's `glibc.malloc.hugetlb` tunable this process runs with ("0" when
-    not set): timings of large buffers depend on it (page faults), so the convolution
-    tuner's cache is keyed by it."""
-    tunables = (os.environ if environ is None else environ).get("GLIBC_TUNABLES", "")
-    value = "0"
-    for item in tunables.split(":"):
+def _hugetlb_setting(environ: Mapping[str, str]) -> str | None:
+    """The value GLIBC_TUNABLES gives `glibc.malloc.hugetlb` (the last one wins, as in glibc),
+    None where it is not set."""
+    value = None
+    for item in environ.get("GLIBC_TUNABLES", "").split(":"):
         key, _, v = item.partition("=")
         if key.strip() == "glibc.malloc.hugetlb":
             value = v.strip()
     return value
+
+
+def malloc_hugetlb(environ: Mapping[str, str] | None = None) -> str:
+    """The value of glibc's `glibc.malloc.hugetlb` tunable this process runs with ("0" when
+    not set): timings of large buffers depend on it (page faults), so the convolution
+    tuner's cache is keyed by it."""
+    return _hugetlb_setting(os.environ if environ is None else environ) or "0"
 
 
 def transparent_hugepage_mode(path: str = THP_MODE_FILE) -> str | None:
@@ -131,9 +136,9 @@ def hugepage_env(environ: Mapping[str, str], thp_mode: str | None,
         return None
     if glibc is None or glibc < (2, 35) or thp_mode != "madvise":
         return None
-    tunables = environ.get("GLIBC_TUNABLES", "")
-    if "glibc.malloc.hugetlb" in tunables:
+    if _hugetlb_setting(environ) is not None:  # the user's choice, or already restarted
         return None
+    tunables = environ.get("GLIBC_TUNABLES", "")
     joined = f"{tunables}:{HUGEPAGE_TUNABLE}" if tunables else HUGEPAGE_TUNABLE
     return {**environ, "GLIBC_TUNABLES": joined}
 
