@@ -13,11 +13,8 @@ as bench_model.py (its `Setup`); `model.conv_impl` applies to both.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -25,7 +22,6 @@ import bench_model as bm
 import jax
 
 from distinajax import config as config_lib
-from distinajax.hardware import cpu_identity, describe_cpu
 
 DTYPES = ("float32", "bfloat16")
 
@@ -56,19 +52,11 @@ def bench_depth(depth: int, canvas: tuple[int, int], batch: int, impl: str, roun
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--depths", type=int, nargs="+", default=[18])
-    p.add_argument("--canvas", default="320x1024", help="HxW")
-    p.add_argument("--batch", type=int, default=1)
+    bm.add_step_arguments(p)
     p.add_argument("--conv-impl", default="auto")
-    p.add_argument("--rounds", type=int, default=10, help="timed steps per dtype")
-    p.add_argument("--preset", default="", help="config preset or file (default: DistinaNet)")
-    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--out", default="", help="JSON file for all records")
     args = p.parse_args()
     canvas = tuple(int(v) for v in args.canvas.lower().split("x"))
-    meta = {"date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-            "cpu": describe_cpu(), "cpu_identity": cpu_identity(), "jax": jax.__version__,
-            "platform": platform.platform(), "argv": sys.argv}
+    meta = bm.step_meta()
     print(f"{meta['cpu']}, jax {meta['jax']}")
     records = []
     for depth in args.depths:

@@ -191,6 +191,28 @@ def synthetic_batch(cfg: config_lib.Config, batch: int, seed: int = 0) -> dict[s
 
 
 # ----------------------------------------------------------------------------- one config
+def add_step_arguments(p: argparse.ArgumentParser, rounds: int = 10) -> None:
+    """The arguments of the scripts that time train steps of one model in turns
+    (bench_dtypes.py, bench_forms.py): depths, canvas, batch, rounds, preset, --set, --out."""
+    p.add_argument("--depths", type=int, nargs="+", default=[18])
+    p.add_argument("--canvas", default="320x1024", help="HxW")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--rounds", type=int, default=rounds, help="timed steps per program")
+    p.add_argument("--preset", default="", help="config preset or file (default: DistinaNet)")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--out", default="", help="JSON file for all records")
+
+
+def step_meta() -> dict[str, Any]:
+    """What such a script's JSON opens with: date, CPU (model, family, flags), jax, platform
+    and command line."""
+    from distinajax.hardware import describe_cpu
+
+    return {"date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "cpu": describe_cpu(), "cpu_identity": cpu_identity(), "jax": jax.__version__,
+            "platform": platform.platform(), "argv": sys.argv}
+
+
 def base_config(args) -> config_lib.Config:
     """The model under test: a preset (default: the full DistinaNet) plus `--set` changes;
     depth, canvas, batch and dtype then come from their own flags."""
@@ -430,8 +452,9 @@ PLANNED = {"xla": lambda g: conv_impl.XLA_PLAN, "matmul_wgrad": conv_impl.wgrad_
 def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args, log):
     """Every convolution shape of the model alone: each pass (fwd, dx, dw) in every form
     (xla, im2col, taps), and the totals each conv_impl's plans give (times x occurrences)."""
-    from distinajax.models import conv_matmul
+    from distinajax.models import conv_matmul, winograd
 
+    conv_matmul_forms = ("xla", *conv_matmul.FORMS)  # timed for every shape
     cfg = config_lib.replace(base_config(args), model={"depth": depth},
                              data={"canvas": canvas})
     shapes = collect_conv_shapes(cfg, bsz)
@@ -483,10 +506,17 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
         else:  # one product over the shifts of the output gradient
             fns["dw", "gcol"] = (jax.jit(lambda x, w, g, p=p: conv_impl.weight_grad_gcol(
                 x, g, w.shape[:2], p, DIL)), (x, w, g))
+        if winograd.applies((k, k), st):  # Winograd F(2x2, 3x3), every pass
+            fns["fwd", "wino"] = (jax.jit(lambda x, w, p=p: winograd.forward(x, w, p)), (x, w))
+            fns["dx", "wino"] = (jax.jit(lambda g, w, p=p, xs=x.shape: winograd.input_grad(
+                g, w, xs, p)), (g, w))
+            fns["dw", "wino"] = (jax.jit(lambda x, g, p=p: winograd.weight_grad(x, g, p)
+                                         .astype(cdt)), (x, g))
         # fwd / dx / dw compile as the train step does, "infer" (the forward alone) as
         # predict's forward does (--xla-scheduler / --xla-ynnpack), plus any --xla-option.
         for form in conv_impl.PASS_FORMS:
-            fns["infer", form] = fns["fwd", form]
+            if ("fwd", form) in fns:
+                fns["infer", form] = fns["fwd", form]
         for (part, form), (f, ops) in fns.items():
             c = f.lower(*ops).compile(compiler_options=copts["inference" if part == "infer"
                                                               else "train"])
@@ -508,11 +538,13 @@ def bench_layers(depth: int, canvas: tuple[int, int], bsz: int, dtype: str, args
         rows.append(rec)
         log(f"  {e['x']} k{k} s{e['s']} -> {e['cout']} x{e['count']} ({flops / 1e9:.2f} GFLOP)"
             + "".join(f"  {part} " + "/".join(f"{rec[f'{part}_{f}_ms']:.1f}"
-                                             for f in conv_impl.PASS_FORMS)
+                                             for f in conv_matmul_forms)
                       for part in ("fwd", "dx", "dw", "infer"))
             + "  ms (xla/im2col/taps)"
-            + "".join(f", dw {f} {rec[f'dw_{f}_ms']:.1f}" for f in ("ctaps", "s2d", "gcol")
-                      if f"dw_{f}_ms" in rec)
+            + "".join(f", {part} {f} {rec[f'{part}_{f}_ms']:.1f}"
+                      for part, f in (("dw", "ctaps"), ("dw", "s2d"), ("dw", "gcol"),
+                                      ("fwd", "wino"), ("dx", "wino"), ("dw", "wino"))
+                      if f"{part}_{f}_ms" in rec)
             + f"; measured plan {rec['measured_plan']}")
     tot["best_per_pass"] = best
     return rows, tot, copts

@@ -258,3 +258,30 @@ def test_bench_dtypes_alternates_both_dtypes_of_one_model():
     assert all(len(t) == 2 and min(t) > 0 for t in rec["train_s"].values())
     m = rec["median_s"]
     assert rec["bf16_over_f32"] == m["bfloat16"] / m["float32"]
+
+
+def test_bench_forms_replaces_only_the_dropped_forms_by_the_next_fastest(tmp_path, monkeypatch):
+    """bench_forms.py's second planner: the tuner's plan, each pass that chose a dropped form
+    moved to the fastest other form of that pass's own timings, the rest untouched."""
+    from distinajax.models import conv_tuner
+    from distinajax.models.conv_impl import Geometry, Plan
+
+    monkeypatch.setenv(conv_tuner.TUNING_ENV, "on")
+    ms = {"fwd": {"xla": 3.0, "im2col": 4.0, "taps": 2.0, "wino": 1.0},
+          "dx": {"xla": 1.0, "im2col": 4.0, "taps": 2.0, "wino": 3.0},
+          "dw": {"xla": 5.0, "im2col": 4.0, "taps": 3.0, "ctaps": 2.5, "gcol": 2.0, "s2d": 2.0,
+                 "wino": 1.0}}
+    tuner = conv_tuner.Tuner(cache_dir=tmp_path, timer=lambda p, f, g: ms[p][f] / 1e3)
+    sys.path.insert(0, str(HERE.parent / "benchmarks"))
+    try:
+        mod = _module("bench_forms")
+    finally:
+        sys.path.remove(str(HERE.parent / "benchmarks"))
+    without = mod.WithoutForms(tuner, {"wino"})
+    g = Geometry(1, (16, 24), (3, 3), 8, 16, (1, 1), "float32")
+    assert tuner.plan(g) == Plan("wino", "xla", "wino")
+    assert without.plan(g) == Plan("taps", "xla", "gcol")
+    assert without.changed == {conv_tuner.geometry_key(g): ["fwd wino -> taps",
+                                                            "dw wino -> gcol"]}
+    strided = g._replace(strides=(2, 2))  # no wino timed: nothing changes
+    assert without.plan(strided) == tuner.plan(strided)

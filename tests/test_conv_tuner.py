@@ -17,11 +17,11 @@ from distinajax.models.conv_impl import Geometry, Plan
 G = Geometry(1, (16, 24), (3, 3), 8, 16, (1, 1), "float32")
 G2 = Geometry(2, (16, 24), (3, 3), 8, 16, (2, 2), "float32")
 # fake timings: "taps" fastest forward, "im2col" fastest input gradient, "gcol" / "s2d" the
-# fastest weight gradient
-FAKE_MS = {"fwd": {"xla": 3.0, "im2col": 2.0, "taps": 1.0},
-           "dx": {"xla": 3.0, "im2col": 1.0, "taps": 2.0},
+# fastest weight gradient, "wino" (3x3 stride 1 only) second everywhere
+FAKE_MS = {"fwd": {"xla": 3.0, "im2col": 2.0, "taps": 1.0, "wino": 1.5},
+           "dx": {"xla": 3.0, "im2col": 1.0, "taps": 2.0, "wino": 1.5},
            "dw": {"xla": 5.0, "im2col": 4.0, "taps": 3.0, "ctaps": 2.0, "gcol": 1.0,
-                  "s2d": 1.0}}
+                  "s2d": 1.0, "wino": 1.5}}
 
 
 class FakeTimer:
@@ -46,6 +46,9 @@ def test_each_pass_gets_its_fastest_form_and_the_next_process_reads_the_cache(tm
     assert {(p, f) for p, f, _ in timer.calls} >= {("dw", "gcol"), ("dw", "s2d"),
                                                     ("dw", "ctaps")}
     assert not any(f == "s2d" for p, f, k in timer.calls if k == conv_tuner.geometry_key(G))
+    # Winograd is timed in every pass of the 3x3 stride-1 geometry, never at stride 2
+    assert {p for p, f, k in timer.calls if f == "wino"} == {"fwd", "dx", "dw"}
+    assert not any(f == "wino" for p, f, k in timer.calls if k == conv_tuner.geometry_key(G2))
     n = len(timer.calls)
     assert tuner.plan(G) == Plan("taps", "im2col", "gcol") and len(timer.calls) == n
     saved = json.loads(tuner.cache_path.read_text())

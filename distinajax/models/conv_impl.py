@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from distinajax.models import conv_matmul
+from distinajax.models import conv_matmul, winograd
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
 ConvGeneralDilated = Callable[..., jax.Array]
@@ -227,7 +227,9 @@ class Plan(NamedTuple):
 
 
 XLA_PLAN = Plan("xla", "xla", "xla")
-PASS_FORMS = ("xla", *conv_matmul.FORMS)
+# Forward and input-gradient forms: lax's, the conv_matmul ones, and "wino" (Winograd
+# F(2x2, 3x3) products, 3x3 stride-1 convolutions without dilation only; models/winograd.py).
+PASS_FORMS = ("xla", *conv_matmul.FORMS, "wino")
 # Weight-gradient forms: also "ctaps", the taps of a channel-major copy of the input
 # (conv_matmul), "s2d", lax's at stride 1 after space-to-depth (strided convolutions without
 # dilation only; weight_grad_s2d), and "gcol", one product over the shifts of the output
@@ -245,6 +247,8 @@ def _conv_core(x, w, strides, pads, dilation, precision, preferred_element_type,
 def _forward(x, w, strides, pads, dilation, precision, preferred_element_type, form):
     if form == "xla":
         return _plain_conv(x, w, strides, pads, dilation, precision, preferred_element_type)
+    if form == "wino":
+        return winograd.forward(x, w, pads, precision, out_dtype=preferred_element_type)
     return conv_matmul.forward(x, w, strides, pads, dilation, precision, form,
                                out_dtype=preferred_element_type)
 
@@ -261,6 +265,8 @@ def input_grad_form(form, x, w, g, strides, pads, dilation, precision=None,
         _, vjp_x = jax.vjp(lambda a: _plain_conv(
             a, w, strides, pads, dilation, precision, preferred_element_type), x)
         (dx,) = vjp_x(g)
+    elif form == "wino":
+        dx = winograd.input_grad(g, w, x.shape, pads, precision)
     else:
         dx = conv_matmul.input_grad(g, w, x.shape, strides, pads, dilation, precision, form)
     return dx.astype(x.dtype)
@@ -273,6 +279,8 @@ def weight_grad_form(form, x, w, g, strides, pads, dilation, precision=None,
         _, vjp_w = jax.vjp(lambda b: _plain_conv(
             x, b, strides, pads, dilation, precision, preferred_element_type), w)
         (dw,) = vjp_w(g)
+    elif form == "wino":
+        dw = winograd.weight_grad(x, g, pads, precision)
     elif form == "gcol":
         dw = weight_grad_gcol(x, g, w.shape[:2], pads, dilation, precision)
     elif form == "s2d":
@@ -422,6 +430,10 @@ def conv_general_dilated_planned(
     if plan.dw == "s2d" and (strides == (1, 1) or dilation != (1, 1)):
         raise ValueError(f"plan {plan} for {geo}: dw='s2d' is for strided convolutions "
                          f"without kernel dilation (strides {strides}, dilation {dilation})")
+    if "wino" in plan.passes and not winograd.applies(rhs.shape[:2], strides, dilation):
+        raise ValueError(f"plan {plan} for {geo}: 'wino' is for 3x3 stride-1 convolutions "
+                         f"without dilation (kernel {tuple(rhs.shape[:2])}, strides "
+                         f"{strides}, dilation {dilation})")
     if plan.dw == "gcol" and strides != (1, 1):
         raise ValueError(f"plan {plan} for {geo}: dw='gcol' is for stride-1 convolutions "
                          f"(strides {strides})")

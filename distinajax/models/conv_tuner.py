@@ -40,7 +40,7 @@ import numpy as np
 from distinajax.files import atomic_write_text
 from distinajax.hardware import cpu_identity
 from distinajax.memory import malloc_hugetlb
-from distinajax.models import conv_impl
+from distinajax.models import conv_impl, winograd
 from distinajax.models.conv_impl import DW_FORMS, PASS_FORMS, Geometry, Plan
 from distinajax.xla_options import compiler_options
 
@@ -88,8 +88,10 @@ def candidates(g: Geometry) -> dict[str, tuple[str, ...]]:
     forms whose patch matrix would not fit in memory."""
     k2 = g.kernel_hw[0] * g.kernel_hw[1]
     big = g.rows * k2 * max(g.cin, g.cout) > MAX_PATCH_ELEMENTS
-    fx = tuple(f for f in PASS_FORMS if not (big and f == "im2col"))
-    dw = [f for f in DW_FORMS if not (big and f == "im2col")]
+    wino = winograd.applies(g.kernel_hw, g.strides)
+    fx = tuple(f for f in PASS_FORMS
+               if not (big and f == "im2col") and (wino or f != "wino"))
+    dw = [f for f in DW_FORMS if not (big and f == "im2col") and (wino or f != "wino")]
     if g.strides == (1, 1):
         dw.remove("s2d")
     else:

@@ -1,0 +1,118 @@
+"""What one convolution form buys in the whole train step: auto's tuned plans against the same
+plans without it, both compiled first and then run alternating in one process.
+
+The second step's planner takes the tuner's plan for each convolution and, in every pass
+whose chosen form is one of `--without`, the next fastest of that pass's own timings (the
+tuner's cache holds every candidate's). So the two programs differ only where the form was
+chosen, and a load change on the machine moves both alike.
+
+    .venv/bin/python benchmarks/bench_forms.py --depths 18 50 --without wino --rounds 8 \
+        --set model.dtype=bfloat16 --out /tmp/bench_forms.json
+
+Prints the medians and their ratio (with / without: below 1 where the form pays) and how many
+convolution passes changed; the JSON holds every step's time and the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import bench_model as bm
+import jax
+
+from distinajax import config as config_lib
+from distinajax.models import conv_tuner
+from distinajax.models.conv_impl import Geometry, Plan
+
+PASSES = ("fwd", "dx", "dw")
+
+
+class WithoutForms:
+    """A planner: `tuner`'s plan with each pass chosen among `drop` replaced by the fastest
+    other form of that pass's timings (the pass is left as it is where none were kept)."""
+
+    def __init__(self, tuner: conv_tuner.Tuner, drop: set[str]):
+        self.tuner, self.drop = tuner, drop
+        self.changed: dict[str, list[str]] = {}  # geometry -> ["fwd wino -> xla", ...]
+
+    def plan(self, g: Geometry) -> Plan:
+        plan = self.tuner.plan(g)
+        key = conv_tuner.geometry_key(g)
+        ms = self.tuner.chosen[key].get("ms") or {}
+        forms = list(plan)
+        for i, pass_ in enumerate(PASSES):
+            if forms[i] not in self.drop or not ms.get(pass_):
+                continue
+            rest = {f: t for f, t in ms[pass_].items() if f not in self.drop}
+            if rest:
+                new = min(rest, key=rest.get)
+                self.changed.setdefault(key, []).append(f"{pass_} {forms[i]} -> {new}")
+                forms[i] = new
+        return Plan(*forms)
+
+
+def bench_depth(depth: int, args: argparse.Namespace) -> dict:
+    canvas = tuple(int(v) for v in args.canvas.lower().split("x"))
+    cfg = config_lib.replace(bm.base_config(args), model={"depth": depth},
+                             data={"canvas": canvas}, train={"batch_size": args.batch})
+    batch = jax.device_put(bm.synthetic_batch(cfg, args.batch))
+    tuner = conv_tuner.TUNER
+    tuner.start_run()
+    setups = {"with": bm.Setup(cfg, "auto", batch, False, 300)}
+    without = WithoutForms(tuner, set(args.without))
+    conv_tuner.TUNER = without  # type: ignore[assignment]  # tuned_plan asks it
+    try:
+        setups["without"] = bm.Setup(cfg, "auto", batch, False, 300)
+    finally:
+        conv_tuner.TUNER = tuner
+    for s in setups.values():  # warm-up: two steps each
+        for _ in range(2):
+            jax.block_until_ready(s.train_once())
+    names = tuple(setups)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    load0 = bm.loadavg()
+    for r in range(args.rounds):
+        for n in names if r % 2 == 0 else names[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(setups[n].train_once())
+            times[n].append(time.perf_counter() - t0)
+    med = {n: statistics.median(t) for n, t in times.items()}
+    return {"depth": depth, "canvas": list(canvas), "batch": args.batch,
+            "dtype": cfg.model.dtype, "without": sorted(without.drop),
+            "changed": without.changed, "tuning": tuner.summary(), "train_s": times,
+            "median_s": med, "with_over_without": med["with"] / med["without"],
+            "load": [load0, bm.loadavg()]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    bm.add_step_arguments(p, rounds=8)
+    p.add_argument("--without", nargs="+", default=["wino"],
+                   help="forms the second step may not use (conv_impl.PASS_FORMS / DW_FORMS)")
+    args = p.parse_args()
+    meta = bm.step_meta()
+    print(f"{meta['cpu']}, jax {meta['jax']}")
+    records = []
+    for depth in args.depths:
+        rec = bench_depth(depth, args)
+        records.append(rec)
+        m = rec["median_s"]
+        n = sum(len(v) for v in rec["changed"].values())
+        print(f"ResNet-{depth} {args.canvas} batch {args.batch} {rec['dtype']}: train step "
+              f"{m['with']:.3f} s with, {m['without']:.3f} s without {'/'.join(args.without)} "
+              f"({rec['with_over_without']:.3f}x; {n} passes of {len(rec['changed'])} shapes "
+              f"changed; medians of {args.rounds}, load {rec['load'][0][0]:.2f} -> "
+              f"{rec['load'][1][0]:.2f})\n  {rec['tuning']}", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"meta": meta, "records": records}, indent=1))
+
+
+if __name__ == "__main__":
+    from distinajax.memory import restart_with_hugepages
+
+    restart_with_hugepages()  # as train.py runs: XLA's buffers on transparent huge pages
+    main()
