@@ -48,7 +48,11 @@ def _rel(a, b) -> float:
     (1, 13, 10, ((-1, 1), (1, -1))),  # negative padding crops, as in lax
     (1, 7, 6, ((2, 0), (0, 2))),  # asymmetric
 ])
-def test_every_pass_equals_lax_in_float32(b, h, w, pads):
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "planes"])
+def test_every_pass_equals_lax_in_float32(b, h, w, pads, batched, monkeypatch):
+    """Both ways of running the 16 products (one batched product, float32's; 16 separate
+    ones, bfloat16's) give lax's numbers."""
+    monkeypatch.setattr(winograd, "batched", lambda dtype: batched)
     x, k = _case(b * 100 + h, b, h, w, 5, 7)
     (y, dx, dw), gy = _lax_passes(x, k, pads)
     assert _rel(winograd.forward(x, k, pads), y) < 2e-6

@@ -17,8 +17,9 @@ transposed pipeline gives the gradients the same saving:
 The transforms run in float32 and their results are rounded to the operands' dtype before the
 products (bfloat16 x bfloat16 -> float32 in a bfloat16 model), so a bfloat16 "wino"
 convolution rounds transformed tiles where the direct one rounds the input: its error against
-float32 is about 1.5x the direct bfloat16 convolution's (tests/test_winograd.py). In float32
-the results agree with lax's to float32 round-off. F(2x2, 3x3)'s matrices hold only 0, +-1
+float32 is 1.0-1.7x the direct bfloat16 convolution's (tests/test_winograd.py). In float32
+the results agree with lax's to float32 round-off. The 16 products run as one batched product
+in float32 and as 16 separate ones in bfloat16 (`batched`). F(2x2, 3x3)'s matrices hold only 0, +-1
 and +-1/2; larger tiles (F(4x4, 3x3): 4x fewer multiply-adds) have entries up to 8 and lose
 bfloat16's precision, so they are not offered.
 """
@@ -60,21 +61,27 @@ def _combine(mat: np.ndarray, xs: list[jax.Array]) -> list[jax.Array]:
     return out
 
 
+def _combine_planes(mat: np.ndarray, planes: Sequence[jax.Array]) -> list[list[jax.Array]]:
+    """4x4 planes (planes[4 * i + j]) with `mat` applied along i: [row a][j]."""
+    cols = [_combine(mat, [planes[4 * i + j] for i in range(4)]) for j in range(4)]
+    return [[cols[j][a] for j in range(4)] for a in range(mat.shape[0])]
+
+
 def _tiles(n_out: int) -> int:
     return -(-n_out // 2)
 
 
-def transform_input(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
-                    channel_major: bool = False) -> jax.Array:
-    """x [B, H, W, C] -> V [16, T, C] (or [16, C, T] with `channel_major`, for the weight
-    gradient's products), T = B * th * tw tiles of the padded input, in `dtype`."""
+def _input_tiles(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
+                 channel_major: bool = False) -> list[jax.Array]:
+    """x [B, H, W, C] -> the 16 transformed tile planes V[ab], each [T, C] (or [C, T] with
+    `channel_major`, for the weight gradient's products), T = B * th * tw, in `dtype`."""
     b, c = x.shape[0], x.shape[-1]
     th, tw = _tiles(out_hw[0]), _tiles(out_hw[1])
-    (top, bottom), (left, right) = pads
+    (top, _), (left, _) = pads
     h, w = x.shape[1:3]
-    # Pad (or crop) to the 2 * tiles + 2 rows and columns the tiles read.
+    # Pad (or crop) to the 2 * tiles + 2 rows and columns the tiles read; rows beyond the
+    # input's own padding meet only output rows that are cropped again.
     hi_h, hi_w = 2 * th + 2 - h - top, 2 * tw + 2 - w - left
-    del bottom, right  # beyond the output's rows they would only be cropped again
     xf = x.astype(jnp.float32)
     if channel_major:  # [C, B, Hp, Wp]: each V[ab] comes out as [C, T] rows
         xf = jnp.transpose(xf, (3, 0, 1, 2))
@@ -87,8 +94,14 @@ def transform_input(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
     v = []
     for r in rows:
         v += _combine(BT, [lax.slice_in_dim(r, u, u + 2 * tw - 1, 2, hax + 1) for u in range(4)])
-    shape = (16, c, b * th * tw) if channel_major else (16, b * th * tw, c)
-    return jnp.stack(v).reshape(shape).astype(dtype)
+    shape = (c, b * th * tw) if channel_major else (b * th * tw, c)
+    return [t.reshape(shape).astype(dtype) for t in v]
+
+
+def transform_input(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
+                    channel_major: bool = False) -> jax.Array:
+    """x [B, H, W, C] -> V [16, T, C] (or [16, C, T] with `channel_major`)."""
+    return jnp.stack(_input_tiles(x, pads, out_hw, dtype, channel_major))
 
 
 def transform_kernel(w: jax.Array, dtype, flip: bool = False) -> jax.Array:
@@ -102,14 +115,16 @@ def transform_kernel(w: jax.Array, dtype, flip: bool = False) -> jax.Array:
     return jnp.stack(u).astype(dtype)
 
 
-def transform_output(m: jax.Array, batch: int, out_hw: Sequence[int]) -> jax.Array:
-    """M [16, T, Cout] (float32) -> Y [B, Ho, Wo, Cout] = A^T M A per tile."""
+def transform_output(m: jax.Array | Sequence[jax.Array], batch: int,
+                     out_hw: Sequence[int]) -> jax.Array:
+    """M [16, T, Cout] (float32; or its 16 planes) -> Y [B, Ho, Wo, Cout] = A^T M A per
+    tile."""
     ho, wo = out_hw
     th, tw = _tiles(ho), _tiles(wo)
-    cout = m.shape[-1]
-    m = m.reshape(4, 4, batch, th, tw, cout)
-    ys = [jnp.stack(_combine(AT, [r[j] for j in range(4)]), axis=3)  # [B, th, tw, 2, Cout]
-          for r in _combine(AT, [m[i] for i in range(4)])]
+    cout = m[0].shape[-1]
+    planes = [m[k].reshape(batch, th, tw, cout) for k in range(16)]
+    ys = [jnp.stack(_combine(AT, r), axis=3)  # [B, th, tw, 2, Cout]
+          for r in _combine_planes(AT, planes)]
     y = jnp.stack(ys, axis=2).reshape(batch, 2 * th, 2 * tw, cout)  # (th, p, tw, q)
     return y[:, :ho, :wo]
 
@@ -118,11 +133,27 @@ def _out_hw(in_hw: Sequence[int], pads: Pads) -> tuple[int, int]:
     return (in_hw[0] + sum(pads[0]) - 2, in_hw[1] + sum(pads[1]) - 2)
 
 
-def _products(v: jax.Array, u: jax.Array, u_dim: int, precision) -> jax.Array:
-    """M[ab] = V[ab] @ U[ab] over the 16 positions, contracting U's dimension `u_dim`
-    (1: [Cin, Cout] as it is; 2: its transpose), float32 results [16, T, ...]."""
-    return lax.dot_general(v, u, (((2,), (u_dim,)), ((0,), (0,))), precision=precision,
-                           preferred_element_type=jnp.float32)
+def batched(dtype) -> bool:
+    """Whether the 16 products run as one batched product over stacked planes (float32) or
+    as 16 products of separate planes (bfloat16). Stacking the planes is a copy XLA's CPU
+    fusion writes slowly (P3's 16 x [1280, 256]: 2.7-3.4 ms for the stack alone against
+    0.3-0.5 ms for the separate planes, Zen 5); bfloat16's faster products make it weigh:
+    P3's 3x3 256 -> 256 forward 6.5 against 8.2 ms, 80x256 64 -> 64 3.7 against 6.1, while
+    float32 ran as fast either way (12.0 / 12.2, 3.1 / 3.0) or slower separate (5.6 / 4.7)."""
+    return jnp.dtype(dtype) != jnp.bfloat16
+
+
+def _products(v: list[jax.Array], u: jax.Array, u_dim: int, precision) -> list[jax.Array]:
+    """M[ab] = V[ab] @ U[ab] for the 16 positions: v the 16 planes [T, K], u [16, K', N]
+    contracted over its dimension `u_dim` (1: as it is; 2: transposed) -> 16 float32
+    planes."""
+    dn = (((1,), (u_dim - 1,)), ((), ()))
+    if batched(v[0].dtype):
+        m = lax.dot_general(jnp.stack(v), u, (((2,), (u_dim,)), ((0,), (0,))),
+                            precision=precision, preferred_element_type=jnp.float32)
+        return [m[k] for k in range(16)]
+    return [lax.dot_general(v[k], u[k], dn, precision=precision,
+                            preferred_element_type=jnp.float32) for k in range(16)]
 
 
 def forward(x: jax.Array, w: jax.Array, pads: Pads, precision=None,
@@ -130,7 +161,7 @@ def forward(x: jax.Array, w: jax.Array, pads: Pads, precision=None,
     """y [B, Ho, Wo, Cout] = conv(x [B, H, W, Cin], w [3, 3, Cin, Cout]), stride 1."""
     cdt = jnp.result_type(x.dtype, w.dtype)
     ho, wo = _out_hw(x.shape[1:3], pads)
-    m = _products(transform_input(x, pads, (ho, wo), cdt), transform_kernel(w, cdt), 1,
+    m = _products(_input_tiles(x, pads, (ho, wo), cdt), transform_kernel(w, cdt), 1,
                   precision)
     return transform_output(m, x.shape[0], (ho, wo)).astype(out_dtype or cdt)
 
@@ -145,8 +176,8 @@ def input_grad(g: jax.Array, w: jax.Array, in_shape: Sequence[int], pads: Pads,
     cdt = jnp.result_type(g.dtype, w.dtype)
     # The gradient at input row r gathers output rows r - top - 2 .. r - top.
     full = ((2 - pads[0][0], 2 - pads[0][1]), (2 - pads[1][0], 2 - pads[1][1]))
-    v = transform_input(g, full, (h, wd), cdt)  # [16, T, Cout]
-    m = _products(v, transform_kernel(w, cdt, flip=True), 2, precision)  # [16, T, Cin]
+    v = _input_tiles(g, full, (h, wd), cdt)  # 16 x [T, Cout]
+    m = _products(v, transform_kernel(w, cdt, flip=True), 2, precision)  # 16 x [T, Cin]
     return transform_output(m, g.shape[0], (h, wd)).astype(cdt)
 
 
@@ -155,18 +186,22 @@ def weight_grad(x: jax.Array, g: jax.Array, pads: Pads, precision=None) -> jax.A
     b, ho, wo, cout = g.shape
     th, tw = _tiles(ho), _tiles(wo)
     cdt = jnp.result_type(x.dtype, g.dtype)
-    vt = transform_input(x, pads, (ho, wo), cdt, channel_major=True)  # [16, Cin, T]
+    vt = _input_tiles(x, pads, (ho, wo), cdt, channel_major=True)  # 16 x [Cin, T]
     gp = lax.pad(g.astype(jnp.float32), jnp.zeros((), jnp.float32),
                  ((0, 0, 0), (0, 2 * th - ho, 0), (0, 2 * tw - wo, 0), (0, 0, 0)))
     gt = gp.reshape(b, th, 2, tw, 2, cout)
     a = AT.T  # the output transform's transpose, [4, 2]
     dm = []
     for r in _combine(a, [gt[:, :, p] for p in range(2)]):  # [B, th, tw, 2, Cout]
-        dm += _combine(a, [r[:, :, :, q] for q in range(2)])
-    dm = jnp.stack(dm).reshape(16, b * th * tw, cout).astype(cdt)
-    du = lax.dot_general(vt, dm, (((2,), (1,)), ((0,), (0,))), precision=precision,
-                         preferred_element_type=jnp.float32)  # [16, Cin, Cout]
-    du = du.reshape(4, 4, *du.shape[1:])
-    dw = [jnp.stack(_combine(G.T, [r[j] for j in range(4)]))  # [3, Cin, Cout]
-          for r in _combine(G.T, [du[i] for i in range(4)])]
+        dm += [t.reshape(b * th * tw, cout).astype(cdt)
+               for t in _combine(a, [r[:, :, :, q] for q in range(2)])]
+    if batched(cdt):
+        du = lax.dot_general(jnp.stack(vt), jnp.stack(dm), (((2,), (1,)), ((0,), (0,))),
+                             precision=precision, preferred_element_type=jnp.float32)
+        planes = [du[k] for k in range(16)]  # [Cin, Cout] each
+    else:
+        planes = [lax.dot_general(vt[k], dm[k], (((1,), (0,)), ((), ())), precision=precision,
+                                  preferred_element_type=jnp.float32) for k in range(16)]
+    dw = [jnp.stack(_combine(G.T, r))  # [3, Cin, Cout]
+          for r in _combine_planes(G.T, planes)]
     return jnp.stack(dw)
