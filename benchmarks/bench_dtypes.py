@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
 import bench_model as bm
@@ -34,20 +33,11 @@ def bench_depth(depth: int, canvas: tuple[int, int], batch: int, impl: str, roun
                                  data={"canvas": canvas}, train={"batch_size": batch})
         setups[dtype] = bm.Setup(cfg, impl, jax.device_put(bm.synthetic_batch(cfg, batch)),
                                  False, 300)
-    for s in setups.values():  # warm-up: two steps each
-        for _ in range(2):
-            jax.block_until_ready(s.train_once())
-    times: dict[str, list[float]] = {d: [] for d in DTYPES}
-    load0 = bm.loadavg()
-    for r in range(rounds):
-        for dtype in DTYPES if r % 2 == 0 else DTYPES[::-1]:
-            t0 = time.perf_counter()
-            jax.block_until_ready(setups[dtype].train_once())
-            times[dtype].append(time.perf_counter() - t0)
+    times, load = bm.time_alternating(setups, rounds)
     med = {d: statistics.median(t) for d, t in times.items()}
     return {"depth": depth, "canvas": list(canvas), "batch": batch, "conv_impl": impl,
             "train_s": times, "median_s": med, "bf16_over_f32": med["bfloat16"] / med["float32"],
-            "load": [load0, bm.loadavg()]}
+            "load": load}
 
 
 def main() -> None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
 import bench_model as bm
@@ -69,23 +68,13 @@ def bench_depth(depth: int, args: argparse.Namespace) -> dict:
         setups["without"] = bm.Setup(cfg, "auto", batch, False, 300)
     finally:
         conv_tuner.TUNER = tuner
-    for s in setups.values():  # warm-up: two steps each
-        for _ in range(2):
-            jax.block_until_ready(s.train_once())
-    names = tuple(setups)
-    times: dict[str, list[float]] = {n: [] for n in names}
-    load0 = bm.loadavg()
-    for r in range(args.rounds):
-        for n in names if r % 2 == 0 else names[::-1]:
-            t0 = time.perf_counter()
-            jax.block_until_ready(setups[n].train_once())
-            times[n].append(time.perf_counter() - t0)
+    times, load = bm.time_alternating(setups, args.rounds)
     med = {n: statistics.median(t) for n, t in times.items()}
     return {"depth": depth, "canvas": list(canvas), "batch": args.batch,
             "dtype": cfg.model.dtype, "without": sorted(without.drop),
             "changed": without.changed, "tuning": tuner.summary(), "train_s": times,
             "median_s": med, "with_over_without": med["with"] / med["without"],
-            "load": [load0, bm.loadavg()]}
+            "load": load}
 
 
 def main() -> None:

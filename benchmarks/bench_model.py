@@ -213,6 +213,25 @@ def step_meta() -> dict[str, Any]:
             "platform": platform.platform(), "argv": sys.argv}
 
 
+def time_alternating(setups: dict[str, Any], rounds: int) -> tuple[dict[str, list[float]],
+                                                                     list[list[float]]]:
+    """Train steps of several compiled `Setup`s in turns (a, b, b, a, ...) after two warm-up
+    steps each, so that a load change moves all alike -> (seconds per step by name, the load
+    average before and after)."""
+    for s in setups.values():
+        for _ in range(2):
+            jax.block_until_ready(s.train_once())
+    names = tuple(setups)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    load0 = loadavg()
+    for r in range(rounds):
+        for n in names if r % 2 == 0 else names[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(setups[n].train_once())
+            times[n].append(time.perf_counter() - t0)
+    return times, [load0, loadavg()]
+
+
 def base_config(args) -> config_lib.Config:
     """The model under test: a preset (default: the full DistinaNet) plus `--set` changes;
     depth, canvas, batch and dtype then come from their own flags."""

@@ -5,8 +5,8 @@ Each 2x2 tile of the output is computed from the 4x4 tile of the padded input un
     Y_t = A^T [ (G w G^T) * (B^T d_t B) ] A      (* elementwise over the 4x4 positions)
 
 so the convolution becomes 16 independent products, one per position (a, b) of the
-transformed tile: M[ab] = V[ab] @ U[ab], with V [16, T, Cin] the transformed input tiles
-(T = B * ceil(Ho/2) * ceil(Wo/2)) and U [16, Cin, Cout] the transformed kernel. That is
+transformed tile: M[ab] = V[ab] @ U[ab], with V[ab] [T, Cin] the transformed input tiles
+(T = B * ceil(Ho/2) * ceil(Wo/2)) and U[ab] [Cin, Cout] the transformed kernel. That is
 16 * T * Cin * Cout multiply-adds against 9 * 4T * Cin * Cout for the direct convolution:
 2.25x fewer, paid for by the transforms (additions over the tiles, memory-bound). The
 transposed pipeline gives the gradients the same saving:
@@ -19,9 +19,9 @@ products (bfloat16 x bfloat16 -> float32 in a bfloat16 model), so a bfloat16 "wi
 convolution rounds transformed tiles where the direct one rounds the input: its error against
 float32 is 1.0-1.7x the direct bfloat16 convolution's (tests/test_winograd.py). In float32
 the results agree with lax's to float32 round-off. The 16 products run as one batched product
-in float32 and as 16 separate ones in bfloat16 (`batched`). F(2x2, 3x3)'s matrices hold only 0, +-1
-and +-1/2; larger tiles (F(4x4, 3x3): 4x fewer multiply-adds) have entries up to 8 and lose
-bfloat16's precision, so they are not offered.
+in float32 and as 16 separate ones in bfloat16 (`batched`). F(2x2, 3x3)'s matrices hold only
+0, +-1 and +-1/2; larger tiles (F(4x4, 3x3): 4x fewer multiply-adds) have entries up to 8 and
+lose bfloat16's precision, so they are not offered.
 """
 
 from __future__ import annotations
@@ -98,12 +98,6 @@ def _input_tiles(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
     return [t.reshape(shape).astype(dtype) for t in v]
 
 
-def transform_input(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
-                    channel_major: bool = False) -> jax.Array:
-    """x [B, H, W, C] -> V [16, T, C] (or [16, C, T] with `channel_major`)."""
-    return jnp.stack(_input_tiles(x, pads, out_hw, dtype, channel_major))
-
-
 def transform_kernel(w: jax.Array, dtype, flip: bool = False) -> jax.Array:
     """w [3, 3, Cin, Cout] -> U = G w G^T [16, Cin, Cout] in `dtype`; with `flip`, of the
     kernel flipped in space (G's columns reversed: no copy of the kernel)."""
@@ -143,15 +137,17 @@ def batched(dtype) -> bool:
     return jnp.dtype(dtype) != jnp.bfloat16
 
 
-def _products(v: list[jax.Array], u: jax.Array, u_dim: int, precision) -> list[jax.Array]:
-    """M[ab] = V[ab] @ U[ab] for the 16 positions: v the 16 planes [T, K], u [16, K', N]
-    contracted over its dimension `u_dim` (1: as it is; 2: transposed) -> 16 float32
-    planes."""
-    dn = (((1,), (u_dim - 1,)), ((), ()))
+def _products(v: Sequence[jax.Array], u: jax.Array | Sequence[jax.Array], u_contract: int,
+              precision) -> list[jax.Array]:
+    """M[ab] = V[ab] @ U[ab] for the 16 positions: v the 16 planes [T, K], u 16 planes (or
+    their stack) whose dimension `u_contract` (0, or 1: transposed) holds K -> 16 float32
+    planes, as one batched product or as 16 (`batched`)."""
     if batched(v[0].dtype):
-        m = lax.dot_general(jnp.stack(v), u, (((2,), (u_dim,)), ((0,), (0,))),
+        us = u if isinstance(u, jax.Array) else jnp.stack(u)
+        m = lax.dot_general(jnp.stack(v), us, (((2,), (u_contract + 1,)), ((0,), (0,))),
                             precision=precision, preferred_element_type=jnp.float32)
         return [m[k] for k in range(16)]
+    dn = (((1,), (u_contract,)), ((), ()))
     return [lax.dot_general(v[k], u[k], dn, precision=precision,
                             preferred_element_type=jnp.float32) for k in range(16)]
 
@@ -161,7 +157,7 @@ def forward(x: jax.Array, w: jax.Array, pads: Pads, precision=None,
     """y [B, Ho, Wo, Cout] = conv(x [B, H, W, Cin], w [3, 3, Cin, Cout]), stride 1."""
     cdt = jnp.result_type(x.dtype, w.dtype)
     ho, wo = _out_hw(x.shape[1:3], pads)
-    m = _products(_input_tiles(x, pads, (ho, wo), cdt), transform_kernel(w, cdt), 1,
+    m = _products(_input_tiles(x, pads, (ho, wo), cdt), transform_kernel(w, cdt), 0,
                   precision)
     return transform_output(m, x.shape[0], (ho, wo)).astype(out_dtype or cdt)
 
@@ -177,7 +173,7 @@ def input_grad(g: jax.Array, w: jax.Array, in_shape: Sequence[int], pads: Pads,
     # The gradient at input row r gathers output rows r - top - 2 .. r - top.
     full = ((2 - pads[0][0], 2 - pads[0][1]), (2 - pads[1][0], 2 - pads[1][1]))
     v = _input_tiles(g, full, (h, wd), cdt)  # 16 x [T, Cout]
-    m = _products(v, transform_kernel(w, cdt, flip=True), 2, precision)  # 16 x [T, Cin]
+    m = _products(v, transform_kernel(w, cdt, flip=True), 1, precision)  # 16 x [T, Cin]
     return transform_output(m, g.shape[0], (h, wd)).astype(cdt)
 
 
@@ -195,13 +191,7 @@ def weight_grad(x: jax.Array, g: jax.Array, pads: Pads, precision=None) -> jax.A
     for r in _combine(a, [gt[:, :, p] for p in range(2)]):  # [B, th, tw, 2, Cout]
         dm += [t.reshape(b * th * tw, cout).astype(cdt)
                for t in _combine(a, [r[:, :, :, q] for q in range(2)])]
-    if batched(cdt):
-        du = lax.dot_general(jnp.stack(vt), jnp.stack(dm), (((2,), (1,)), ((0,), (0,))),
-                             precision=precision, preferred_element_type=jnp.float32)
-        planes = [du[k] for k in range(16)]  # [Cin, Cout] each
-    else:
-        planes = [lax.dot_general(vt[k], dm[k], (((1,), (0,)), ((), ())), precision=precision,
-                                  preferred_element_type=jnp.float32) for k in range(16)]
+    planes = _products(vt, dm, 0, precision)  # 16 x [Cin, Cout]
     dw = [jnp.stack(_combine(G.T, r))  # [3, Cin, Cout]
           for r in _combine_planes(G.T, planes)]
     return jnp.stack(dw)
