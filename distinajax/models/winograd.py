@@ -133,7 +133,7 @@ def batched(dtype) -> bool:
     fusion writes slowly (P3's 16 x [1280, 256]: 2.7-3.4 ms for the stack alone against
     0.3-0.5 ms for the separate planes, Zen 5); bfloat16's faster products make it weigh:
     P3's 3x3 256 -> 256 forward 6.5 against 8.2 ms, 80x256 64 -> 64 3.7 against 6.1, while
-    float32 ran as fast either way (12.0 / 12.2, 3.1 / 3.0) or slower separate (5.6 / 4.7)."""
+    float32 ran as fast either way (11.9 / 12.2, 3.1 / 3.0) or slower separate (5.6 / 4.7)."""
     return jnp.dtype(dtype) != jnp.bfloat16
 
 
