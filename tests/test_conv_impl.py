@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from distinajax.models import conv_impl, conv_tuner
+from distinajax.models import conv_impl, conv_tuner, layers
 from distinajax.models.conv_impl import conv_general_dilated_matmul_wgrad
 
 DIMS = ("NHWC", "HWIO", "NHWC")
@@ -442,7 +442,7 @@ def test_conv_builds_nn_conv_with_the_named_callable():
 
     for name, fn in conv_impl.CONV_GENERAL_DILATED.items():
         mod = conv(4, 3, conv_impl=name)
-        assert type(mod) is nn.Conv and mod.conv_general_dilated is fn
+        assert type(mod) is layers.Conv and mod.conv_general_dilated is fn
     assert conv(4, 3).conv_general_dilated is lax.conv_general_dilated  # default: xla
     auto = conv(4, 3, conv_impl="auto").conv_general_dilated  # the suite runs on CPU
     assert auto is conv_tuner.conv_general_dilated_tuned

@@ -223,10 +223,10 @@ def test_forms_are_timed_with_their_dtypes_compiler_options_and_cached_under_the
         monkeypatch):
     """A bfloat16 geometry is timed as a bfloat16 train step compiles (its products as
     individual dots where the CPU has bfloat16 dot products), and the cache key holds those
-    options and the forms there are: a change of either times again."""
+    options, the forms there are and their code's revision: a change of any times again."""
     before = conv_tuner.machine_key()
     seen = []
-    real = conv_tuner.compiler_options
+    real, real_dw = conv_tuner.compiler_options, conv_tuner.DW_FORMS
 
     def spy(**kw):
         seen.append(kw.get("dtype"))
@@ -242,6 +242,10 @@ def test_forms_are_timed_with_their_dtypes_compiler_options_and_cached_under_the
     monkeypatch.setattr(conv_tuner, "compiler_options", real)
     monkeypatch.setattr(conv_tuner, "DW_FORMS", (*conv_tuner.DW_FORMS, "new"))
     assert conv_tuner.machine_key() != before
+    monkeypatch.setattr(conv_tuner, "DW_FORMS", real_dw)
+    assert conv_tuner.machine_key() == before
+    monkeypatch.setattr(conv_tuner, "FORMS_REVISION", conv_tuner.FORMS_REVISION + 1)
+    assert conv_tuner.machine_key() != before  # a form's code changed: time again
 
 
 def test_cache_key_follows_the_huge_page_tunable(monkeypatch):

@@ -54,6 +54,31 @@ def test_stride2_conv_pads_symmetrically(kernel: int, pad: int) -> None:
     np.testing.assert_allclose(same, numpy_conv(x, w, 2, (pad - 1, pad)), rtol=1e-4, atol=1e-4)
 
 
+def test_conv_adds_its_bias_in_float32_and_sums_its_gradient_in_float32() -> None:
+    """A bfloat16 `conv`: the output is bfloat16, the float32 bias is added unrounded and the
+    sum rounded once; the bias gradient is the float32 sum of the bfloat16 cotangent. In
+    float32 it is nn.Conv's output exactly."""
+    rng = np.random.default_rng(16)
+    x = jnp.asarray(rng.normal(size=(2, 6, 7, 3)), jnp.float32)
+    w = rng.normal(size=(3, 3, 3, 5)).astype(np.float32)
+    b = np.float32(1 / 3) + rng.normal(size=(5,)).astype(np.float32) * np.float32(1e-3)
+    params = {"params": {"kernel": jnp.asarray(w), "bias": jnp.asarray(b)}}
+    mod = conv(5, 3, dtype=jnp.bfloat16)
+    y = mod.apply(params, x.astype(jnp.bfloat16))
+    assert y.dtype == jnp.bfloat16
+    plain = conv(5, 3, bias=False, dtype=jnp.bfloat16).apply(
+        {"params": {"kernel": params["params"]["kernel"]}}, x.astype(jnp.bfloat16))
+    want = (plain.astype(jnp.float32) + b).astype(jnp.bfloat16)  # b not rounded first
+    np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(want, np.float32))
+    ct = jnp.asarray(rng.normal(size=y.shape), jnp.bfloat16)
+    gb = jax.grad(lambda p: jnp.sum((mod.apply(p, x.astype(jnp.bfloat16)) * ct)
+                                    .astype(jnp.float32)))(params)["params"]["bias"]
+    assert gb.dtype == jnp.float32
+    np.testing.assert_allclose(gb, np.asarray(ct, np.float64).sum(axis=(0, 1, 2)), rtol=1e-5)
+    ref = nn.Conv(5, (3, 3), padding=((1, 1), (1, 1))).apply(params, x)
+    np.testing.assert_array_equal(conv(5, 3).apply(params, x), ref)
+
+
 # ---------------------------------------------------------------------------------- norms
 
 

@@ -60,9 +60,15 @@ def geometry_key(g: Geometry) -> str:
             f"{g.cin}-{g.cout}_s{g.strides[0]}x{g.strides[1]}_{g.dtype}")
 
 
+# Raised whenever a form's code changes its speed, so that cached timings of the old code are
+# not reused (every machine times again once).
+FORMS_REVISION = 2
+
+
 def machine_key() -> str:
     """What a cached timing depends on: the CPU, the jax version, the compiler options the
-    forms are timed with, the forms there are (a new form times again) and whether malloc
+    forms are timed with, the forms there are (a new form times again), their code's
+    revision (FORMS_REVISION) and whether malloc
     maps large buffers on huge pages (memory.malloc_hugetlb: without them a form with a
     large patch matrix pays a page fault per 4 KiB of it on every call, 47-65 ms against
     12-17 ms for P3's 3x3 one on the Zen 5) (16 hex digits)."""
@@ -70,7 +76,7 @@ def machine_key() -> str:
     timed_with = [compiler_options(dtype=d) for d in ("float32", "bfloat16")]
     text = json.dumps([c["model"], c["vendor"], c["family"], c["model_id"], c["flags"],
                        jax.__version__, timed_with, PASS_FORMS, DW_FORMS,
-                       malloc_hugetlb()], sort_keys=True)
+                       FORMS_REVISION, malloc_hugetlb()], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

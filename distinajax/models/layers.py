@@ -22,6 +22,30 @@ Dtype = Any
 kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
 
+def _keep_bias_float32(inputs, kernel, bias, dtype=None):
+    """nn.Conv's `promote_dtype`, except that the bias stays float32 (see `Conv`)."""
+    return inputs.astype(dtype), kernel.astype(dtype), bias
+
+
+class Conv(nn.Conv):
+    """`nn.Conv` that adds its float32 bias in float32 and returns `dtype`.
+
+    nn.Conv rounds the bias to `dtype` and adds it there, so in a bfloat16 model the bias
+    gradient is a bfloat16 sum over every output position. XLA's CPU compiler turns that
+    into a scalar reduce-window tree instead of a library reduction: 5.6-6.9 ms for one head
+    layer at P3 (40x128x256) against 0.4 ms for the same sum in float32 (AMD Zen 5). Here the
+    sum is rounded to `dtype` once, the bias itself not at all, and the bias gradient sums in
+    float32. In float32 nothing changes. Parameters, names and shapes are nn.Conv's.
+    """
+
+    promote_dtype: Any = _keep_bias_float32
+
+    @nn.compact
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        y = super().__call__(inputs)  # float32 where a float32 bias was added
+        return y.astype(self.dtype or inputs.dtype)
+
+
 def conv(
     features: int,
     kernel: int,
@@ -34,14 +58,14 @@ def conv(
     bias_init: Any = nn.initializers.zeros,
     padding: int | None = None,
     conv_impl: str = "xla",
-) -> nn.Conv:
-    """A k x k `nn.Conv` with PyTorch's symmetric padding; parameters stay float32.
+) -> Conv:
+    """A k x k `Conv` (nn.Conv) with PyTorch's symmetric padding; parameters stay float32.
 
     `conv_impl` names the convolution it runs (models/conv_impl.py: "xla", "matmul_wgrad",
     "auto"); only the gradients differ, the parameters (names, shapes, init) are the same.
     """
     pad = kernel // 2 if padding is None else padding
-    return nn.Conv(
+    return Conv(
         features,
         (kernel, kernel),
         strides=(stride, stride),
@@ -80,7 +104,10 @@ class FrozenBatchNorm(nn.Module):
         # Fold into one multiply-add: cheaper than normalising then scaling.
         mul = scale * jax.lax.rsqrt(var.value + self.epsilon)
         add = bias - mean.value * mul
-        return (x * mul.astype(self.dtype) + add.astype(self.dtype)).astype(self.dtype)
+        # In float32, rounded to dtype once at the end: the scale and bias gradients then
+        # sum in float32, which XLA's CPU compiler runs as a
+        # library reduction (a bfloat16 sum becomes a slow reduce-window tree; see `Conv`).
+        return (x.astype(jnp.float32) * mul + add).astype(self.dtype)
 
 
 def norm(

@@ -138,8 +138,8 @@ class ResNet(nn.Module):
             trainable_affine=self.trainable_affine, groups=self.groups, dtype=self.dtype,
         )(x)
         x = nn.relu(x)
-        # PyTorch's MaxPool2d(3, 2, padding=1) pads with -inf, as reduce_window does here;
-        # pooling.max_pool is nn.max_pool's forward with a cheaper gradient (its docstring).
+        # PyTorch's MaxPool2d(3, 2, padding=1) pads with -inf, as max_pool does here;
+        # pooling.max_pool: nn.max_pool's values, a faster forward and gradient (its docstring).
         x = max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))
         features = {}
         for stage, (planes, count) in enumerate(zip((w, 2 * w, 4 * w, 8 * w), counts, strict=True)):

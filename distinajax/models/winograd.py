@@ -98,14 +98,17 @@ def _input_tiles(x: jax.Array, pads: Pads, out_hw: Sequence[int], dtype,
     return [t.reshape(shape).astype(dtype) for t in v]
 
 
-def transform_kernel(w: jax.Array, dtype, flip: bool = False) -> jax.Array:
-    """w [3, 3, Cin, Cout] -> U = G w G^T [16, Cin, Cout] in `dtype`; with `flip`, of the
-    kernel flipped in space (G's columns reversed: no copy of the kernel)."""
+def transform_kernel(w: jax.Array, dtype, flip: bool = False) -> jax.Array | list[jax.Array]:
+    """w [3, 3, Cin, Cout] -> U = G w G^T [16, Cin, Cout] in `dtype`, stacked where the
+    products are batched (`batched`), else its 16 planes; with `flip`, of the kernel flipped
+    in space (G's columns reversed: no copy of the kernel)."""
     g = G[:, ::-1] if flip else G
     wf = w.astype(jnp.float32)
     u = []
     for r in _combine(g, [wf[i] for i in range(3)]):
         u += _combine(g, [r[j] for j in range(3)])
+    if not batched(dtype):  # no stack to copy (see `batched`)
+        return [t.astype(dtype) for t in u]
     return jnp.stack(u).astype(dtype)
 
 
@@ -133,7 +136,9 @@ def batched(dtype) -> bool:
     fusion writes slowly (P3's 16 x [1280, 256]: 2.7-3.4 ms for the stack alone against
     0.3-0.5 ms for the separate planes, Zen 5); bfloat16's faster products make it weigh:
     P3's 3x3 256 -> 256 forward 6.5 against 8.2 ms, 80x256 64 -> 64 3.7 against 6.1, while
-    float32 ran as fast either way (11.9 / 12.2, 3.1 / 3.0) or slower separate (5.6 / 4.7)."""
+    float32 ran as fast either way (11.9 / 12.2, 3.1 / 3.0) or slower separate (5.6 / 4.7).
+    In bfloat16 the transformed kernel stays 16 planes too: layer4's 3x3 512 -> 512 forward
+    at 10x32 took 3.0-4.3 ms against 6.0-7.0 with the kernel's planes stacked."""
     return jnp.dtype(dtype) != jnp.bfloat16
 
 
