@@ -104,9 +104,9 @@ class FrozenBatchNorm(nn.Module):
         # Fold into one multiply-add: cheaper than normalising then scaling.
         mul = scale * jax.lax.rsqrt(var.value + self.epsilon)
         add = bias - mean.value * mul
-        # In float32, rounded to dtype once at the end: the scale and bias gradients then
-        # sum in float32, which XLA's CPU compiler runs as a
-        # library reduction (a bfloat16 sum becomes a slow reduce-window tree; see `Conv`).
+        # In float32, rounded to dtype once at the end: the scale and bias gradients then sum
+        # in float32, which XLA's CPU compiler runs as a library reduction (a bfloat16 sum
+        # becomes a slow reduce-window tree; see `Conv`).
         return (x.astype(jnp.float32) * mul + add).astype(self.dtype)
 
 
