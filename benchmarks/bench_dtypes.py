@@ -13,9 +13,7 @@ as bench_model.py (its `Setup`); `model.conv_impl` applies to both.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-from pathlib import Path
 
 import bench_model as bm
 import jax
@@ -46,19 +44,15 @@ def main() -> None:
     p.add_argument("--conv-impl", default="auto")
     args = p.parse_args()
     canvas = tuple(int(v) for v in args.canvas.lower().split("x"))
-    meta = bm.step_meta()
-    print(f"{meta['cpu']}, jax {meta['jax']}")
-    records = []
-    for depth in args.depths:
-        rec = bench_depth(depth, canvas, args.batch, args.conv_impl, args.rounds, args)
-        records.append(rec)
+    def describe(rec: dict) -> str:
         m = rec["median_s"]
-        print(f"ResNet-{depth} {args.canvas} batch {args.batch} {args.conv_impl}: train step "
-              f"float32 {m['float32']:.3f} s, bfloat16 {m['bfloat16']:.3f} s "
-              f"(bfloat16 / float32 {rec['bf16_over_f32']:.2f}; medians of {args.rounds}, "
-              f"load {rec['load'][0][0]:.2f} -> {rec['load'][1][0]:.2f})", flush=True)
-    if args.out:
-        Path(args.out).write_text(json.dumps({"meta": meta, "records": records}, indent=1))
+        return (f"ResNet-{rec['depth']} {args.canvas} batch {args.batch} {args.conv_impl}: "
+                f"train step float32 {m['float32']:.3f} s, bfloat16 {m['bfloat16']:.3f} s "
+                f"(bfloat16 / float32 {rec['bf16_over_f32']:.2f}; medians of {args.rounds}, "
+                f"load {rec['load'][0][0]:.2f} -> {rec['load'][1][0]:.2f})")
+
+    bm.run_depths(args, lambda depth: bench_depth(depth, canvas, args.batch, args.conv_impl,
+                                                  args.rounds, args), describe)
 
 
 if __name__ == "__main__":

@@ -16,9 +16,7 @@ convolution passes changed; the JSON holds every step's time and the CPU.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-from pathlib import Path
 
 import bench_model as bm
 import jax
@@ -83,21 +81,15 @@ def main() -> None:
     p.add_argument("--without", nargs="+", default=["wino"],
                    help="forms the second step may not use (conv_impl.PASS_FORMS / DW_FORMS)")
     args = p.parse_args()
-    meta = bm.step_meta()
-    print(f"{meta['cpu']}, jax {meta['jax']}")
-    records = []
-    for depth in args.depths:
-        rec = bench_depth(depth, args)
-        records.append(rec)
-        m = rec["median_s"]
-        n = sum(len(v) for v in rec["changed"].values())
-        print(f"ResNet-{depth} {args.canvas} batch {args.batch} {rec['dtype']}: train step "
-              f"{m['with']:.3f} s with, {m['without']:.3f} s without {'/'.join(args.without)} "
-              f"({rec['with_over_without']:.3f}x; {n} passes of {len(rec['changed'])} shapes "
-              f"changed; medians of {args.rounds}, load {rec['load'][0][0]:.2f} -> "
-              f"{rec['load'][1][0]:.2f})\n  {rec['tuning']}", flush=True)
-    if args.out:
-        Path(args.out).write_text(json.dumps({"meta": meta, "records": records}, indent=1))
+    def describe(rec: dict) -> str:
+        m, n = rec["median_s"], sum(len(v) for v in rec["changed"].values())
+        return (f"ResNet-{rec['depth']} {args.canvas} batch {args.batch} {rec['dtype']}: "
+                f"train step {m['with']:.3f} s with, {m['without']:.3f} s without "
+                f"{'/'.join(args.without)} ({rec['with_over_without']:.3f}x; {n} passes of "
+                f"{len(rec['changed'])} shapes changed; medians of {args.rounds}, load "
+                f"{rec['load'][0][0]:.2f} -> {rec['load'][1][0]:.2f})\n  {rec['tuning']}")
+
+    bm.run_depths(args, lambda depth: bench_depth(depth, args), describe)
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 # glibc's allocator runs as train.py and the PyTorch reference run it (its defaults). Until
@@ -211,6 +212,20 @@ def step_meta() -> dict[str, Any]:
     return {"date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             "cpu": describe_cpu(), "cpu_identity": cpu_identity(), "jax": jax.__version__,
             "platform": platform.platform(), "argv": sys.argv}
+
+
+def run_depths(args: argparse.Namespace, bench: Callable[[int], dict[str, Any]],
+               describe: Callable[[dict[str, Any]], str]) -> None:
+    """Such a script's main loop: the CPU and jax, then `bench(depth)` for each --depths with
+    its `describe(record)` line, and all records under `step_meta()` in --out."""
+    meta = step_meta()
+    print(f"{meta['cpu']}, jax {meta['jax']}")
+    records = []
+    for depth in args.depths:
+        records.append(bench(depth))
+        print(describe(records[-1]), flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"meta": meta, "records": records}, indent=1))
 
 
 def time_alternating(setups: dict[str, Any], rounds: int) -> tuple[dict[str, list[float]],
