@@ -9,6 +9,9 @@ chosen, and a load change on the machine moves both alike.
     .venv/bin/python benchmarks/bench_forms.py --depths 18 50 --without wino --rounds 8 \
         --set model.dtype=bfloat16 --out /tmp/bench_forms.json
 
+`--without levels` keeps every pass's form and drops only the heads' one weight gradient over
+all pyramid levels (conv_impl.conv_levels_planned): each level's own, summed, instead.
+
 Prints the medians and their ratio (with / without: below 1 where the form pays) and how many
 convolution passes changed; the JSON holds every step's time and the CPU.
 """
@@ -51,6 +54,16 @@ class WithoutForms:
                 forms[i] = new
         return Plan(*forms)
 
+    def level_dw(self, geos: tuple[Geometry, ...]) -> str:
+        """The tuner's choice for a head layer's weight gradient over the levels, "each"
+        where "levels" (the one Winograd weight gradient over all levels) is dropped."""
+        form = self.tuner.level_dw(geos)
+        if form == "wino" and "levels" in self.drop:
+            key = conv_tuner.levels_key(geos)
+            self.changed.setdefault(key, []).append("dw over the levels wino -> each")
+            return "each"
+        return form
+
 
 def bench_depth(depth: int, args: argparse.Namespace) -> dict:
     canvas = tuple(int(v) for v in args.canvas.lower().split("x"))
@@ -79,7 +92,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     bm.add_step_arguments(p, rounds=8)
     p.add_argument("--without", nargs="+", default=["wino"],
-                   help="forms the second step may not use (conv_impl.PASS_FORMS / DW_FORMS)")
+                   help="forms the second step may not use (conv_impl.PASS_FORMS / DW_FORMS; "
+                        "'levels': the heads' weight gradient over all levels at once)")
     args = p.parse_args()
     def describe(rec: dict) -> str:
         m, n = rec["median_s"], sum(len(v) for v in rec["changed"].values())

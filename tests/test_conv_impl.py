@@ -443,9 +443,11 @@ def test_conv_builds_nn_conv_with_the_named_callable():
     for name, fn in conv_impl.CONV_GENERAL_DILATED.items():
         mod = conv(4, 3, conv_impl=name)
         assert type(mod) is layers.Conv and mod.conv_general_dilated is fn
+        assert mod.conv_levels is None  # a list of inputs runs one by one
     assert conv(4, 3).conv_general_dilated is lax.conv_general_dilated  # default: xla
-    auto = conv(4, 3, conv_impl="auto").conv_general_dilated  # the suite runs on CPU
-    assert auto is conv_tuner.conv_general_dilated_tuned
+    auto = conv(4, 3, conv_impl="auto")  # the suite runs on CPU
+    assert auto.conv_general_dilated is conv_tuner.conv_general_dilated_tuned
+    assert auto.conv_levels is conv_tuner.conv_levels_tuned
     assert conv(4, 3, conv_impl="rule").conv_general_dilated \
         is conv_impl.conv_general_dilated_measured
     with pytest.raises(ValueError, match="conv_impl='cudnn'; valid"):

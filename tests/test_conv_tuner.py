@@ -196,7 +196,8 @@ def test_a_run_records_its_forms_and_resume_and_evaluate_reuse_them(tiny_config,
     train_and_evaluate(cfg, tmp_path / "run", log=lines.append, stop_after_steps=1)
     record = json.loads((tmp_path / "run" / conv_tuner.RECORD_FILE).read_text())
     assert record["plans"] and any("conv_impl=auto:" in line for line in lines)
-    recorded = {k: v["plan"] for k, v in record["plans"].items()}
+    recorded = {k: v.get("plan", v.get("level_dw")) for k, v in record["plans"].items()}
+    assert any(k.startswith("levels_") for k in recorded)  # the heads' weight gradients
     for how in ("evaluate", "resume"):
         fresh = conv_tuner.Tuner(cache_dir=tmp_path / "c")
         monkeypatch.setattr(conv_tuner, "TUNER", fresh)
@@ -205,7 +206,8 @@ def test_a_run_records_its_forms_and_resume_and_evaluate_reuse_them(tiny_config,
         else:
             setup_run(None, tmp_path / "run", resume=True, overwrite=False,
                       distance_loss=None, log=lambda s: None).close()
-        assert {k: list(v) for k, v in fresh.recorded.items()} == recorded, how
+        assert {k: v if isinstance(v, str) else list(v)
+                for k, v in fresh.recorded.items()} == recorded, how
     # predict: compiled when built, with the record, so a training run started later in
     # the process (which starts the tuner afresh) cannot change its forms
     from distinajax.inference.predictor import Predictor

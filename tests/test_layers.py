@@ -171,6 +171,8 @@ CROSS_CUTTING: dict[str, str] = {
     "test_run_safety.py": "the front ends end to end: run folders kept, one-line failures",
     "test_bench_report.py": "benchmarks/report.py and the benchmark scripts (not the package)",
     "test_gpu_check.py": "benchmarks/gpu_check.sh and its driver (not the package)",
+    "test_conv_levels.py": "one kernel over the pyramid levels: winograd, conv_impl, conv_tuner, "
+                           "layers.Conv and the heads together",
 }
 
 

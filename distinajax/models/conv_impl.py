@@ -20,6 +20,12 @@ its fwd rule). A custom VJP holds the plan; the parameters, their names and
 their init are the same for every implementation, and the numbers agree to float32
 round-off (tests/test_conv_impl.py checks every form on every geometry the model uses).
 
+`conv_levels_planned` runs one kernel over several inputs (a head's layer over the pyramid
+levels, `layers.Conv` on a list): each input's passes as its plan says, and for a 3x3
+stride-1 kernel the weight gradient over all inputs either as each input's own form, summed,
+or as one Winograd weight gradient over all their tiles (`LEVEL_DW_FORMS`, chosen by the
+tuner where a gradient is taken).
+
 Why: XLA's CPU backend runs the forward and input-gradient convolutions of a ResNet at a good
 share of the machine's matmul speed, but the weight-gradient convolution (a convolution of the
 input with the output gradient, contracted over batch and space) falls to a slow generic Eigen
@@ -373,27 +379,11 @@ def measured_plan(g: Geometry) -> Plan:
     return _measured_rule(g)
 
 
-def conv_general_dilated_planned(
-    lhs: jax.Array,
-    rhs: jax.Array,
-    window_strides: Sequence[int],
-    padding: str | Sequence[tuple[int, int]],
-    lhs_dilation: Sequence[int] | None = None,
-    rhs_dilation: Sequence[int] | None = None,
-    dimension_numbers: Any = None,
-    feature_group_count: int = 1,
-    batch_group_count: int = 1,
-    precision: Any = None,
-    preferred_element_type: Any = None,
-    *,
-    planner: Planner,
-    name: str = "matmul",
-) -> jax.Array:
-    """`lax.conv_general_dilated` (NHWC lhs [B, H, W, Cin], HWIO rhs [kh, kw, Cin, Cout] ->
-    NHWC [B, Ho, Wo, Cout]) whose forward, input gradient and weight gradient each run as
-    `planner(geometry)` says (a Plan: lax's own or a conv_matmul form). Pass a
-    `functools.partial` with the planner to nn.Conv as `conv_general_dilated=`; `name` is
-    the conv_impl named in errors."""
+def _checked(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+             dimension_numbers, feature_group_count, batch_group_count, precision,
+             preferred_element_type, name):
+    """The arguments of a planned convolution checked and normalised -> (strides, dilation,
+    pads, precision, preferred_element_type, Geometry)."""
     if lhs.ndim != 4 or rhs.ndim != 4:
         raise ValueError(f"conv_impl {name} is 2-D only (NHWC input, HWIO kernel), got "
                          f"shapes {lhs.shape} and {rhs.shape}; use conv_impl='xla'")
@@ -420,9 +410,11 @@ def conv_general_dilated_planned(
     geo = Geometry(int(batch), tuple(lhs.shape[1:3]), tuple(rhs.shape[:2]),
                    int(rhs.shape[2]), int(rhs.shape[3]), strides,
                    jnp.result_type(lhs.dtype, rhs.dtype).name)
-    plan = Plan(*planner(geo))
-    if plan.passes == XLA_PLAN.passes:  # lax's own, no custom VJP around it
-        return _plain_conv(lhs, rhs, strides, pads, dilation, precision, pet)
+    return strides, dilation, pads, precision, pet, geo
+
+
+def _check_plan(plan: Plan, geo: Geometry, strides, dilation, kernel_hw) -> None:
+    """A ValueError where `plan` names a form that does not run this convolution."""
     for i, part in enumerate(plan.passes):
         forms = DW_FORMS if i == 2 else PASS_FORMS
         if part not in forms:
@@ -430,15 +422,109 @@ def conv_general_dilated_planned(
     if plan.dw == "s2d" and (strides == (1, 1) or dilation != (1, 1)):
         raise ValueError(f"plan {plan} for {geo}: dw='s2d' is for strided convolutions "
                          f"without kernel dilation (strides {strides}, dilation {dilation})")
-    if "wino" in plan.passes and not winograd.applies(rhs.shape[:2], strides, dilation):
+    if "wino" in plan.passes and not winograd.applies(kernel_hw, strides, dilation):
         raise ValueError(f"plan {plan} for {geo}: 'wino' is for 3x3 stride-1 convolutions "
-                         f"without dilation (kernel {tuple(rhs.shape[:2])}, strides "
+                         f"without dilation (kernel {tuple(kernel_hw)}, strides "
                          f"{strides}, dilation {dilation})")
     if plan.dw == "gcol" and strides != (1, 1):
         raise ValueError(f"plan {plan} for {geo}: dw='gcol' is for stride-1 convolutions "
                          f"(strides {strides})")
+
+
+def conv_general_dilated_planned(
+    lhs: jax.Array,
+    rhs: jax.Array,
+    window_strides: Sequence[int],
+    padding: str | Sequence[tuple[int, int]],
+    lhs_dilation: Sequence[int] | None = None,
+    rhs_dilation: Sequence[int] | None = None,
+    dimension_numbers: Any = None,
+    feature_group_count: int = 1,
+    batch_group_count: int = 1,
+    precision: Any = None,
+    preferred_element_type: Any = None,
+    *,
+    planner: Planner,
+    name: str = "matmul",
+) -> jax.Array:
+    """`lax.conv_general_dilated` (NHWC lhs [B, H, W, Cin], HWIO rhs [kh, kw, Cin, Cout] ->
+    NHWC [B, Ho, Wo, Cout]) whose forward, input gradient and weight gradient each run as
+    `planner(geometry)` says (a Plan: lax's own or a conv_matmul form). Pass a
+    `functools.partial` with the planner to nn.Conv as `conv_general_dilated=`; `name` is
+    the conv_impl named in errors."""
+    strides, dilation, pads, precision, pet, geo = _checked(
+        lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation, dimension_numbers,
+        feature_group_count, batch_group_count, precision, preferred_element_type, name)
+    plan = Plan(*planner(geo))
+    if plan.passes == XLA_PLAN.passes:  # lax's own, no custom VJP around it
+        return _plain_conv(lhs, rhs, strides, pads, dilation, precision, pet)
+    _check_plan(plan, geo, strides, dilation, rhs.shape[:2])
     return _conv_core(lhs, rhs, strides, pads, dilation, precision, pet, plan)
 
+
+# How a shared kernel's weight gradient over several inputs runs (conv_levels_planned): each
+# input's own form, the results summed, or one Winograd weight gradient over all of them.
+LEVEL_DW_FORMS = ("each", "wino")
+LevelPlanner = Callable[[tuple[Geometry, ...]], str]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6, 7))
+def _levels_core(xs, w, pads, precision, preferred_element_type, plans, geos, level_dw):
+    return tuple(_forward(x, w, (1, 1), p, (1, 1), precision, preferred_element_type,
+                          plan.primal) for x, p, plan in zip(xs, pads, plans, strict=True))
+
+
+def _levels_fwd(xs, w, pads, precision, preferred_element_type, plans, geos, level_dw):
+    ys = tuple(_forward(x, w, (1, 1), p, (1, 1), precision, preferred_element_type, plan.fwd)
+               for x, p, plan in zip(xs, pads, plans, strict=True))
+    return ys, (xs, w)
+
+
+def _levels_bwd(pads, precision, preferred_element_type, plans, geos, level_dw, res, gs):
+    xs, w = res
+    args = (precision, preferred_element_type)
+    dxs = tuple(input_grad_form(plan.dx, x, w, g, (1, 1), p, (1, 1), *args)
+                for x, g, p, plan in zip(xs, gs, pads, plans, strict=True))
+    # Asked here, where a gradient is taken: inference never times the weight gradient.
+    form = level_dw(geos)
+    if form not in LEVEL_DW_FORMS:
+        raise ValueError(f"level_dw {form!r} for {geos}: not one of {LEVEL_DW_FORMS}")
+    if form == "wino":
+        dw = winograd.weight_grad_levels(xs, gs, pads, precision).astype(w.dtype)
+    else:
+        dw = sum(weight_grad_form(plan.dw, x, w, g, (1, 1), p, (1, 1), *args)
+                 for x, g, p, plan in zip(xs, gs, pads, plans, strict=True))
+    return dxs, dw
+
+
+_levels_core.defvjp(_levels_fwd, _levels_bwd)
+
+
+def conv_levels_planned(lhss: Sequence[jax.Array], rhs: jax.Array,
+                        window_strides: Sequence[int], padding: str | Sequence[tuple[int, int]],
+                        *, dimension_numbers: Any = None, precision: Any = None,
+                        preferred_element_type: Any = None, planner: Planner,
+                        level_dw: LevelPlanner, name: str = "auto") -> list[jax.Array]:
+    """One convolution (the kernel rhs) of several inputs, a detection head's layer over the
+    pyramid levels -> one output per input. Each input's forward and input gradient run as
+    `planner` says for its geometry (as `conv_general_dilated_planned`); for a 3x3 stride-1
+    kernel the weight gradient, a sum over the inputs, as `level_dw(geometries)` says when a
+    gradient is taken: "each" (every input's own form, summed) or "wino"
+    (winograd.weight_grad_levels: 16 products over the tiles of all inputs and one kernel
+    transform instead of a product set, a transform and a sum term per input)."""
+    args = (window_strides, padding, None, None, dimension_numbers, 1, 1, precision,
+            preferred_element_type)
+    checked = [_checked(x, rhs, *args, name) for x in lhss]
+    strides, dilation, _, precision, pet, _ = checked[0]
+    if len(lhss) < 2 or not winograd.applies(rhs.shape[:2], strides, dilation):
+        return [conv_general_dilated_planned(x, rhs, *args, planner=planner, name=name)
+                for x in lhss]
+    geos = tuple(c[5] for c in checked)
+    plans = tuple(Plan(*planner(g)) for g in geos)
+    for plan, g in zip(plans, geos, strict=True):
+        _check_plan(plan, g, strides, dilation, rhs.shape[:2])
+    pads = tuple(c[2] for c in checked)
+    return list(_levels_core(tuple(lhss), rhs, pads, precision, pet, plans, geos, level_dw))
 
 def conv_general_dilated_matmul_wgrad(*args: Any, wgrad: str = "auto", **kw: Any) -> jax.Array:
     """conv_impl "matmul_wgrad": lax's forward and input gradient, the weight gradient as

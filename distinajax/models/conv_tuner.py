@@ -11,6 +11,12 @@ a geometry beyond the budget gets the rule (and is timed by a later run), and so
 geometry of a run of several processes (they must compile one program). All forms give the
 same numbers to float32 round-off (tests/test_conv_impl.py).
 
+A head's 3x3 layer runs one kernel over every pyramid level (conv_impl.conv_levels_planned);
+its weight gradient, a sum over the levels, is either each level's own form summed or one
+Winograd weight gradient over all levels' tiles (`level_dw`, "each" / "wino"), timed as the
+whole layer (forward and both gradients) and cached and recorded beside the plans under a
+`levels_...` key (tests/test_conv_levels.py).
+
     cache    ~/.cache/distinajax/conv_plans/<key>.json ($DISTINAJAX_CONV_CACHE), key: the
              CPU (model, family, vector flags) and the jax version: a changed CPU tunes again
     record   RUN/conv_plans.json (`record` / `load_recorded`): resume, evaluate, predict and
@@ -58,6 +64,15 @@ def geometry_key(g: Geometry) -> str:
     """'b1_80x256_k3x3_256-256_s1x1_float32': one geometry, as cache and record name it."""
     return (f"b{g.batch}_{g.in_hw[0]}x{g.in_hw[1]}_k{g.kernel_hw[0]}x{g.kernel_hw[1]}_"
             f"{g.cin}-{g.cout}_s{g.strides[0]}x{g.strides[1]}_{g.dtype}")
+
+
+def levels_key(geos: tuple[Geometry, ...]) -> str:
+    """'levels_b1_40x128+20x64_k3x3_256-256_s1x1_bfloat16': one kernel over several inputs
+    (conv_impl.conv_levels_planned), as cache and record name its weight-gradient choice."""
+    g = geos[0]
+    sizes = "+".join(f"{x.in_hw[0]}x{x.in_hw[1]}" for x in geos)
+    return (f"levels_b{g.batch}_{sizes}_k{g.kernel_hw[0]}x{g.kernel_hw[1]}_{g.cin}-{g.cout}_"
+            f"s{g.strides[0]}x{g.strides[1]}_{g.dtype}")
 
 
 # Raised whenever a form's code changes its speed, so that cached timings of the old code are
@@ -114,28 +129,66 @@ def _pass_fn(pass_: str, form: str, g: Geometry, pads) -> Callable:
     return lambda x, w, gy: conv_impl.weight_grad_form(form, x, w, gy, *args)
 
 
-def time_pass(pass_: str, form: str, g: Geometry, reps: int = REPS) -> float:
-    """Seconds of one pass of geometry `g` in `form`: best of `reps` runs after a warm-up,
-    compiled alone with the compiler options of a train step in `g.dtype`."""
+def _inputs(g: Geometry, rng: np.random.Generator):
     dtype = jnp.dtype(g.dtype)
-    pads = conv_impl.normalize_padding("SAME", g.in_hw, g.kernel_hw, g.strides, (1, 1))
-    rng = np.random.default_rng(16)
-    # The planner is called while the model's program is traced: run this program eagerly,
-    # outside that trace.
+    x = jnp.asarray(rng.standard_normal((g.batch, *g.in_hw, g.cin), np.float32), dtype)
+    gy = jnp.asarray(rng.standard_normal((g.batch, *g.out_hw, g.cout), np.float32), dtype)
+    return x, gy
+
+
+def _best_seconds(fn: Callable, args: tuple, dtype: str, reps: int) -> float:
+    """Best of `reps` runs of jit(fn)(*args) after a warm-up, compiled with the compiler
+    options of a train step in `dtype`. The planner is called while the model's program is
+    traced: this program runs eagerly, outside that trace."""
     with jax.ensure_compile_time_eval():
-        x = jnp.asarray(rng.standard_normal((g.batch, *g.in_hw, g.cin), np.float32), dtype)
-        w = jnp.asarray(rng.standard_normal((*g.kernel_hw, g.cin, g.cout), np.float32), dtype)
-        gy = jnp.asarray(rng.standard_normal((g.batch, *g.out_hw, g.cout), np.float32), dtype)
-        fn = jax.jit(_pass_fn(pass_, form, g, pads),
-                     compiler_options=compiler_options(dtype=g.dtype))
-        compiled = fn.lower(x, w, gy).compile()
-        jax.block_until_ready(compiled(x, w, gy))
+        compiled = jax.jit(fn, compiler_options=compiler_options(dtype=dtype)).lower(
+            *args).compile()
+        jax.block_until_ready(compiled(*args))
         best = float("inf")
         for _ in range(reps):
             t0 = time.perf_counter()
-            jax.block_until_ready(compiled(x, w, gy))
+            jax.block_until_ready(compiled(*args))
             best = min(best, time.perf_counter() - t0)
     return best
+
+
+def time_pass(pass_: str, form: str, g: Geometry, reps: int = REPS) -> float:
+    """Seconds of one pass of geometry `g` in `form`: best of `reps` runs after a warm-up,
+    compiled alone with the compiler options of a train step in `g.dtype`."""
+    pads = conv_impl.normalize_padding("SAME", g.in_hw, g.kernel_hw, g.strides, (1, 1))
+    rng = np.random.default_rng(16)
+    with jax.ensure_compile_time_eval():
+        x, gy = _inputs(g, rng)
+        w = jnp.asarray(rng.standard_normal((*g.kernel_hw, g.cin, g.cout), np.float32),
+                        jnp.dtype(g.dtype))
+    return _best_seconds(_pass_fn(pass_, form, g, pads), (x, w, gy), g.dtype, reps)
+
+
+def time_level_dw(form: str, geos: tuple[Geometry, ...], plans: tuple[Plan, ...],
+                  reps: int = REPS) -> float:
+    """Seconds of one kernel's layer over the inputs `geos`, forward and both gradients,
+    every input's passes as `plans` say and the weight gradient over all of them in `form`
+    (conv_impl.LEVEL_DW_FORMS). The whole layer rather than the weight gradient alone: what
+    it costs depends on the passes it runs beside (float32 over P3-P7 at 320x1024, 256
+    channels, Zen 5: "wino" alone 0.79x "each", the layer with it 1.43x)."""
+    rng = np.random.default_rng(16)
+    g0 = geos[0]
+    with jax.ensure_compile_time_eval():
+        xs, gys = zip(*[_inputs(g, rng) for g in geos], strict=True)
+        w = jnp.asarray(rng.standard_normal((*g0.kernel_hw, g0.cin, g0.cout), np.float32),
+                        jnp.dtype(g0.dtype))
+    by_geometry = dict(zip(geos, plans, strict=True))
+
+    def layer(w, xs, gys):
+        def loss(w, xs):
+            ys = conv_impl.conv_levels_planned(
+                xs, w, g0.strides, "SAME", dimension_numbers=conv_impl.DIMS,
+                planner=by_geometry.__getitem__, level_dw=lambda _: form)
+            return sum(jnp.vdot(y.astype(jnp.float32), gy.astype(jnp.float32))
+                       for y, gy in zip(ys, gys, strict=True))
+        return jax.grad(loss, argnums=(0, 1))(w, xs)
+
+    return _best_seconds(layer, (w, list(xs), list(gys)), g0.dtype, reps)
 
 
 class Tuner:
@@ -143,12 +196,15 @@ class Tuner:
 
     def __init__(self, cache_dir: Path | None = None, budget_s: float | None = None,
                  rule: Callable[[Geometry], Plan] = conv_impl.measured_plan,
-                 timer: Callable[[str, str, Geometry], float] = time_pass):
+                 timer: Callable[[str, str, Geometry], float] = time_pass,
+                 level_timer: Callable[..., float] = time_level_dw):
         self.cache_dir = cache_dir
         self.budget_s = budget_s
-        self.rule, self.timer = rule, timer
-        self.recorded: dict[str, Plan] = {}
-        self.chosen: dict[str, dict[str, Any]] = {}  # key -> {"plan", "source", ("ms")}
+        self.rule, self.timer, self.level_timer = rule, timer, level_timer
+        # geometry_key -> Plan, levels_key -> a LEVEL_DW_FORMS name
+        self.recorded: dict[str, Plan | str] = {}
+        # key -> {"plan" (or "level_dw"), "source", ("ms")}
+        self.chosen: dict[str, dict[str, Any]] = {}
         self.spent_s = 0.0
         self._cache: dict[str, dict] | None = None
 
@@ -198,6 +254,39 @@ class Tuner:
                             **({"ms": ms} if ms else {})}
         return plan
 
+    def level_dw(self, geos: tuple[Geometry, ...]) -> str:
+        """How the weight gradient of one 3x3 stride-1 kernel over the inputs `geos` (a
+        head's layer over the pyramid levels) runs: "wino" (one Winograd weight gradient
+        over all of them) or "each" (every input's own plan, summed), timed against each
+        other (`time_level_dw`: the layer's forward and both gradients) as the passes of
+        one geometry are; the rule ("each") where tuning is off or its budget spent."""
+        key = levels_key(geos)
+        if key in self.chosen:
+            return self.chosen[key]["level_dw"]
+        if key in self.recorded:
+            return self._choose_level(key, str(self.recorded[key]), "recorded")
+        if not tuning_enabled():
+            return self._choose_level(key, "each", "rule")
+        if jax.process_count() > 1:
+            return self._choose_level(key, "each", "rule (several processes)")
+        cached = self._read_cache().get(key)
+        if cached is not None:
+            return self._choose_level(key, cached["level_dw"], "cache", cached.get("ms"))
+        plans = tuple(self.plan(g) for g in geos)  # "each" runs these: timed first
+        if self.spent_s >= self.budget:
+            return self._choose_level(key, "each", "rule (tuning budget spent)")
+        t0 = time.perf_counter()
+        ms = {f: round(1e3 * self.level_timer(f, geos, plans), 4)
+              for f in conv_impl.LEVEL_DW_FORMS}
+        self.spent_s += time.perf_counter() - t0
+        best = min(ms, key=ms.get)
+        self._write_cache(key, {"level_dw": best, "ms": ms})
+        return self._choose_level(key, best, "tuned", ms)
+
+    def _choose_level(self, key: str, form: str, source: str, ms: dict | None = None) -> str:
+        self.chosen[key] = {"level_dw": form, "source": source, **({"ms": ms} if ms else {})}
+        return form
+
     # ------------------------------------------------------------------ cache and record
     def _read_cache(self) -> dict[str, dict]:
         if self._cache is None:
@@ -231,7 +320,8 @@ class Tuner:
         if path.is_dir():
             path = path / RECORD_FILE
         plans = _read_plans(path)
-        self.recorded.update({k: Plan(*v["plan"]) for k, v in plans.items()})
+        self.recorded.update({k: v["level_dw"] if "level_dw" in v else Plan(*v["plan"])
+                              for k, v in plans.items()})
         for k in plans:  # the record wins over what this process chose before
             self.chosen.pop(k, None)
         return len(plans)
@@ -242,8 +332,9 @@ class Tuner:
         path = Path(path)
         if path.is_dir():
             path = path / RECORD_FILE
-        plans = {**{k: {"plan": list(v), "source": "recorded"} for k, v in
-                    self.recorded.items()}, **self.chosen}
+        plans = {**{k: {**({"level_dw": v} if isinstance(v, str) else {"plan": list(v)}),
+                        "source": "recorded"} for k, v in self.recorded.items()},
+                 **self.chosen}
         if not plans:
             return None
         return atomic_write_text(path, json.dumps(
@@ -252,12 +343,18 @@ class Tuner:
 
     def summary(self) -> str:
         """One line: how the plans of this run were chosen, and the tuning time."""
-        counts: dict[str, int] = {}
-        for v in self.chosen.values():
-            counts[v["source"]] = counts.get(v["source"], 0) + 1
-        parts = ", ".join(f"{n} {src}" for src, n in sorted(counts.items()))
-        return (f"conv_impl=auto: {len(self.chosen)} convolution shapes ({parts}); "
-                f"{self.spent_s:.1f} s of tuning (cache {self.cache_path})")
+        text = []
+        for what, kind in (("convolution shapes", "plan"),
+                           ("shared-kernel weight gradients", "level_dw")):
+            counts: dict[str, int] = {}
+            for v in self.chosen.values():
+                if kind in v:
+                    counts[v["source"]] = counts.get(v["source"], 0) + 1
+            if counts or kind == "plan":
+                parts = ", ".join(f"{n} {src}" for src, n in sorted(counts.items()))
+                text.append(f"{sum(counts.values())} {what} ({parts})")
+        return (f"conv_impl=auto: {'; '.join(text)}; {self.spent_s:.1f} s of tuning "
+                f"(cache {self.cache_path})")
 
 
 def _read_plans(path: Path) -> dict[str, dict]:
@@ -270,6 +367,10 @@ def _read_plans(path: Path) -> dict[str, dict]:
         return {}
     ok = {}
     for key, v in plans.items():
+        if (key.startswith("levels_") and isinstance(v, dict)
+                and v.get("level_dw") in conv_impl.LEVEL_DW_FORMS):
+            ok[key] = v
+            continue
         plan = v.get("plan") if isinstance(v, dict) else None
         if (isinstance(plan, list) and len(plan) in (3, 4) and plan[0] in PASS_FORMS
                 and plan[1] in PASS_FORMS and plan[2] in DW_FORMS):
@@ -284,8 +385,14 @@ def tuned_plan(g: Geometry) -> Plan:
     return TUNER.plan(g)
 
 
+def tuned_level_dw(geos: tuple[Geometry, ...]) -> str:
+    return TUNER.level_dw(geos)
+
+
 conv_general_dilated_tuned = functools.partial(conv_impl.conv_general_dilated_planned,
                                                planner=tuned_plan, name="auto")
+conv_levels_tuned = functools.partial(conv_impl.conv_levels_planned, planner=tuned_plan,
+                                      level_dw=tuned_level_dw, name="auto")
 
 
 def conv_general_dilated_for(impl: str) -> conv_impl.ConvGeneralDilated:
@@ -294,3 +401,12 @@ def conv_general_dilated_for(impl: str) -> conv_impl.ConvGeneralDilated:
     if conv_impl.resolve_conv_impl(impl) == "tuned":
         return conv_general_dilated_tuned
     return conv_impl.conv_general_dilated_for(impl)
+
+
+def conv_levels_for(impl: str) -> Callable[..., list[jax.Array]] | None:
+    """One kernel over several inputs (conv_impl.conv_levels_planned) for `model.conv_impl`:
+    "auto" on CPU the tuned forms and weight-gradient choice; None for the others (the
+    inputs then run one by one, as `conv_general_dilated_for(impl)`)."""
+    if conv_impl.resolve_conv_impl(impl) == "tuned":
+        return conv_levels_tuned
+    return None

@@ -108,25 +108,26 @@ class DistinaNet(nn.Module):
                 log_scale_init=log_scale_init, output_scale=cfg.distance_output_scale,
                 name="distance", remat=remat_heads,
             )
-        cls, box, dist, log_scale = [], [], [], []
-        for key in pyramid:  # heads share weights across levels
-            p = pyramid[key]
-            cls.append(cls_head(p))
-            reg = box_head(p)
-            box.append(reg[..., :4])
-            d = s = None
-            if cfg.variant == "bboxext":
-                d = reg[..., 4]
-                s = reg[..., 5] if uncertain else None
-            elif dist_head is not None:
-                if cfg.distance_position == "row":
-                    p = RowEmbedding(p.shape[-1], 2 ** int(key[1:]), dtype=dtype,
-                                     name=f"distance_position_{key}")(p, images.shape[1])
-                d = dist_head(p, train)
-                if uncertain:
-                    d, s = d
-            if d is None:
+        keys = list(pyramid)
+        levels = [pyramid[k] for k in keys]
+        # Each head sees every level at once (heads.py): shared weights, one call.
+        cls = cls_head(levels)
+        regs = box_head(levels)
+        box = [reg[..., :4] for reg in regs]
+        outs: list = [None] * len(keys)  # per level: distance, log-scale or None
+        if cfg.variant == "bboxext":
+            outs = [(reg[..., 4], reg[..., 5] if uncertain else None) for reg in regs]
+        elif dist_head is not None:
+            if cfg.distance_position == "row":
+                levels = [RowEmbedding(p.shape[-1], 2 ** int(k[1:]), dtype=dtype,
+                                       name=f"distance_position_{k}")(p, images.shape[1])
+                          for k, p in zip(keys, levels, strict=True)]
+            outs = [d if uncertain else (d, None) for d in dist_head(levels, train)]
+        dist, log_scale = [], []
+        for key, out in zip(keys, outs, strict=True):
+            if out is None:
                 continue
+            d, s = out
             d = d.astype(jnp.float32)
             if cfg.distance_level_factor != 1.0:  # the paper's program stays as it was
                 lf = cfg.distance_level_factor ** (cfg.levels[0] - int(key[1:]))

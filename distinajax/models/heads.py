@@ -1,12 +1,16 @@
 """Detection heads. Each is applied to every pyramid level with the same weights.
 
 Every head maps one level's features [B, H, W, C] to per-anchor outputs [B, H*W*A, D],
-ordered row-major over positions, then the A anchors: the PyTorch reference's order.
+ordered row-major over positions, then the A anchors: the PyTorch reference's order. Given
+the list of levels, a head returns the list of their outputs, each as the call on that level
+alone gives: the convolutions then see every level at once, so that a layer's weight
+gradient over the levels can run as one (layers.Conv, conv_impl=auto).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import flax.linen as nn
@@ -18,10 +22,17 @@ from distinajax.models.layers import conv, kaiming_fan_out, norm
 zeros = nn.initializers.zeros
 
 
-def _flatten(x: jax.Array, per_anchor: int) -> jax.Array:
-    """[B, H, W, A * D] -> [B, H * W * A, D] (float32 for losses)."""
-    b, h, w, _ = x.shape
-    return x.reshape(b, -1, per_anchor).astype(jnp.float32)
+Levels = jax.Array | list[jax.Array]  # one level's features, or every level's
+
+
+def _each(f: Callable[[jax.Array], Any], x: Levels) -> Any:
+    """f on one level, or on each of a list of levels."""
+    return [f(v) for v in x] if isinstance(x, (list, tuple)) else f(x)
+
+
+def _flatten(x: Levels, per_anchor: int) -> Levels:
+    """[B, H, W, A * D] -> [B, H * W * A, D] (float32 for losses), per level."""
+    return _each(lambda v: v.reshape(v.shape[0], -1, per_anchor).astype(jnp.float32), x)
 
 
 class ConvTrunk(nn.Module):
@@ -33,10 +44,10 @@ class ConvTrunk(nn.Module):
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: Levels) -> Levels:
         for i in range(self.depth):
-            x = nn.relu(conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype,
-                             conv_impl=self.conv_impl)(x))
+            x = _each(nn.relu, conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype,
+                                    conv_impl=self.conv_impl)(x))
         return x
 
 
@@ -52,7 +63,7 @@ class ClassificationHead(nn.Module):
     conv_impl: str = "xla"  # which convolution (models/conv_impl.py)
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: Levels) -> Levels:
         x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
         bias = -math.log((1.0 - self.prior_prob) / self.prior_prob)
         x = conv(
@@ -77,7 +88,7 @@ class RegressionHead(nn.Module):
     log_scale_init: float = 0.0  # bias of the sixth channel (outputs == 6)
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: Levels) -> Levels:
         x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
         bias = jnp.zeros((self.outputs,), jnp.float32)
         if self.outputs >= 5:  # the fifth channel of every anchor is the distance
@@ -119,23 +130,24 @@ class _DistanceOutput(nn.Module):
     output_scale: float = 1.0
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> DistanceOut:
+    def __call__(self, x: Levels) -> DistanceOut | list[DistanceOut]:
         d = conv(
             self.num_anchors, 3, name="output", dtype=self.dtype,
             kernel_init=nn.initializers.normal(0.01),
             bias_init=nn.initializers.constant(self.bias_init / self.output_scale),
             conv_impl=self.conv_impl,
         )(x)
-        d = _flatten(d, 1)[..., 0]
+        d = _each(lambda v: _flatten(v, 1)[..., 0], d)
         if self.output_scale != 1.0:  # the paper's program stays exactly as it was
-            d = d * self.output_scale
+            d = _each(lambda v: v * self.output_scale, d)
         if self.log_scale_init is None:
             return d
         s = conv(
             self.num_anchors, 3, name="log_scale", dtype=self.dtype, kernel_init=zeros,
             bias_init=nn.initializers.constant(self.log_scale_init), conv_impl=self.conv_impl,
         )(x)
-        return d, _flatten(s, 1)[..., 0]
+        s = _each(lambda v: _flatten(v, 1)[..., 0], s)
+        return list(zip(d, s, strict=True)) if isinstance(d, list) else (d, s)
 
 
 class BaseConvDistanceHead(nn.Module):
@@ -151,7 +163,7 @@ class BaseConvDistanceHead(nn.Module):
     output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
+    def __call__(self, x: Levels, train: bool = False) -> DistanceOut | list[DistanceOut]:
         x = ConvTrunk(self.depth, self.channels, self.dtype, self.conv_impl, name="trunk")(x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
                                self.log_scale_init, self.output_scale, name="head")(x)
@@ -173,14 +185,17 @@ class BottleneckDistanceHead(nn.Module):
     output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
-        x = nn.relu(conv(128, 1, name="reduce", dtype=self.dtype, conv_impl=self.conv_impl)(x))
+    def __call__(self, x: Levels, train: bool = False) -> DistanceOut | list[DistanceOut]:
+        x = _each(nn.relu, conv(128, 1, name="reduce", dtype=self.dtype,
+                                conv_impl=self.conv_impl)(x))
         for i in range(3):
             x = conv(self.channels, 3, bias=False, name=f"conv{i + 1}", dtype=self.dtype,
                      conv_impl=self.conv_impl)(x)
-            x = norm(self.norm_kind, train, name=f"bn{i + 1}", channels=self.channels,
-                     dtype=self.dtype)(x)
-            x = nn.relu(x)
+            # one norm module over the levels in turn: a BatchNorm's statistics per level,
+            # its running averages updated level after level, as per-level calls do
+            bn = norm(self.norm_kind, train, name=f"bn{i + 1}", channels=self.channels,
+                      dtype=self.dtype)
+            x = _each(lambda v, bn=bn: nn.relu(bn(v)), x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
                                self.log_scale_init, self.output_scale, name="head")(x)
 
@@ -224,11 +239,11 @@ class CBAMDistanceHead(nn.Module):
     output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
+    def __call__(self, x: Levels, train: bool = False) -> DistanceOut | list[DistanceOut]:
         for i in range(self.depth):
             x = conv(self.channels, 3, name=f"conv{i + 1}", dtype=self.dtype,
                      conv_impl=self.conv_impl)(x)
-            x = CBAM(dtype=self.dtype, conv_impl=self.conv_impl, name=f"cbam{i + 1}")(x)
+            x = _each(CBAM(dtype=self.dtype, conv_impl=self.conv_impl, name=f"cbam{i + 1}"), x)
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
                                self.log_scale_init, self.output_scale, name="head")(x)
 
@@ -246,19 +261,25 @@ class DynamicBranchingDistanceHead(nn.Module):
     output_scale: float = 1.0  # _DistanceOutput's: metres per unit of the last conv
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> DistanceOut:
+    def __call__(self, x: Levels, train: bool = False) -> DistanceOut | list[DistanceOut]:
         c = self.channels
-        local = nn.relu(conv(c, 3, name="local1", dtype=self.dtype,
-                             conv_impl=self.conv_impl)(x))
-        local = nn.relu(conv(c, 3, name="local2", dtype=self.dtype,
-                             conv_impl=self.conv_impl)(local))
-        pooled = jnp.mean(x, axis=(1, 2))  # [B, C_in]
-        glob = nn.relu(nn.Dense(128, dtype=self.dtype, name="global_fc1")(pooled))
-        glob = nn.Dense(c, dtype=self.dtype, name="global_fc2")(glob)  # [B, C]
-        gate = nn.softmax(nn.Dense(2, dtype=self.dtype, name="gate")(pooled), axis=-1)
-        mixed = (
-            gate[:, None, None, 0:1] * local + gate[:, None, None, 1:2] * glob[:, None, None, :]
-        )
+        local = _each(nn.relu, conv(c, 3, name="local1", dtype=self.dtype,
+                                    conv_impl=self.conv_impl)(x))
+        local = _each(nn.relu, conv(c, 3, name="local2", dtype=self.dtype,
+                                    conv_impl=self.conv_impl)(local))
+        fc1 = nn.Dense(128, dtype=self.dtype, name="global_fc1")
+        fc2 = nn.Dense(c, dtype=self.dtype, name="global_fc2")
+        gate_fc = nn.Dense(2, dtype=self.dtype, name="gate")
+
+        def mix(x: jax.Array, local: jax.Array) -> jax.Array:
+            pooled = jnp.mean(x, axis=(1, 2))  # [B, C_in]
+            glob = fc2(nn.relu(fc1(pooled)))  # [B, C]
+            gate = nn.softmax(gate_fc(pooled), axis=-1)
+            return (gate[:, None, None, 0:1] * local
+                    + gate[:, None, None, 1:2] * glob[:, None, None, :])
+
+        mixed = ([mix(a, b) for a, b in zip(x, local, strict=True)]
+                 if isinstance(x, (list, tuple)) else mix(x, local))
         return _DistanceOutput(self.num_anchors, self.bias_init, self.dtype, self.conv_impl,
                                self.log_scale_init, self.output_scale, name="head")(mixed)
 

@@ -7,6 +7,7 @@ feature by half a pixel and silently breaks imported torchvision weights.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -14,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from distinajax.models.conv_tuner import conv_general_dilated_for
+from distinajax.models.conv_tuner import conv_general_dilated_for, conv_levels_for
 
 Dtype = Any
 
@@ -28,7 +29,8 @@ def _keep_bias_float32(inputs, kernel, bias, dtype=None):
 
 
 class Conv(nn.Conv):
-    """`nn.Conv` that adds its float32 bias in float32 and returns `dtype`.
+    """`nn.Conv` that adds its float32 bias in float32 and returns `dtype`, and that takes a
+    list of inputs (a head's pyramid levels) to run with the one kernel.
 
     nn.Conv rounds the bias to `dtype` and adds it there, so in a bfloat16 model the bias
     gradient is a bfloat16 sum over every output position. XLA's CPU compiler turns that
@@ -36,14 +38,58 @@ class Conv(nn.Conv):
     layer at P3 (40x128x256) against 0.4 ms for the same sum in float32 (AMD Zen 5). Here the
     sum is rounded to `dtype` once, the bias itself not at all, and the bias gradient sums in
     float32. In float32 nothing changes. Parameters, names and shapes are nn.Conv's.
+
+    A list of inputs [B, H_l, W_l, Cin] gives the list of outputs, each as the call on that
+    input alone would, with the same parameters. With `conv_levels` (conv_impl=auto) the
+    kernel's weight gradient over all of them may run as one (conv_impl.conv_levels_planned).
     """
 
     promote_dtype: Any = _keep_bias_float32
+    # conv_tuner.conv_levels_for(conv_impl): one kernel over several inputs; None: one by one
+    conv_levels: Callable[..., list[jax.Array]] | None = None
 
     @nn.compact
-    def __call__(self, inputs: jax.Array) -> jax.Array:
+    def __call__(self, inputs: jax.Array | Sequence[jax.Array]) -> Any:
+        if isinstance(inputs, (list, tuple)):
+            return self._levels(list(inputs))
         y = super().__call__(inputs)  # float32 where a float32 bias was added
         return y.astype(self.dtype or inputs.dtype)
+
+    def _levels(self, xs: list[jax.Array]) -> list[jax.Array]:
+        """nn.Conv's parameters (same names, shapes and init order) and its 2-D shared-weight
+        convolution, for the forms this project's layers use (explicit padding pairs)."""
+        if not xs:
+            raise ValueError(f"{self.name}: an empty list of inputs")
+        unsupported = (self.mask is not None or self.feature_group_count != 1
+                       or not self.shared_weights or isinstance(self.padding, str)
+                       or self.input_dilation not in (None, 1, (1, 1))
+                       or self.kernel_dilation not in (None, 1, (1, 1)))
+        if unsupported or any(x.ndim != 4 for x in xs):
+            raise ValueError(f"{self.name}: a list of inputs takes 2-D [B, H, W, C] inputs "
+                             "and a plain convolution (explicit padding, no mask, groups or "
+                             "dilation); call it on each input instead")
+        cin = xs[0].shape[-1]
+        kernel = self.param("kernel", self.kernel_init, (*self.kernel_size, cin, self.features),
+                            self.param_dtype)
+        bias = (self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+                if self.use_bias else None)
+        dtype = self.dtype or jnp.result_type(xs[0], kernel)
+        kernel = kernel.astype(dtype)
+        xs = [x.astype(dtype) for x in xs]
+        strides = self.strides or 1
+        strides = tuple(strides) if isinstance(strides, Sequence) else (strides,) * 2
+        pad = self.padding
+        pad = ((pad, pad),) * 2 if isinstance(pad, int) else pad
+        args = (strides, pad)
+        kw = dict(dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=self.precision)
+        if self.conv_levels is not None:
+            ys = self.conv_levels(xs, kernel, *args, **kw)
+        else:
+            run = self.conv_general_dilated or lax.conv_general_dilated
+            ys = [run(x, kernel, *args, **kw) for x in xs]
+        if bias is not None:
+            ys = [y + bias for y in ys]  # float32 bias: float32 sums (see above)
+        return [y.astype(dtype) for y in ys]
 
 
 def conv(
@@ -76,6 +122,7 @@ def conv(
         dtype=dtype,
         param_dtype=jnp.float32,
         conv_general_dilated=conv_general_dilated_for(conv_impl),
+        conv_levels=conv_levels_for(conv_impl),
         name=name,
     )
 

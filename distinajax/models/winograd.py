@@ -143,11 +143,11 @@ def batched(dtype) -> bool:
 
 
 def _products(v: Sequence[jax.Array], u: jax.Array | Sequence[jax.Array], u_contract: int,
-              precision) -> list[jax.Array]:
+              precision, stack: bool | None = None) -> list[jax.Array]:
     """M[ab] = V[ab] @ U[ab] for the 16 positions: v the 16 planes [T, K], u 16 planes (or
     their stack) whose dimension `u_contract` (0, or 1: transposed) holds K -> 16 float32
-    planes, as one batched product or as 16 (`batched`)."""
-    if batched(v[0].dtype):
+    planes, as one batched product or as 16 (`stack`; None: `batched`)."""
+    if batched(v[0].dtype) if stack is None else stack:
         us = u if isinstance(u, jax.Array) else jnp.stack(u)
         m = lax.dot_general(jnp.stack(v), us, (((2,), (u_contract + 1,)), ((0,), (0,))),
                             precision=precision, preferred_element_type=jnp.float32)
@@ -184,19 +184,40 @@ def input_grad(g: jax.Array, w: jax.Array, in_shape: Sequence[int], pads: Pads,
 
 def weight_grad(x: jax.Array, g: jax.Array, pads: Pads, precision=None) -> jax.Array:
     """dL/dW [3, 3, Cin, Cout] (float32) from x [B, H, W, Cin] and g [B, Ho, Wo, Cout]."""
-    b, ho, wo, cout = g.shape
-    th, tw = _tiles(ho), _tiles(wo)
-    cdt = jnp.result_type(x.dtype, g.dtype)
-    vt = _input_tiles(x, pads, (ho, wo), cdt, channel_major=True)  # 16 x [Cin, T]
-    gp = lax.pad(g.astype(jnp.float32), jnp.zeros((), jnp.float32),
-                 ((0, 0, 0), (0, 2 * th - ho, 0), (0, 2 * tw - wo, 0), (0, 0, 0)))
-    gt = gp.reshape(b, th, 2, tw, 2, cout)
+    return weight_grad_levels([x], [g], [pads], precision)
+
+
+def weight_grad_levels(xs: Sequence[jax.Array], gs: Sequence[jax.Array], pads: Sequence[Pads],
+                       precision=None) -> jax.Array:
+    """dL/dW [3, 3, Cin, Cout] (float32) of one kernel applied to several inputs (a head's
+    pyramid levels): the sum of every input's weight gradient, as 16 products over the tiles
+    of all of them ([Cin, sum T] @ [sum T, Cout]) and one kernel transform, rather than 16
+    products and a transform per input and a sum of their results."""
+    cdt = jnp.result_type(xs[0].dtype, gs[0].dtype)
+    vts, dms = [], []
     a = AT.T  # the output transform's transpose, [4, 2]
-    dm = []
-    for r in _combine(a, [gt[:, :, p] for p in range(2)]):  # [B, th, tw, 2, Cout]
-        dm += [t.reshape(b * th * tw, cout).astype(cdt)
-               for t in _combine(a, [r[:, :, :, q] for q in range(2)])]
-    planes = _products(vt, dm, 0, precision)  # 16 x [Cin, Cout]
+    for x, g, pad in zip(xs, gs, pads, strict=True):
+        b, ho, wo, cout = g.shape
+        th, tw = _tiles(ho), _tiles(wo)
+        vts.append(_input_tiles(x, pad, (ho, wo), cdt, channel_major=True))  # 16 x [Cin, T]
+        gp = lax.pad(g.astype(jnp.float32), jnp.zeros((), jnp.float32),
+                     ((0, 0, 0), (0, 2 * th - ho, 0), (0, 2 * tw - wo, 0), (0, 0, 0)))
+        gt = gp.reshape(b, th, 2, tw, 2, cout)
+        dm = []
+        for r in _combine(a, [gt[:, :, p] for p in range(2)]):  # [B, th, tw, 2, Cout]
+            dm += [t.reshape(b * th * tw, cout).astype(cdt)
+                   for t in _combine(a, [r[:, :, :, q] for q in range(2)])]
+        dms.append(dm)
+    vt = [_concat([v[k] for v in vts], 1) for k in range(16)]
+    dm = [_concat([d[k] for d in dms], 0) for k in range(16)]
+    # Over several inputs the planes are concatenations already: stacking them as well (a
+    # second copy) cost float32 more than the batched product saves (a head layer at
+    # 320x1024 over P3-P7, forward and both gradients: 97.0 against 62.5 ms, Zen 5).
+    planes = _products(vt, dm, 0, precision, stack=None if len(xs) == 1 else False)
     dw = [jnp.stack(_combine(G.T, r))  # [3, Cin, Cout]
           for r in _combine_planes(G.T, planes)]
     return jnp.stack(dw)
+
+
+def _concat(parts: list[jax.Array], axis: int) -> jax.Array:
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis)
