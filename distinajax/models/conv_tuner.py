@@ -168,9 +168,10 @@ def time_level_dw(form: str, geos: tuple[Geometry, ...], plans: tuple[Plan, ...]
                   reps: int = REPS) -> float:
     """Seconds of one kernel's layer over the inputs `geos`, forward and both gradients,
     every input's passes as `plans` say and the weight gradient over all of them in `form`
-    (conv_impl.LEVEL_DW_FORMS). The whole layer rather than the weight gradient alone: what
-    it costs depends on the passes it runs beside (float32 over P3-P7 at 320x1024, 256
-    channels, Zen 5: "wino" alone 0.79x "each", the layer with it 1.43x)."""
+    (conv_impl.LEVEL_DW_FORMS). The whole layer rather than the weight gradient alone, which
+    misled: float32 over P3-P7 at 320x1024, 256 channels (Zen 5), "wino" alone took 0.79x
+    "each" where the layer with it took 1.43x (a stacking copy of its concatenated planes,
+    since left out, that XLA placed beside the layer's other passes)."""
     rng = np.random.default_rng(16)
     g0 = geos[0]
     with jax.ensure_compile_time_eval():
@@ -264,7 +265,7 @@ class Tuner:
         if key in self.chosen:
             return self.chosen[key]["level_dw"]
         if key in self.recorded:
-            return self._choose_level(key, str(self.recorded[key]), "recorded")
+            return self._choose_level(key, self.recorded[key], "recorded")
         if not tuning_enabled():
             return self._choose_level(key, "each", "rule")
         if jax.process_count() > 1:

@@ -137,7 +137,7 @@ class _DistanceOutput(nn.Module):
             bias_init=nn.initializers.constant(self.bias_init / self.output_scale),
             conv_impl=self.conv_impl,
         )(x)
-        d = _each(lambda v: _flatten(v, 1)[..., 0], d)
+        d = _each(lambda v: v[..., 0], _flatten(d, 1))
         if self.output_scale != 1.0:  # the paper's program stays exactly as it was
             d = _each(lambda v: v * self.output_scale, d)
         if self.log_scale_init is None:
@@ -146,7 +146,7 @@ class _DistanceOutput(nn.Module):
             self.num_anchors, 3, name="log_scale", dtype=self.dtype, kernel_init=zeros,
             bias_init=nn.initializers.constant(self.log_scale_init), conv_impl=self.conv_impl,
         )(x)
-        s = _each(lambda v: _flatten(v, 1)[..., 0], s)
+        s = _each(lambda v: v[..., 0], _flatten(s, 1))
         return list(zip(d, s, strict=True)) if isinstance(d, list) else (d, s)
 
 
