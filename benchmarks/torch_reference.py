@@ -10,6 +10,9 @@ train   one step: forward, IoU matching of the anchors to a few boxes, focal + s
 infer   eval-mode forward, top-1000 decode and class-wise batched NMS on the same tensors
 layers  (--layers-from JSON) each convolution shape of a `bench_model.py --layers` file
         alone: forward, input gradient, weight gradient
+stages  (--train-stages) the train step cut after the backbone, the FPN and the heads
+        (forward and backward of a mean-square loss on that stage's outputs), beside the
+        whole step, in turns: benchmarks/bench_stages.py's other side
 
 Median of --runs after --warmup, at torch.set_num_threads(--threads, default: all CPUs: what
 XLA's CPU client uses); --omp-wait-policy sets OpenMP's waiting (see its help). --device cuda
@@ -277,6 +280,39 @@ def timed(fn, runs, warmup, sync=lambda: None):
     return ts
 
 
+def train_stages(model, image, train_step, autocast, rounds: int,
+                 sync=lambda: None) -> dict[str, list]:
+    """Seconds per call of each stage program, `rounds` each after two warm-up calls, in
+    turns (a, b, c, d, d, c, b, a, ...): backbone, + FPN, + heads (each the forward and
+    backward of the mean square of that stage's outputs) and the whole `train_step`."""
+
+    def cut(forward):
+        def run():
+            model.train()
+            model.zero_grad(set_to_none=True)
+            with autocast():
+                outs = forward()
+            sum((o.float() ** 2).mean() for o in outs).backward()
+        return run
+
+    stages = {"backbone": cut(lambda: model.backbone(image)),
+              "+ FPN": cut(lambda: model.fpn(*model.backbone(image))),
+              "+ heads": cut(lambda: model(image)), "train step": train_step}
+    for fn in stages.values():
+        fn()
+        fn()
+    sync()
+    names = list(stages)
+    out: dict[str, list] = {n: [] for n in names}
+    for r in range(rounds):
+        for n in names if r % 2 == 0 else names[::-1]:
+            t0 = time.perf_counter()
+            stages[n]()
+            sync()
+            out[n].append(time.perf_counter() - t0)
+    return out
+
+
 def time_layers(spec: dict, runs: int, warmup: int, channels_last: bool, torch) -> list[dict]:
     """Every convolution shape of one `bench_model.py --layers` group, in PyTorch: forward,
     input gradient and weight gradient (what autograd's convolution backward runs), in the
@@ -361,6 +397,8 @@ def main() -> None:
     p.add_argument("--parts", action="store_true",
                    help="also time the inference stages as benchmarks/profile_inference.py")
     p.add_argument("--parts-only", action="store_true", help="--parts, and nothing else")
+    p.add_argument("--train-stages", action="store_true",
+                   help="only the train step's stages (train_stages), --runs each")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--candidates", type=int, default=300,
                    help="(anchor, class) scores per image above the threshold, about (0: "
@@ -455,6 +493,16 @@ def main() -> None:
                             out.append((bx[keep][kept], dist[i][a_idx][keep][kept]))
                     return out
 
+                if args.train_stages:
+                    st = train_stages(model, batch["image"], train_step, autocast, args.runs,
+                                      sync)
+                    rows.append({"depth": depth, "canvas": cv, "batch": bsz,
+                                 "dtype": args.dtype, "channels_last": args.channels_last,
+                                 "threads": threads, "train_stages_s": st})
+                    print(f"torch ResNet-{depth} {cv} batch {bsz} stages, ms:",
+                          {n: round(1e3 * statistics.median(v), 1) for n, v in st.items()},
+                          flush=True)
+                    continue
                 parts = {}
                 if args.parts or args.parts_only:
                     model.eval()

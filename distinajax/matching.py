@@ -18,6 +18,19 @@ IGNORE = -2
 DONTCARE_IOF_THRESHOLD = 0.5
 
 
+def first_max(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """x [N, M] -> (its maximum over M [N], the first column holding it [N] int32):
+    jnp.max and jnp.argmax over the last axis for arrays without NaN, as two plain
+    reductions. XLA's CPU code for the argmax (a reduction over value and index pairs) took
+    8.2 ms for the IoUs of one 320x1024 image (61416 anchors, 32 boxes) against 1.6 for
+    this. M = 0 gives (-1, 0): no box, background."""
+    if x.shape[-1] == 0:
+        return jnp.full(x.shape[:-1], -1.0, x.dtype), jnp.zeros(x.shape[:-1], jnp.int32)
+    best = jnp.max(x, axis=-1)
+    cols = jnp.arange(x.shape[-1], dtype=jnp.int32)
+    return best, jnp.min(jnp.where(x == best[..., None], cols, x.shape[-1]), axis=-1)
+
+
 class Matcher:
     """IoU >= fg_iou: positive; < bg_iou: background; between: ignored.
 
@@ -59,9 +72,7 @@ class Matcher:
         ignore_boxes [D, 4], ignore_valid [D] -> matches [A] int32."""
         iou = pairwise_iou(anchors, gt_boxes)  # [A, M]
         iou = jnp.where(gt_valid[None, :], iou, -1.0)
-        best = jnp.max(iou, axis=1) if iou.shape[1] else jnp.full(iou.shape[:1], -1.0)
-        idx = jnp.argmax(iou, axis=1).astype(jnp.int32) if iou.shape[1] else jnp.zeros(
-            iou.shape[:1], jnp.int32)
+        best, idx = first_max(iou)
         matches = jnp.where(
             best >= self.fg_iou, idx,
             jnp.where(best < self.bg_iou, BACKGROUND, IGNORE),

@@ -285,3 +285,41 @@ def test_bench_forms_replaces_only_the_dropped_forms_by_the_next_fastest(tmp_pat
                                                             "dw wino -> gcol"]}
     strided = g._replace(strides=(2, 2))  # no wino timed: nothing changes
     assert without.plan(strided) == tuner.plan(strided)
+
+
+def test_bench_stages_cuts_the_step_after_each_stage():
+    """bench_stages.py: the backbone cut's gradient reaches the backbone and nothing after it,
+    the FPN cut the FPN too, the heads cut the heads; the table's stages are differences."""
+    import jax
+    import numpy as np
+
+    sys.path.insert(0, str(HERE.parent / "benchmarks"))
+    try:
+        mod = _module("bench_stages")
+        bm = mod.bm
+        cfg = bm.config_lib.replace(bm.config_lib.load_preset("tiny"),
+                                    data={"canvas": (64, 128)}, train={"batch_size": 1})
+        batch = jax.device_put(bm.synthetic_batch(cfg, 1))
+        step = bm.Setup(cfg, "xla", batch, False, 0)
+        grads = {s: mod.Cut(step, cfg, s, None).train_once() for s in mod.STAGES[:-1]}
+    finally:
+        sys.path.remove(str(HERE.parent / "benchmarks"))
+
+    def reached(g, part):
+        return any(np.any(np.asarray(v) != 0) for v in jax.tree.leaves(g[part]))
+
+    heads = [k for k in grads["+ heads"] if k not in ("backbone", "fpn")]
+    assert heads and reached(grads["+ heads"], "backbone")
+    assert reached(grads["backbone"], "backbone") and not reached(grads["backbone"], "fpn")
+    assert not any(reached(grads["backbone"], h) or reached(grads["+ FPN"], h) for h in heads)
+    assert reached(grads["+ FPN"], "fpn") and reached(grads["+ heads"], "fpn")
+    # (the box head's output layer starts at zero, so a mean square of it has no gradient)
+    assert reached(grads["+ heads"], "classification")
+    times = {"backbone": [0.1, 0.1], "+ FPN": [0.15, 0.15], "+ heads": [0.4, 0.4],
+             "train step": [0.5, 0.5]}
+    torch_times = {k: [v[0] / 2] for k, v in times.items()}
+    rows = mod.table(times, torch_times).splitlines()
+    assert rows[2] == "| backbone | 100.0 | 50.0 | +50.0 | 2.00x |"
+    assert rows[4].startswith("| heads | 250.0 | 125.0 |")
+    assert rows[-1] == "| train step | 500.0 | 250.0 | +250.0 | 2.00x |"
+    assert rows[1].count("---") == rows[0].count("|") - 1

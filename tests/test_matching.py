@@ -9,7 +9,13 @@ import pytest
 
 from distinajax.boxes import BoxCoder
 from distinajax.config import AnchorConfig, ConfigError
-from distinajax.matching import BACKGROUND, IGNORE, Matcher, assign_targets
+from distinajax.matching import (
+    BACKGROUND,
+    IGNORE,
+    Matcher,
+    assign_targets,
+    first_max,
+)
 
 GT = [0.0, 0.0, 10.0, 10.0]
 
@@ -158,6 +164,22 @@ def test_bad_thresholds_raise() -> None:
         Matcher(fg_iou=0.3, bg_iou=0.4)
     with pytest.raises(ValueError):
         Matcher(fg_iou=0.5, bg_iou=0.0)
+
+
+@pytest.mark.parametrize("cols", [1, 2, 7])
+def test_first_max_is_max_and_argmax(cols: int) -> None:
+    # Values on a coarse grid, so that ties between columns are common.
+    x = np.random.default_rng(cols).integers(0, 4, (300, cols)).astype(np.float32) / 4
+    x[:5] = -1.0  # rows of padded columns only: every column ties
+    best, idx = jax.jit(first_max)(jnp.asarray(x))
+    assert idx.dtype == jnp.int32
+    np.testing.assert_array_equal(best, x.max(1))
+    np.testing.assert_array_equal(idx, x.argmax(1))  # numpy's argmax: the first maximum
+    if cols > 1:
+        assert np.any((x == x.max(1, keepdims=True)).sum(1) > 1)  # ties occurred
+    best0, idx0 = first_max(jnp.zeros((4, 0)))
+    np.testing.assert_array_equal(best0, -1.0)
+    np.testing.assert_array_equal(idx0, 0)
 
 
 # ------------------------------------------------- vmapped == per-image loop == numpy reference

@@ -14,8 +14,8 @@ same numbers to float32 round-off (tests/test_conv_impl.py).
 A head's 3x3 layer runs one kernel over every pyramid level (conv_impl.conv_levels_planned);
 its weight gradient, a sum over the levels, is either each level's own form summed or one
 Winograd weight gradient over all levels' tiles (`level_dw`, "each" / "wino"), timed as the
-whole layer (forward and both gradients) and cached and recorded beside the plans under a
-`levels_...` key (tests/test_conv_levels.py).
+whole layer's gradients (its forward is the same either way) and cached and recorded beside
+the plans under a `levels_...` key (tests/test_conv_levels.py).
 
     cache    ~/.cache/distinajax/conv_plans/<key>.json ($DISTINAJAX_CONV_CACHE), key: the
              CPU (model, family, vector flags) and the jax version: a changed CPU tunes again
@@ -166,8 +166,9 @@ def time_pass(pass_: str, form: str, g: Geometry, reps: int = REPS) -> float:
 
 def time_level_dw(form: str, geos: tuple[Geometry, ...], plans: tuple[Plan, ...],
                   reps: int = REPS) -> float:
-    """Seconds of one kernel's layer over the inputs `geos`, forward and both gradients,
-    every input's passes as `plans` say and the weight gradient over all of them in `form`
+    """Seconds of one kernel's layer over the inputs `geos`, both gradients (the loss is
+    linear in the outputs, so XLA drops the forward, the same in either form), every input's
+    passes as `plans` say and the weight gradient over all of them in `form`
     (conv_impl.LEVEL_DW_FORMS). The whole layer rather than the weight gradient alone, which
     misled: float32 over P3-P7 at 320x1024, 256 channels (Zen 5), "wino" alone took 0.79x
     "each" where the layer with it took 1.43x (a stacking copy of its concatenated planes,
@@ -259,7 +260,7 @@ class Tuner:
         """How the weight gradient of one 3x3 stride-1 kernel over the inputs `geos` (a
         head's layer over the pyramid levels) runs: "wino" (one Winograd weight gradient
         over all of them) or "each" (every input's own plan, summed), timed against each
-        other (`time_level_dw`: the layer's forward and both gradients) as the passes of
+        other (`time_level_dw`: the layer's gradients) as the passes of
         one geometry are; the rule ("each") where tuning is off or its budget spent."""
         key = levels_key(geos)
         if key in self.chosen:
