@@ -31,6 +31,7 @@ import bench_model as bm
 import jax
 import jax.numpy as jnp
 
+from distinajax import config as config_lib
 from distinajax.models.distinanet import build_model
 from distinajax.runtime import RuntimeOptions
 
@@ -83,25 +84,27 @@ def torch_side(args, depth: int, canvas: str) -> dict[str, list[float]]:
                "--out", str(out)]
         if variant.endswith("-cl"):
             cmd.append("--channels-last")
-        subprocess.run(cmd, check=True, stdout=sys.stderr)
+        if subprocess.run(cmd, stdout=sys.stderr).returncode:
+            raise SystemExit(f"{' '.join(cmd[:3])} failed (its output is above); "
+                             "--torch-python needs torch and torchvision")
         return json.loads(out.read_text())["rows"][0]["train_stages_s"]
 
 
 def table(jax_s: dict[str, list[float]], torch_s: dict[str, list[float]] | None) -> str:
     """Markdown: each stage's cost (the difference of two cuts' medians), both sides."""
-    def parts(times):
-        med = [statistics.median(times[s]) for s in STAGES]
-        return [1e3 * (b - a) for a, b in zip([0.0, *med[:-1]], med, strict=True)]
+    def parts(times):  # each stage, then the whole step, ms
+        med = [1e3 * statistics.median(times[s]) for s in STAGES]
+        return [b - a for a, b in zip([0.0, *med[:-1]], med, strict=True)] + [med[-1]]
 
     j = parts(jax_s)
     t = parts(torch_s) if torch_s else None
     head = "| stage | JAX ms |" + (" PyTorch ms | JAX - PyTorch | JAX / PyTorch |" if t else "")
     rows = [head, "|---" * (head.count("|") - 1) + "|"]
     for i, name in enumerate([*PARTS, "train step"]):
-        a = j[i] if i < len(PARTS) else sum(j)
+        a = j[i]
         row = f"| {name} | {a:.1f} |"
         if t:
-            b = t[i] if i < len(PARTS) else sum(t)
+            b = t[i]
             ratio = f"{a / b:.2f}x" if a > 0 and b > 0 else ""  # noise can make a part < 0
             row += f" {b:.1f} | {a - b:+.1f} | {ratio} |"
         rows.append(row)
@@ -122,9 +125,9 @@ def main() -> None:
     records = []
 
     def bench(depth: int) -> dict:
-        cfg = bm.config_lib.replace(bm.base_config(args),
-                                    model={"depth": depth, "conv_impl": args.conv_impl},
-                                    data={"canvas": canvas}, train={"batch_size": args.batch})
+        cfg = config_lib.replace(bm.base_config(args),
+                                 model={"depth": depth, "conv_impl": args.conv_impl},
+                                 data={"canvas": canvas}, train={"batch_size": args.batch})
         batch = jax.device_put(bm.synthetic_batch(cfg, args.batch))
         step = bm.Setup(cfg, args.conv_impl, batch, False, 300)
         # the train step's compiler options (make_train_step's), as train.py's runtime

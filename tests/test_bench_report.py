@@ -293,12 +293,14 @@ def test_bench_stages_cuts_the_step_after_each_stage():
     import jax
     import numpy as np
 
+    from distinajax import config as config_lib
+
     sys.path.insert(0, str(HERE.parent / "benchmarks"))
     try:
         mod = _module("bench_stages")
         bm = mod.bm
-        cfg = bm.config_lib.replace(bm.config_lib.load_preset("tiny"),
-                                    data={"canvas": (64, 128)}, train={"batch_size": 1})
+        cfg = config_lib.replace(config_lib.load_preset("tiny"), data={"canvas": (64, 128)},
+                                 train={"batch_size": 1})
         batch = jax.device_put(bm.synthetic_batch(cfg, 1))
         step = bm.Setup(cfg, "xla", batch, False, 0)
         grads = {s: mod.Cut(step, cfg, s, None).train_once() for s in mod.STAGES[:-1]}
